@@ -1,0 +1,138 @@
+"""Collision primitives: one description for URDF link geometry and cell obstacles.
+
+Cylinders and capsules have their axis along the shape frame's z; a capsule's
+``length`` is that of its cylindrical part (the URDF capsule convention).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import fcl
+import numpy as np
+
+from planner.transforms import Array
+
+SHAPE_KINDS = ("box", "cylinder", "sphere", "capsule", "mesh")
+
+
+@dataclass(frozen=True)
+class Shape:
+    """A primitive placed by ``origin`` (4, 4) in the frame of the body that carries it."""
+
+    kind: str
+    size: tuple[float, ...]  # box (lx, ly, lz); cylinder/capsule (radius, length); sphere (radius,); mesh scale
+    origin: Array
+    name: str = ""
+    mesh_path: Path | None = None
+    mesh: tuple[Array, Array] | None = field(default=None, compare=False, repr=False)  # (vertices, faces)
+
+    def fcl_geometry(self) -> fcl.CollisionGeometry:
+        if self.kind == "box":
+            return fcl.Box(*self.size)
+        if self.kind == "cylinder":
+            return fcl.Cylinder(self.size[0], self.size[1])
+        if self.kind == "capsule":
+            return fcl.Capsule(self.size[0], self.size[1])
+        if self.kind == "sphere":
+            return fcl.Sphere(self.size[0])
+        if self.kind == "mesh":
+            assert self.mesh is not None
+            verts, faces = self.mesh
+            model = fcl.BVHModel()
+            model.beginModel(len(verts), len(faces))
+            model.addSubModel(verts, faces)
+            model.endModel()
+            return model
+        raise ValueError(f"unknown shape kind {self.kind!r}")
+
+    def local_support_points(self) -> Array:
+        """Points (n, 3) in the shape frame whose convex hull contains the shape.
+
+        For cylinders and capsules these are the end-cap centres; ``radius_margin``
+        gives what must be added around them.
+        """
+        if self.kind == "box":
+            h = np.asarray(self.size) / 2.0
+            signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float)
+            return signs * h
+        if self.kind in ("cylinder", "capsule"):
+            half = self.size[1] / 2.0
+            return np.array([[0.0, 0.0, -half], [0.0, 0.0, half]])
+        if self.kind == "sphere":
+            return np.zeros((1, 3))
+        if self.kind == "mesh":
+            assert self.mesh is not None
+            return self.mesh[0]
+        raise ValueError(f"unknown shape kind {self.kind!r}")
+
+    @property
+    def radius_margin(self) -> float:
+        """Radius to add around ``local_support_points`` so the union covers the shape."""
+        if self.kind in ("cylinder", "capsule", "sphere"):
+            return float(self.size[0])
+        return 0.0
+
+    def support_points(self) -> Array:
+        """``local_support_points`` in the carrying body's frame."""
+        P = self.local_support_points()
+        return P @ self.origin[:3, :3].T + self.origin[:3, 3]
+
+    def max_distance_from(self, point: Array) -> float:
+        """An upper bound (exact for box, sphere, capsule, mesh) on |x - point| over the shape."""
+        d = np.linalg.norm(self.support_points() - point, axis=1).max()
+        return float(d + self.radius_margin)
+
+    def max_distance_from_line(self, point: Array, direction: Array) -> float:
+        """An upper bound on the distance from the line (point, unit direction) to the shape."""
+        rel = self.support_points() - point
+        perp = rel - np.outer(rel @ direction, direction)
+        return float(np.linalg.norm(perp, axis=1).max() + self.radius_margin)
+
+    def sample_surface(self, rng: np.random.Generator, n: int) -> Array:
+        """Points (n, 3) on the shape's surface, in the carrying body's frame (for tests)."""
+        if self.kind == "box":
+            h = np.asarray(self.size) / 2.0
+            P = rng.uniform(-h, h, size=(n, 3))
+            axis = rng.integers(0, 3, n)
+            P[np.arange(n), axis] = h[axis] * rng.choice([-1.0, 1.0], n)
+        elif self.kind == "sphere":
+            d = rng.normal(size=(n, 3))
+            P = self.size[0] * d / np.linalg.norm(d, axis=1, keepdims=True)
+        elif self.kind in ("cylinder", "capsule"):
+            r, half = self.size[0], self.size[1] / 2.0
+            phi = rng.uniform(0.0, 2.0 * np.pi, n)
+            P = np.stack([r * np.cos(phi), r * np.sin(phi), rng.uniform(-half, half, n)], axis=1)
+            ends = rng.random(n) < 0.5
+            m = int(ends.sum())
+            if self.kind == "cylinder":
+                rr = r * np.sqrt(rng.random(m))
+                P[ends] = np.stack([rr * np.cos(phi[ends]), rr * np.sin(phi[ends]), rng.choice([-half, half], m)], axis=1)
+            else:
+                d = rng.normal(size=(m, 3))
+                d /= np.linalg.norm(d, axis=1, keepdims=True)
+                P[ends] = r * d + np.outer(np.where(d[:, 2] >= 0, half, -half), [0.0, 0.0, 1.0])
+        elif self.kind == "mesh":
+            assert self.mesh is not None
+            verts, faces = self.mesh
+            f = faces[rng.integers(0, len(faces), n)]
+            w = rng.dirichlet(np.ones(3), n)
+            P = np.einsum("nk,nkd->nd", w, verts[f])
+        else:
+            raise ValueError(f"unknown shape kind {self.kind!r}")
+        return P @ self.origin[:3, :3].T + self.origin[:3, 3]
+
+
+def load_mesh(path: Path, scale: tuple[float, float, float]) -> tuple[Array, Array]:
+    """Vertices (n, 3) and triangles (m, 3) of a mesh file (STL, OBJ, PLY, ... via trimesh)."""
+    import trimesh
+
+    try:
+        mesh = trimesh.load(str(path), force="mesh")
+    except Exception as exc:
+        raise ValueError(f"{path}: cannot read mesh: {exc}") from exc
+    if not hasattr(mesh, "faces") or len(mesh.faces) == 0:
+        raise ValueError(f"{path}: mesh has no triangles")
+    verts = np.asarray(mesh.vertices, dtype=float) * np.asarray(scale, dtype=float)
+    return verts, np.asarray(mesh.faces, dtype=np.int32)
