@@ -24,8 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.cell import Cell, joint_limits
 from planner.shapes import Shape
-from planner.transforms import Array
+from planner.transforms import Array, cross
 from planner.urdf import UrdfError, UrdfModel, parse_urdf
 
 
@@ -83,6 +84,14 @@ class Robot:
     def from_urdf(cls, path: str | Path, base_link: str | None = None, tip_link: str | None = None) -> Robot:
         model = parse_urdf(path)
         return cls.from_model(model, base_link, tip_link)
+
+    @classmethod
+    def from_cell(cls, cell: Cell) -> Robot:
+        """The cell's robot, with the cell's joint limits and velocity scale applied."""
+        robot = cls.from_urdf(cell.urdf_path(), cell.robot.base_link, cell.robot.tip_link)
+        robot.lower, robot.upper = joint_limits(cell, robot)
+        robot.velocity_limit = robot.velocity_limit * cell.robot.velocity_scale
+        return robot
 
     @classmethod
     def from_model(cls, model: UrdfModel, base_link: str | None = None, tip_link: str | None = None) -> Robot:
@@ -197,15 +206,20 @@ class Robot:
 
     def jacobian(self, q: Array, link: str | None = None) -> Array:
         """Geometric Jacobian (6, dof) of ``link``'s origin (default: the tip), or (M, 6, dof)."""
+        return self.pose_and_jacobian(q, link)[1]
+
+    def pose_and_jacobian(self, q: Array, link: str | None = None, offset: Array | None = None) -> tuple[Array, Array]:
+        """Pose of ``link`` (default: the tip) times ``offset``, and the geometric Jacobian of that
+        frame's origin, from one forward-kinematics pass: ((4, 4), (6, dof)) or ((M, 4, 4), (M, 6, dof))."""
         Tb = self.body_transforms(q)
         body, off = self.frames[link or self.tip_link]
-        p = (Tb[..., body, :, :] @ off)[..., :3, 3]
+        T = Tb[..., body, :, :] @ (off if offset is None else off @ offset)
+        p = T[..., :3, 3]
         z = np.einsum("...kij,kj->...ki", Tb[..., :3, :3], self.axes)  # (..., dof, 3)
-        o = Tb[..., :3, 3]
-        Jv = np.cross(z, p[..., None, :] - o)
+        Jv = cross(z, p[..., None, :] - Tb[..., :3, 3])
         mask = np.arange(self.dof) <= body
         J = np.concatenate([Jv, z], axis=-1) * mask[:, None]
-        return np.swapaxes(J, -1, -2)
+        return T, np.swapaxes(J, -1, -2)
 
     def within_limits(self, q: Array, tol: float = 0.0) -> bool:
         q = np.asarray(q)

@@ -47,6 +47,44 @@ class Shape:
             return model
         raise ValueError(f"unknown shape kind {self.kind!r}")
 
+    def swept_sphere(self) -> Shape:
+        """This shape if it is a sphere or capsule, else the capsule that bounds it.
+
+        FCL's GJK over-estimates the distance between two flat-faced shapes (box, cylinder,
+        mesh) whose faces or edges are parallel, by centimetres (see
+        tests/test_collision.py::test_fcl_flat_pair_degeneracy), which would let DCC
+        certify a colliding motion. Against sphere and capsule shapes it is accurate, so
+        the collision world gives the robot swept-sphere shapes only: the bound is
+        conservative, never optimistic.
+
+        For half extents a >= b >= c (box) the capsule runs along a with radius
+        sqrt(b² + c²) and cylindrical part 2a, which covers every corner.
+        """
+        if self.kind in ("sphere", "capsule"):
+            return self
+        if self.kind == "cylinder":
+            return Shape("capsule", self.size, self.origin, self.name)
+        P = self.local_support_points()
+        centre = (P.max(axis=0) + P.min(axis=0)) / 2.0
+        Pc = P - centre
+        if self.kind == "box":
+            axis = np.eye(3)[int(np.argmax(self.size))]
+        else:
+            axis = np.linalg.svd(Pc, full_matrices=False)[2][0]
+        t = Pc @ axis
+        perp = Pc - np.outer(t, axis)
+        radius = float(np.linalg.norm(perp, axis=1).max())
+        mid = (t.max() + t.min()) / 2.0
+        half = (t.max() - t.min()) / 2.0
+        z = axis
+        x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
+        x /= np.linalg.norm(x)
+        R = np.column_stack([x, np.cross(z, x), z])
+        local = np.eye(4)
+        local[:3, :3] = R
+        local[:3, 3] = centre + mid * axis
+        return Shape("capsule", (max(radius, 1e-6), max(2.0 * half, 1e-9)), self.origin @ local, self.name)
+
     def local_support_points(self) -> Array:
         """Points (n, 3) in the shape frame whose convex hull contains the shape.
 

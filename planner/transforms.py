@@ -93,3 +93,14 @@ def axis_angle_matrices(axis: Array, angles: Array) -> Array:
 
 def skew(v: Array) -> Array:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+_EPS9 = np.zeros((3, 3, 3))
+_EPS9[0, 1, 2] = _EPS9[1, 2, 0] = _EPS9[2, 0, 1] = 1.0
+_EPS9[0, 2, 1] = _EPS9[2, 1, 0] = _EPS9[1, 0, 2] = -1.0
+_EPS9 = _EPS9.reshape(9, 3)
+
+
+def cross(a: Array, b: Array) -> Array:
+    """a × b over the last axis via the Levi-Civita tensor; faster than np.cross on small stacks."""
+    return (a[..., :, None] * b[..., None, :]).reshape(*a.shape[:-1], 9) @ _EPS9

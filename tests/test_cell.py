@@ -1,0 +1,158 @@
+"""Cells: the bundled ones load and make sense; every malformed cell gets an error naming file and field."""
+
+from __future__ import annotations
+
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.cell import BUNDLED_CELLS, CellError, load_cell, parse_cell
+from planner.collision import CollisionWorld
+from planner.robot import Robot
+from planner.transforms import inv_transform
+
+
+def _bundled_text(name: str) -> str:
+    return resources.files("planner.cells").joinpath(f"{name.replace('-', '_')}.toml").read_text()
+
+
+@pytest.mark.parametrize("name", BUNDLED_CELLS)
+def test_bundled_cells_load(name: str) -> None:
+    cell = load_cell(name)
+    assert cell.name == name
+    assert len(cell.target.points) == 10
+    P = np.asarray(cell.target.points)
+    assert np.linalg.matrix_rank(P[1:] - P[0]) == 3, "target points must not be coplanar"
+    robot = Robot.from_cell(cell)
+    assert robot.within_limits(cell.q0)
+
+
+@pytest.mark.parametrize("name", BUNDLED_CELLS)
+def test_start_sees_every_point_and_is_free(name: str) -> None:
+    cell = load_cell(name)
+    robot = Robot.from_cell(cell)
+    world = CollisionWorld.from_cell(cell, robot)
+    assert world.distance(cell.q0) > cell.collision.margin
+    for cam, pose in ((cell.actual_camera or cell.camera, cell.target.actual), (cell.camera, cell.target.estimate)):
+        bTc = robot.fk(cell.q0) @ inv_transform(cam.mount.matrix())
+        P = np.c_[np.asarray(cell.target.points), np.ones(10)]
+        Pc = (inv_transform(bTc) @ pose.matrix() @ P.T)[:3].T
+        assert np.all(Pc[:, 2] > 0.1)
+        u = cam.f * cam.ku * Pc[:, 0] / Pc[:, 2] + cam.u0
+        v = cam.f * cam.kv * Pc[:, 1] / Pc[:, 2] + cam.v0
+        umin, umax, vmin, vmax = cam.bounds
+        assert np.all((u > umin) & (u < umax) & (v > vmin) & (v < vmax)), (u, v)
+
+
+def test_experiment_numbers_are_the_papers(experiment_cell) -> None:
+    c = experiment_cell
+    assert c.camera.f == 0.0048 and c.camera.bounds == (1, 1023, 1, 767)
+    assert abs(c.camera.ku - 1 / 4.65e-6) < 1e-3
+    assert (c.mpc.Np, c.mpc.Nc, c.mpc.dt, c.mpc.W) == (10, 1, 0.1, 10000.0)
+    books = {o.name: o for o in c.obstacles}
+    assert books["binder"].size == [0.290, 0.270, 0.040]
+    np.testing.assert_allclose(books["textbook_1"].pose.matrix()[:3, 3], [-0.030, 0.570, 0.185])
+    assert c.robot.velocity_scale == 0.05
+
+
+def test_simulation_numbers_are_the_papers(simulation_cell) -> None:
+    c = simulation_cell
+    assert (c.mpc.Np, c.mpc.Nc, c.mpc.dt, c.mpc.W) == (5, 1, 0.01, 2500.0)
+    np.testing.assert_allclose(c.target.actual.matrix()[:3, 3], [-0.28, 0.51, 0.14])
+
+
+def test_unknown_name_lists_bundled(tmp_path: Path) -> None:
+    with pytest.raises(CellError, match="paper-experiment"):
+        load_cell("no-such-cell")
+
+
+def _mutate(tmp_path: Path, old: str, new: str) -> Path:
+    text = _bundled_text("paper-experiment")
+    assert old in text, old
+    path = tmp_path / "cell.toml"
+    path.write_text(text.replace(old, new, 1))
+    return path
+
+
+@pytest.mark.parametrize(
+    "old, new, field, needle",
+    [
+        ("f = 0.0048", "f = -0.0048", "camera.f", "greater than 0"),
+        ("f = 0.0048", 'f = "big"', "camera.f", "valid number"),
+        ("f = 0.0048\n", "", "camera.f", "Field required"),
+        ("skew_deg = 90\numin", "skew_deg = 90\nfocal = 3\numin", "camera.focal", "unknown field"),
+        ('rot = "Rz(60)"', 'rot = "Rq(60)"', "obstacles.0.pose.rot", "cannot read rotation"),
+        ("size = [0.255, 0.175, 0.025]", "size = [0.255, 0.175]", "obstacles.0", "takes 3 size"),
+        ("size = [0.255, 0.175, 0.025]", "size = [0.255, 0.0, 0.025]", "obstacles.0", "positive"),
+        ('shape = "box"', 'shape = "torus"', "obstacles.0.shape", "box"),
+        ("Np = 10", "Np = 0", "mpc.Np", "greater than or equal to 2"),
+        ("Nc = 1", "Nc = 20", "mpc.Nc", "less than or equal"),
+        ("margin = 0.01", "margin = -1", "collision.margin", "greater than or equal"),
+        ("velocity_scale = 0.05", "velocity_scale = 5", "robot.velocity_scale", "less than or equal to 1"),
+        ("umin = 1\numax = 1023", "umin = 1023\numax = 1", "camera", "umin < umax"),
+        ('camera_pose = { xyz = [0.0, 0.0, 0.30], rot = "Rx(180)" }', "", "desired", "exactly one"),
+        ("[-0.078,  0.000, 0.012],", "[-0.078, 0.000],", "target.points.0", "at least 3"),
+        ("estimate = {", "estimated = {", "target.estimated", "unknown field"),
+    ],
+)
+def test_malformed_cell_names_file_and_field(tmp_path: Path, old: str, new: str, field: str, needle: str) -> None:
+    path = _mutate(tmp_path, old, new)
+    with pytest.raises(CellError) as err:
+        load_cell(path)
+    msg = str(err.value)
+    assert str(path) in msg and field in msg and needle in msg, msg
+
+
+@pytest.mark.parametrize(
+    "old, new, needle",
+    [
+        ("q_deg = [69.6, 14.3, 76.7, -161.0, -90.2, 68.8]", "q_deg = [0, 0, 0]", "start.q_deg: the robot has 6 joints"),
+        ("q_deg = [69.6, 14.3, 76.7, -161.0, -90.2, 68.8]", "q_deg = [0, 0, 0, 0, 170, 0]", "outside the joint limits"),
+        ('urdf = "crs_a465.urdf"', 'urdf = "missing.urdf"', "robot.urdf: file 'missing.urdf' not found"),
+        ("[robot]", "[robot\n", "not valid TOML"),
+    ],
+)
+def test_malformed_cell_semantics(tmp_path: Path, old: str, new: str, needle: str) -> None:
+    path = _mutate(tmp_path, old, new)
+    with pytest.raises(CellError) as err:
+        load_cell(path)
+    assert str(path) in str(err.value) and needle in str(err.value), str(err.value)
+
+
+def test_broken_urdf_is_reported_through_the_cell(tmp_path: Path) -> None:
+    (tmp_path / "broken.urdf").write_text("<robot name='x'><link name='a'/><joint name='j' type='revolute'/></robot>")
+    path = _mutate(tmp_path, 'urdf = "crs_a465.urdf"', 'urdf = "broken.urdf"')
+    with pytest.raises(CellError) as err:
+        load_cell(path)
+    assert "broken.urdf" in str(err.value) and "joint 'j'" in str(err.value)
+
+
+def test_collinear_points_rejected(tmp_path: Path) -> None:
+    data = tomllib.loads(_bundled_text("paper-experiment"))
+    data["target"]["points"] = [[0.01 * i, 0, 0] for i in range(10)]
+    with pytest.raises(CellError, match="collinear"):
+        parse_cell(data, "inline")
+
+
+def test_desired_features_must_match_points() -> None:
+    data = tomllib.loads(_bundled_text("paper-experiment"))
+    data["desired"] = {"features": [[1.0, 2.0]] * 3}
+    with pytest.raises(CellError, match="desired.features has 3 points"):
+        parse_cell(data, "inline")
+
+
+def test_not_a_table() -> None:
+    with pytest.raises(CellError, match="must be a table"):
+        parse_cell([1, 2], "inline")  # type: ignore[arg-type]
+
+
+def test_content_hash_tracks_geometry_only() -> None:
+    data = tomllib.loads(_bundled_text("paper-experiment"))
+    h0 = parse_cell(data, "a").content_hash()
+    data["mpc"]["W"] = 1.0
+    assert parse_cell(data, "b").content_hash() == h0
+    data["obstacles"][0]["size"][0] = 0.3
+    assert parse_cell(data, "c").content_hash() != h0

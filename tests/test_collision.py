@@ -1,0 +1,141 @@
+"""The collision world against hand-computed distances, and on the paper's cell."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.collision import CollisionWorld
+from planner.robot import Robot
+from planner.shapes import Shape
+from planner.transforms import make_transform, rot_z
+
+ONE_LINK = """<?xml version="1.0"?>
+<robot name="one">
+  <link name="base"/>
+  <link name="arm"><collision name="geom"><origin xyz="{x} 0 0" rpy="{rpy}"/><geometry>{geom}</geometry></collision></link>
+  <joint name="j" type="revolute"><parent link="base"/><child link="arm"/><axis xyz="0 0 1"/>
+    <limit lower="-3" upper="3" velocity="1"/></joint>
+</robot>
+"""
+
+
+def one_link(tmp_path: Path, geom: str, x: float = 0.0, rpy: str = "0 0 0") -> Robot:
+    p = tmp_path / "one.urdf"
+    p.write_text(ONE_LINK.format(geom=geom, x=x, rpy=rpy))
+    return Robot.from_urdf(p)
+
+
+def box_at(x: float, y: float = 0.0, z: float = 0.0, size: tuple[float, float, float] = (0.2, 0.2, 0.2), yaw: float = 0.0) -> Shape:
+    return Shape("box", size, make_transform(rot_z(yaw), [x, y, z]))
+
+
+R_BOX = float(np.hypot(0.1, 0.1))  # bounding-capsule radius of a 0.2 m cube
+
+
+@pytest.mark.parametrize(
+    "obstacle_x, expected",
+    [(1.0, 1.0 - 0.1 - 0.1 - R_BOX), (0.5, 0.5 - 0.1 - 0.1 - R_BOX)],
+)
+def test_robot_box_is_bounded_by_its_capsule(tmp_path: Path, obstacle_x: float, expected: float) -> None:
+    robot = one_link(tmp_path, '<box size="0.2 0.2 0.2"/>')
+    world = CollisionWorld(robot, [box_at(obstacle_x)])
+    d = world.distance(np.zeros(1))
+    assert d == pytest.approx(expected, abs=1e-4)
+    assert d <= obstacle_x - 0.2  # never more than the box-box distance
+
+
+def test_robot_box_overlap_is_a_collision(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<box size="0.2 0.2 0.2"/>')
+    world = CollisionWorld(robot, [box_at(0.15)])
+    assert world.collides(np.zeros(1)) and world.distance(np.zeros(1)) < 0
+
+
+def test_box_distance_follows_the_joint(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<sphere radius="0.1"/>', x=0.5)
+    world = CollisionWorld(robot, [box_at(0.0, 1.0)])
+    assert world.distance(np.array([np.pi / 2])) == pytest.approx(0.3, abs=1e-5)
+    # at q = 0 the sphere is at (0.5, 0): nearest box point is its corner (0.1, 0.9)
+    assert world.distance(np.zeros(1)) == pytest.approx(np.hypot(0.4, 0.9) - 0.1, abs=1e-5)
+
+
+def test_fcl_flat_pair_degeneracy() -> None:
+    """Why the robot gets swept-sphere shapes: FCL over-estimates box-box distance at 45 deg."""
+    import fcl
+
+    req = fcl.DistanceRequest(enable_signed_distance=True)
+    a = fcl.CollisionObject(fcl.Box(0.2, 0.2, 0.2), fcl.Transform(rot_z(np.pi / 4), np.array([0.0, 0.5, 0.0])))
+    b = fcl.CollisionObject(fcl.Box(0.2, 0.2, 0.2), fcl.Transform(np.eye(3), np.array([0.0, 1.0, 0.0])))
+    true = 0.4 - 0.1 * np.sqrt(2.0)
+    raw = fcl.distance(a, b, req, fcl.DistanceResult())
+    assert raw > true + 0.01, "FCL fixed this; swept_sphere() may no longer be needed"
+    for yaw in (0.0, np.pi / 4, np.pi / 2, np.pi, np.pi / 4 + 1e-6, 0.3):
+        robot_box = Shape("box", (0.2, 0.2, 0.2), make_transform(rot_z(yaw), [0.0, 0.5, 0.0]))
+        cap = robot_box.swept_sphere()
+        obj = fcl.CollisionObject(cap.fcl_geometry(), fcl.Transform(cap.origin[:3, :3], cap.origin[:3, 3]))
+        d = fcl.distance(obj, b, req, fcl.DistanceResult())
+        assert d <= 0.4 - 0.1 * (abs(np.cos(yaw)) + abs(np.sin(yaw))) + 1e-6
+
+
+@pytest.mark.parametrize(
+    "obstacle_x, expected",
+    [(0.5, 0.5 - 0.1 - 0.05), (0.2, 0.05), (0.13, -0.02)],
+)
+def test_capsule_box_distance(tmp_path: Path, obstacle_x: float, expected: float) -> None:
+    # capsule along the world y axis (rpy rotates its z onto y): radius 0.05, cylinder part 0.4
+    robot = one_link(tmp_path, '<capsule radius="0.05" length="0.4"/>', rpy="1.5707963267948966 0 0")
+    world = CollisionWorld(robot, [box_at(obstacle_x)])
+    assert world.distance(np.zeros(1)) == pytest.approx(expected, abs=1e-4)
+    assert world.collides(np.zeros(1)) == (expected < 0)
+
+
+def test_capsule_end_cap_distance(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<capsule radius="0.05" length="0.4"/>', rpy="1.5707963267948966 0 0")
+    # box centred beyond the capsule's end on y: cap centre at y = 0.2, box face at y = 0.5 - 0.1
+    world = CollisionWorld(robot, [box_at(0.0, 0.5)])
+    assert world.distance(np.zeros(1)) == pytest.approx(0.4 - 0.2 - 0.05, abs=1e-4)
+
+
+def test_no_obstacles_is_infinitely_far(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<sphere radius="0.1"/>')
+    world = CollisionWorld(robot, [])
+    assert world.distance(np.zeros(1)) == np.inf and not world.collides(np.zeros(1))
+
+
+def test_body_distances_are_per_body(experiment_world: CollisionWorld, experiment_cell) -> None:
+    d = experiment_world.body_distances(experiment_cell.q0)
+    assert d.shape == (6,)
+    assert d.min() == pytest.approx(experiment_world.distance(experiment_cell.q0))
+
+
+def test_paper_cell_start_is_free_and_the_table_is_hard(experiment_world: CollisionWorld, experiment_cell) -> None:
+    assert not experiment_world.collides(experiment_cell.q0)
+    assert experiment_world.distance(experiment_cell.q0) > 0.05
+    # shoulder forward, elbow bent down: the wrist goes into the table
+    q = np.radians([90, 45, 90, 0, 0, 0])
+    assert experiment_world.collides(q) and experiment_world.distance(q) < 0
+
+
+def test_batched_queries_match(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    robot = experiment_world.robot
+    Q = rng.uniform(robot.lower, robot.upper, size=(40, 6))
+    d = experiment_world.distance(Q)
+    c = experiment_world.collides(Q)
+    assert d.shape == (40,) and c.dtype == bool
+    for i, q in enumerate(Q):
+        assert d[i] == experiment_world.distance(q)
+        assert c[i] == experiment_world.collides(q)
+        assert c[i] == (d[i] <= 0)
+
+
+def test_self_collision_option(experiment_cell, rng: np.random.Generator) -> None:
+    free = CollisionWorld.from_cell(experiment_cell)
+    selfw = CollisionWorld(free.robot, free.obstacles, self_collision=True)
+    hits = [selfw.collides(x) for x in rng.uniform(free.robot.lower, free.robot.upper, size=(300, 6))]
+    assert any(hits)
+    for x in rng.uniform(free.robot.lower, free.robot.upper, size=(50, 6)):
+        assert selfw.distance(x) <= free.distance(x) + 1e-12
+    ignored = CollisionWorld(free.robot, free.obstacles, self_collision=True, ignore_pairs=[["link2", "gripper"]])
+    assert len(ignored._self_pairs) < len(selfw._self_pairs)
