@@ -1,0 +1,183 @@
+"""Dynamic collision checking (Schwarzer, Saha, Latombe), per body, with certified boxes.
+
+A joint segment q(t) = qa + t·(qb − qa) is free for body k when
+
+    ℓ_k = Σ_j R[j, k]·|Δq_j|  <  η_k(qa) + η_k(qb),    η_k = d_k − δ           (eq. 13, 19)
+
+with d_k the body's distance to the obstacles and δ the safety margin. Then every point of
+the body stays farther than δ from every obstacle along the segment, and moreover every q
+in the axis-aligned box with corners qa and qb is free (eq. 20): for such q,
+Σ R|q − qa| + Σ R|q − qb| = ℓ_k, so one of the two straight moves to q is certified.
+
+Segments that fail are bisected through one priority queue ordered by the violation
+ℓ − η_a − η_b (worst first, so collisions are found early); a midpoint with η <= 0 is a
+collision, and a piece whose motion bound falls below ``min_motion`` without being
+certified also counts as one, so the check terminates and never calls a motion free
+wrongly. The certified pieces are the boxes handed to the MPC. Each box can grow on every
+side by e_j while 2·Σ_j R[j, k]·e_j <= η_a + η_b − ℓ_k holds for every body (the slack of
+eq. 20); e_j is taken proportional to 1 / r_j and clipped to the joint limits.
+
+Per-body bounds are strictly less conservative than the paper's single inequality with
+r_j = max_k R[j, k] and d = min_k d_k, which they imply.
+"""
+
+from __future__ import annotations
+
+import heapq
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.bounds import motion_bounds, paper_radii
+from planner.collision import CollisionWorld
+from planner.transforms import Array
+
+
+@dataclass
+class DccResult:
+    free: bool
+    boxes_lo: Array  # (B, dof)
+    boxes_hi: Array  # (B, dof)
+    queries: int  # distance queries made (configurations evaluated)
+    reason: str = ""  # why not free: "endpoint", "collision", "resolution"
+    t_fail: float | None = None  # where the failure was found, in [0, 1]
+    certified_to: float = 0.0  # [0, certified_to] is certified (prefix mode: exact; else a lower bound)
+    pieces: list[tuple[float, float]] = field(default_factory=list)
+
+
+class Dcc:
+    """Certifies joint segments against a collision world; counts its distance queries."""
+
+    def __init__(self, world: CollisionWorld, margin: float | None = None, min_motion: float = 1e-4, inflate: bool = True) -> None:
+        self.world = world
+        self.robot = world.robot
+        self.margin = world.margin if margin is None else float(margin)
+        self.min_motion = float(min_motion)
+        self.inflate = inflate
+        self.R = motion_bounds(self.robot, world.shapes)
+        self.r = paper_radii(self.R)
+        self.queries = 0
+        self._cache: dict[bytes, Array] = {}
+        self.cache_limit = 200_000
+
+    # --------------------------------------------------------------- distances
+    def eta(self, q: Array) -> Array:
+        """η_k(q) = d_k(q) − δ for every body (cached by configuration)."""
+        key = np.ascontiguousarray(q, dtype=float).tobytes()
+        e = self._cache.get(key)
+        if e is None:
+            e = self.world.body_distances(q) - self.margin
+            self.queries += 1
+            if len(self._cache) >= self.cache_limit:
+                self._cache.clear()
+            self._cache[key] = e
+        return e
+
+    def remember(self, q: Array, body_distances: Array) -> None:
+        """Seed the cache with distances computed elsewhere (a roadmap's milestones)."""
+        self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin
+
+    def motion(self, dq: Array) -> Array:
+        """ℓ_k bound per body for a joint displacement dq."""
+        return np.abs(dq) @ self.R
+
+    # ------------------------------------------------------------------ checks
+    def check(self, qa: Array, qb: Array, prefix: bool = False) -> DccResult:
+        """Certify the segment qa → qb.
+
+        ``prefix=False``: worst piece first (fast collision detection, full coverage when
+        free). ``prefix=True``: pieces in order from qa; on failure ``certified_to`` is the
+        end of the certified prefix, so a motion can be shrunk to its certified part.
+        """
+        qa = np.asarray(qa, dtype=float)
+        qb = np.asarray(qb, dtype=float)
+        q0 = self.queries
+        dq = qb - qa
+        ea, eb = self.eta(qa), self.eta(qb)
+        if np.any(ea <= 0):
+            return self._result(False, [], q0, "endpoint", 0.0, 0.0)
+        if not prefix and np.any(eb <= 0):
+            return self._result(False, [], q0, "endpoint", 1.0, 0.0)
+        lam = self.motion(dq)
+        # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
+        heap: list = []
+        counter = 0
+
+        def push(t0: float, t1: float, e0: Array, e1: Array, lk: Array) -> None:
+            nonlocal counter
+            pri = t0 if prefix else -float(np.max(lk - e0 - e1))
+            heapq.heappush(heap, (pri, counter, t0, t1, e0, e1, lk))
+            counter += 1
+
+        push(0.0, 1.0, ea, eb, lam)
+        done: list[tuple[float, float, Array, Array, Array]] = []
+        certified_to = 0.0
+        while heap:
+            _, _, t0, t1, e0, e1, lk = heapq.heappop(heap)
+            if np.all(lk < e0 + e1):
+                done.append((t0, t1, e0, e1, lk))
+                if prefix:
+                    certified_to = t1
+                continue
+            if np.max(lk) < self.min_motion:
+                return self._result(False, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
+            tm = (t0 + t1) / 2.0
+            em = self.eta(qa + tm * dq)
+            if np.any(em <= 0):
+                return self._result(False, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
+            half = lk / 2.0
+            push(t0, tm, e0, em, half)
+            push(tm, t1, em, e1, half)
+        return self._finish(qa, dq, done, q0)
+
+    def box_at(self, q: Array) -> tuple[Array, Array] | None:
+        """The box around q from its clearance alone: Σ_j R[j, k]·e_j <= η_k(q), e_j ∝ 1 / r_j."""
+        q = np.asarray(q, dtype=float)
+        e = self.eta(q)
+        if np.any(e <= 0):
+            return None
+        grow = self._grow(2.0 * e)
+        return self._clip(q - grow, q + grow)
+
+    # ----------------------------------------------------------------- helpers
+    def _grow(self, slack: Array) -> Array:
+        """e_j = c / r_j with the largest c such that 2·Σ_j R[j, k]·e_j <= slack_k for every body."""
+        w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
+        load = 2.0 * (w @ self.R)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            c = np.where(load > 0, slack / load, np.inf)
+        cmin = float(np.min(c)) if np.isfinite(np.min(c)) else 0.0
+        return np.maximum(cmin, 0.0) * w * (1.0 - 1e-9)
+
+    def _clip(self, lo: Array, hi: Array) -> tuple[Array, Array]:
+        return np.maximum(lo, self.robot.lower), np.minimum(hi, self.robot.upper)
+
+    def _finish(self, qa: Array, dq: Array, done: list, q0: int) -> DccResult:
+        res = self._result(True, done, q0, "", None, 1.0)
+        if not done:
+            return res
+        done.sort(key=lambda d: d[0])
+        t0 = np.array([d[0] for d in done])
+        t1 = np.array([d[1] for d in done])
+        a = qa + t0[:, None] * dq
+        b = qa + t1[:, None] * dq
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        if self.inflate:
+            grow = np.array([self._grow(d[2] + d[3] - d[4]) for d in done])
+            lo, hi = lo - grow, hi + grow
+        res.boxes_lo, res.boxes_hi = self._clip(lo, hi)
+        res.pieces = list(zip(t0.tolist(), t1.tolist()))
+        return res
+
+    def _result(self, free: bool, done: list, q0: int, reason: str, t_fail: float | None, certified_to: float) -> DccResult:
+        dof = self.robot.dof
+        return DccResult(free, np.empty((0, dof)), np.empty((0, dof)), self.queries - q0, reason, t_fail, certified_to)
+
+    @staticmethod
+    def _prefix(done: list) -> float:
+        end = 0.0
+        for t0, t1, *_ in sorted(done, key=lambda d: d[0]):
+            if t0 > end + 1e-15:
+                break
+            end = max(end, t1)
+        return end
