@@ -62,11 +62,12 @@ class Dcc:
 
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:
-        """η_k(q) = d_k(q) − δ for every body (cached by configuration)."""
+        """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is FCL's
+        distance tolerance (``CollisionWorld.distance_tolerance``)."""
         key = np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:
-            e = self.world.body_distances(q) - self.margin
+            e = self.world.body_distances(q) - self.margin - self.world.distance_tolerance
             self.queries += 1
             if len(self._cache) >= self.cache_limit:
                 self._cache.clear()
@@ -75,7 +76,7 @@ class Dcc:
 
     def remember(self, q: Array, body_distances: Array) -> None:
         """Seed the cache with distances computed elsewhere (a roadmap's milestones)."""
-        self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin
+        self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin - self.world.distance_tolerance
 
     def motion(self, dq: Array) -> Array:
         """ℓ_k bound per body for a joint displacement dq."""

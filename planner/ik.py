@@ -12,14 +12,20 @@ for its quadratic convergence near a solution.
 
 Solver: projected Levenberg–Marquardt, run on every seed at once (numpy-batched)::
 
-    Δq = (JᵀJ + λ I)⁻¹ Jᵀ e,    q' = clip(q + Δq, lower, upper)
+    Δq = (JᵀJ + λ I)⁻¹ Jᵀ e,    q' = Π(q + Δq)
 
-accepting q' and shrinking λ when |e(q')| < |e(q)|, rejecting it and growing λ otherwise.
-A seed stops when both tolerances hold, when λ exceeds its ceiling (stalled: at a limit
-or at a local minimum of |e|), or after ``max_iterations``. Batched LM with the analytic
-Jacobian is about two orders of magnitude faster than ``scipy.optimize.least_squares``
-(bounded ``trf``) run seed by seed with the same Jacobian, and no less robust on this
-problem (see the module's tests).
+with Π clipping into ``[lower, upper]``, except that a joint whose range spans a full
+turn (the A465's joints 4 and 6, ±180°) wraps around instead: q and q ± 2π are the
+same pose, and clipping there strands seeds at ±180° (it cut the share of random seeds
+that converge from about half to a third). q' is accepted, and λ shrunk, when
+|e(q')| < |e(q)|; otherwise λ grows. A seed stops when both tolerances hold, when λ
+exceeds its ceiling, when ten iterations lowered |e|² by less than a fifth (stuck at a
+limit or in a local minimum: a fresh seed is the better use of the time), or after
+``max_iterations``.
+
+Measured on the paper-experiment goal (32 random seeds, analytic Jacobian in both):
+this solver takes about 10 ms and brings 15 seeds to the pose; ``scipy.optimize.
+least_squares`` (bounded ``trf``, seed by seed) takes about 200 ms and brings 12.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -43,7 +50,7 @@ _LAMBDA0 = 1e-2
 _LAMBDA_MIN = 1e-9
 _LAMBDA_MAX = 1e6
 _STALL_WINDOW = 10
-_STALL_DROP = 0.05
+_STALL_DROP = 0.2
 _TWO_PI = 2.0 * np.pi
 
 
@@ -56,8 +63,8 @@ class IkResult:
     and ``clearance`` describe ``q``; without a valid solution they describe the attempt
     that came closest to the pose, so a failure can say how far off it was. ``clearance``
     is the signed distance to the obstacles [m] (inf without a world, nan if unknown).
-    ``tried`` counts the seeds run; ``converged`` those that reached the pose within
-    limits, before the collision test.
+    ``tried`` counts the seeds run; ``converged`` the distinct configurations that reached
+    the pose within the limits, before the collision test.
     """
 
     q: Array | None
@@ -199,16 +206,16 @@ def solve_ik(
     """
     lo, hi = robot.lower, robot.upper
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-    starts = [np.asarray(q, dtype=float) for q in (initial or ())]
+    starts = [np.asarray(q, dtype=float).reshape(robot.dof) for q in (initial or ())]
     if prefer is not None:
-        prefer = np.asarray(prefer, dtype=float)
+        prefer = np.asarray(prefer, dtype=float).reshape(robot.dof)
         starts.append(prefer)
-    Q0 = np.vstack([*starts, gen.uniform(lo, hi, size=(seeds, robot.dof))]) if starts or seeds else np.empty((0, robot.dof))
-    target = np.asarray(target_pose, dtype=float)
-    Q, pe, oe = _lm_batch(robot, target, offset, Q0, position_tol, orientation_tol, max_iterations)
+    Q0 = np.vstack([np.empty((0, robot.dof)), *starts, gen.uniform(lo, hi, size=(seeds, robot.dof))])
     tried = len(Q0)
     if tried == 0:
-        return IkResult(None, tried=0)
+        return IkResult(None)
+    target = np.asarray(target_pose, dtype=float)
+    Q, pe, oe = _lm_batch(robot, target, offset, Q0, position_tol, orientation_tol, max_iterations)
 
     reached = (pe <= position_tol) & (oe <= orientation_tol)
     distinct: list[int] = []
@@ -241,7 +248,7 @@ def goal_configuration(
     robot: Robot | None = None,
     world: CollisionWorld | None = None,
     prefer: Array | None = None,
-    **kwargs: object,
+    **kwargs: Any,
 ) -> IkResult:
     """The configuration that puts the camera at the desired pose relative to the *estimated* target.
 
@@ -271,7 +278,7 @@ def goal_configuration(
         prefer = cell.q0
     target = cell.target.estimate.matrix() @ cell.desired.camera_pose.matrix()
     eTc = inv_transform(cell.camera.mount.matrix())
-    res = solve_ik(robot, target, offset=eTc, world=world, prefer=prefer, **kwargs)  # type: ignore[arg-type]
+    res = solve_ik(robot, target, offset=eTc, world=world, prefer=prefer, **kwargs)
     if not res.ok:
         if res.converged:
             why = (

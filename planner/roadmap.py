@@ -266,7 +266,7 @@ def build_roadmap(
         lo_parts.append(lo)
         hi_parts.append(hi)
         owner.append(np.full(len(lo), e, dtype=np.int64))
-    clearance = np.array([dcc.eta(q) + dcc.margin for q in V]) if len(V) else np.zeros((0, dof))
+    clearance = np.array([dcc.eta(q) + dcc.margin + world.distance_tolerance for q in V]) if len(V) else np.zeros((0, dof))
     boxes_lo = np.concatenate(lo_parts) if lo_parts else np.zeros((0, dof))
     boxes_hi = np.concatenate(hi_parts) if hi_parts else np.zeros((0, dof))
     box_edge = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)

@@ -95,4 +95,6 @@ class FixedResolutionChecker(ob.StateValidityChecker):
 
     def isValid(self, state: ob.State) -> bool:
         self.calls += 1
-        return bool(np.all(self.dcc.world.body_distances(state_array(state, self.dof)) - self.dcc.margin > self.need))
+        world = self.dcc.world
+        d = world.body_distances(state_array(state, self.dof)) - self.dcc.margin - world.distance_tolerance
+        return bool(np.all(d > self.need))

@@ -1,0 +1,197 @@
+"""Regions: which certified boxes contain q, the box from q's clearance alone, and the
+corridor of boxes along the roadmap from the region of q to a goal configuration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+
+from planner.dcc import Dcc
+from planner.roadmap import Roadmap
+from planner.transforms import Array
+
+
+class BoxIndex:
+    """Containment queries over many axis-aligned boxes: per-joint slab bitsets.
+
+    Each joint's range is cut into ``slabs`` equal slabs; for every (joint, slab) a bitset
+    marks the boxes whose interval in that joint meets the slab. A query ANDs one bitset
+    per joint, which leaves the boxes that meet q's grid cell in all joints (typically one
+    or two), and tests those exactly.
+
+    Why bitsets: roadmap boxes range from slivers near obstacles to whole joint ranges,
+    and in six dimensions any grid that files a box by cells (uniform or multi-level)
+    either replicates big boxes into thousands of cells or hands each query hundreds of
+    candidates. Bitsets cost n/8 bytes per (joint, slab), 5 MB for 100k boxes at 64 slabs.
+    """
+
+    def __init__(self, lo: Array, hi: Array, slabs: int = 64) -> None:
+        lo = np.asarray(lo, dtype=float)
+        hi = np.asarray(hi, dtype=float)
+        self.n = len(lo)
+        self._empty = np.zeros(0, dtype=np.int64)
+        if self.n == 0:
+            return
+        # [lo, -hi] <= [q, -q] is lo <= q <= hi in one exact comparison
+        self._lo_neg_hi = np.ascontiguousarray(np.hstack([lo, -hi]))
+        self.origin = lo.min(axis=0)
+        self.scale = slabs / np.maximum(hi.max(axis=0) - self.origin, 1e-12)
+        self._top = slabs - 1
+        a = np.clip(((lo - self.origin) * self.scale).astype(np.int64), 0, self._top)
+        b = np.clip(((hi - self.origin) * self.scale).astype(np.int64), 0, self._top)
+        words = (self.n + 63) // 64
+        s = np.arange(slabs)[:, None]
+        self._bits = np.zeros((lo.shape[1], slabs, words), dtype=np.uint64)
+        for d in range(lo.shape[1]):
+            meets = (a[:, d] <= s) & (s <= b[:, d])
+            packed = np.packbits(np.pad(meets, ((0, 0), (0, words * 64 - self.n))), axis=1, bitorder="little")
+            self._bits[d] = packed.view(np.uint64)
+        self._joints = np.arange(lo.shape[1])
+
+    @property
+    def nbytes(self) -> int:
+        return 0 if self.n == 0 else int(self._bits.nbytes + self._lo_neg_hi.nbytes)
+
+    def containing(self, q: Array) -> Array:
+        """Indices of the boxes with lo <= q <= hi."""
+        if self.n == 0:
+            return self._empty
+        c = ((q - self.origin) * self.scale).astype(np.int64)
+        np.clip(c, 0, self._top, out=c)
+        rows = self._bits[self._joints, c]
+        acc = np.bitwise_and.reduce(rows, axis=0)
+        nz = np.flatnonzero(acc)
+        if len(nz) == 0:
+            return self._empty
+        word_bits = np.unpackbits(acc[nz].view(np.uint8).reshape(-1, 8), axis=1, bitorder="little")
+        w, bit = np.nonzero(word_bits)
+        cand = nz[w] * 64 + bit
+        return cand[(self._lo_neg_hi[cand] <= np.concatenate((q, -q))).all(axis=1)]
+
+
+@dataclass
+class Region:
+    """A box of joint space certified free, and where it came from."""
+
+    lo: Array
+    hi: Array
+    source: str  # "roadmap", "clearance"
+    box: int | None = None  # roadmap box index
+    edge: int | None = None  # roadmap edge index
+
+
+@dataclass
+class Corridor:
+    """Boxes in order from the region of q to the goal, with the milestone path behind them."""
+
+    boxes_lo: Array
+    boxes_hi: Array
+    waypoints: Array  # (W, dof): q, milestones..., goal
+    milestones: list[int] = field(default_factory=list)
+    length: float = 0.0
+
+
+class Regions:
+    """Region queries against a roadmap (optional) and DCC."""
+
+    def __init__(self, dcc: Dcc, roadmap: Roadmap | None = None, k_connect: int = 15) -> None:
+        self.dcc = dcc
+        self.roadmap = roadmap
+        self.k_connect = k_connect
+        if roadmap is not None and len(roadmap.boxes_lo):
+            self.index: BoxIndex | None = BoxIndex(roadmap.boxes_lo, roadmap.boxes_hi)
+        else:
+            self.index = None
+        if roadmap is not None and len(roadmap.milestones):
+            self._tree = cKDTree(roadmap.milestones)
+            for q, d in zip(roadmap.milestones, roadmap.clearance):
+                dcc.remember(q, d)
+            V = len(roadmap.milestones)
+            E = roadmap.edges
+            w = np.linalg.norm(roadmap.milestones[E[:, 0]] - roadmap.milestones[E[:, 1]], axis=1)
+            self._graph = csr_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(V, V))
+        else:
+            self._tree = None
+
+    def containing(self, q: Array) -> list[Region]:
+        """The roadmap boxes that contain q."""
+        if self.index is None or self.roadmap is None:
+            return []
+        rm = self.roadmap
+        return [Region(rm.boxes_lo[b], rm.boxes_hi[b], "roadmap", int(b), int(rm.box_edge[b])) for b in self.index.containing(q)]
+
+    def at(self, q: Array) -> list[Region]:
+        """Roadmap boxes containing q; else the box from q's clearance alone; else nothing."""
+        found = self.containing(q)
+        if found:
+            return found
+        box = self.dcc.box_at(q)
+        return [] if box is None else [Region(box[0], box[1], "clearance")]
+
+    # ---------------------------------------------------------------- corridor
+    def _connect(self, q: Array, reverse: bool) -> list[tuple[int, Array, Array]]:
+        """Certified connections between q and its nearest milestones: (milestone, boxes_lo, boxes_hi),
+        boxes ordered from q (or towards q when ``reverse``)."""
+        assert self._tree is not None and self.roadmap is not None
+        k = min(self.k_connect, len(self.roadmap.milestones))
+        _, idx = self._tree.query(q, k=k)
+        out = []
+        for m in np.atleast_1d(idx):
+            res = self.dcc.check(q, self.roadmap.milestones[m])
+            if res.free:
+                lo, hi = res.boxes_lo, res.boxes_hi
+                out.append((int(m), lo[::-1] if reverse else lo, hi[::-1] if reverse else hi))
+        return out
+
+    def corridor(self, q: Array, goal: Array) -> Corridor | None:
+        """Boxes from q to goal: straight if DCC certifies q → goal, else through the roadmap."""
+        q = np.asarray(q, dtype=float)
+        goal = np.asarray(goal, dtype=float)
+        direct = self.dcc.check(q, goal)
+        if direct.free:
+            return Corridor(direct.boxes_lo, direct.boxes_hi, np.array([q, goal]), [], float(np.linalg.norm(goal - q)))
+        if self._tree is None or self.roadmap is None:
+            return None
+        rm = self.roadmap
+        starts = self._connect(q, reverse=False)
+        ends = self._connect(goal, reverse=True)
+        if not starts or not ends:
+            return None
+        src = [m for m, _, _ in starts]
+        dist, pred, origin = dijkstra(self._graph, indices=src, return_predecessors=True, min_only=True)
+        best = None
+        for m, lo, hi in ends:
+            if np.isfinite(dist[m]):
+                total = dist[m] + np.linalg.norm(rm.milestones[m] - goal)
+                if best is None or total < best[0]:
+                    best = (total, m, lo, hi)
+        if best is None:
+            return None
+        _, last, end_lo, end_hi = best
+        path = [last]
+        while pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        path.reverse()
+        first = path[0]
+        start_lo, start_hi = next((lo, hi) for m, lo, hi in starts if m == first)
+        edge_of = {}
+        for e, (i, j) in enumerate(rm.edges):
+            edge_of[(int(i), int(j))] = e
+        los, his = [start_lo], [start_hi]
+        for a, b in zip(path[:-1], path[1:]):
+            if (a, b) in edge_of:
+                lo, hi = rm.edge_boxes(edge_of[(a, b)])
+            else:
+                lo, hi = rm.edge_boxes(edge_of[(b, a)])
+                lo, hi = lo[::-1], hi[::-1]
+            los.append(lo)
+            his.append(hi)
+        los.append(end_lo)
+        his.append(end_hi)
+        W = np.vstack([q, rm.milestones[path], goal])
+        return Corridor(np.vstack(los), np.vstack(his), W, path, float(np.linalg.norm(np.diff(W, axis=0), axis=1).sum()))
