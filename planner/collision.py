@@ -63,6 +63,7 @@ class CollisionWorld:
         self._sphere_shape = np.array([i for i, _, _ in spheres], dtype=int)
         self._sphere_centre = np.array([c for _, c, _ in spheres]).reshape(-1, 3)
         self._rho = np.array([r for _, _, r in spheres])
+        self._sphere_start = np.searchsorted(self._sphere_shape, np.arange(len(moving)))
         obb = [_obstacle_obb(o) for o in self.obstacles]
         self._ob_R = np.array([R for R, _, _ in obb]).reshape(-1, 3, 3)
         self._ob_t = np.array([t for _, t, _ in obb]).reshape(-1, 3)
@@ -112,21 +113,20 @@ class CollisionWorld:
         dist(shape, obstacle) >= min_i dist(c_i, OBB(obstacle)) − ρ_i, with OBB the
         obstacle's oriented bounding box.
         """
-        Ts = shape_poses[self._sphere_shape]
-        c = np.einsum("sij,sj->si", Ts[:, :3, :3], self._sphere_centre) + Ts[:, :3, 3]
-        rel = c[:, None, :] - self._ob_t[None]
-        local = np.einsum("soj,oji->soi", rel, self._ob_R)
-        excess = np.maximum(np.abs(local) - self._ob_h[None], 0.0)
+        Ts = shape_poses[..., self._sphere_shape, :, :]
+        c = (Ts[..., :3, :3] @ self._sphere_centre[:, :, None])[..., 0] + Ts[..., :3, 3]
+        rel = c[..., :, None, :] - self._ob_t
+        local = (rel[..., None, :] @ self._ob_R)[..., 0, :]
+        excess = np.maximum(np.abs(local) - self._ob_h, 0.0)
         per_sphere = np.sqrt((excess * excess).sum(axis=-1)) - self._rho[:, None]
-        out = np.full((len(self._objs), len(self._ob_t)), np.inf)
-        np.minimum.at(out, self._sphere_shape, per_sphere)
-        return out
+        return np.minimum.reduceat(per_sphere, self._sphere_start, axis=-2)
 
     # ------------------------------------------------------------------- queries
     def body_distances(self, q: Array) -> Array:
         """Per moving body, its smallest signed distance to any obstacle (inf for bodies
         without shapes, or with no obstacles): exactly the minimum of FCL's pair distances,
-        with pairs whose lower bound cannot beat the body's best left out. With
+        with pairs whose lower bound cannot beat the body's best left out. A penetrating
+        body gets a negative value, not necessarily its deepest penetration. With
         self-collision on, each self pair's distance counts for both bodies."""
         out = np.full(self.n_bodies, np.inf)
         poses = self.shape_poses(q)
@@ -173,22 +173,41 @@ class CollisionWorld:
             return np.array([self.body_distances(x).min() for x in q])
         return float(self.body_distances(q).min())
 
-    def collides(self, q: Array) -> bool | Array:
+    def collides(self, q: Array, exhaustive: bool = False) -> bool | Array:
         """True where the robot touches an obstacle (or itself, if enabled). Q (M, dof) gives (M,).
 
-        Every robot-shape/obstacle pair goes to FCL's collision test (no pruning), so this
-        is an independent check of ``distance``.
+        Pairs whose lower bound is positive cannot touch and are skipped, unless
+        ``exhaustive``: then every robot-shape/obstacle pair goes to FCL's collision test.
         """
         q = np.asarray(q, dtype=float)
         if q.ndim == 2:
-            return np.array([self.collides(x) for x in q], dtype=bool)
-        poses = self.shape_poses(q)
-        for s, obj in enumerate(self._objs):
-            self._pose_one(s, poses[s])
-            for ob in self._obstacle_objs:
-                if fcl.collide(obj, ob, self._creq, fcl.CollisionResult()):
+            poses_all = self.shape_poses(q)
+            if exhaustive or self._self_pairs or not len(self._obstacle_objs):
+                return np.array([self._collides_posed(p, exhaustive) for p in poses_all], dtype=bool)
+            lbs = self.lower_bounds(poses_all)
+            out = np.zeros(len(q), dtype=bool)
+            for i in np.nonzero((lbs <= 0.0).any(axis=(1, 2)))[0]:
+                out[i] = self._collides_posed(poses_all[i], False, lbs[i])
+            return out
+        return self._collides_posed(self.shape_poses(q), exhaustive)
+
+    def _collides_posed(self, poses: Array, exhaustive: bool, lb: Array | None = None) -> bool:
+        n_ob = len(self._obstacle_objs)
+        if n_ob:
+            if exhaustive:
+                pairs = [(s, o) for s in range(len(self._objs)) for o in range(n_ob)]
+            else:
+                pairs = np.argwhere((self.lower_bounds(poses) if lb is None else lb) <= 0.0).tolist()
+            posed = set()
+            for s, o in pairs:
+                if s not in posed:
+                    self._pose_one(s, poses[s])
+                    posed.add(s)
+                if fcl.collide(self._objs[s], self._obstacle_objs[o], self._creq, fcl.CollisionResult()):
                     return True
         if self._self_pairs:
+            for s in range(len(self._objs)):
+                self._pose_one(s, poses[s])
             objs = self._objs + self._base_objs
             for a, b in self._self_pairs:
                 if fcl.collide(objs[a], objs[b], self._creq, fcl.CollisionResult()):

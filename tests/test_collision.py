@@ -139,3 +139,71 @@ def test_self_collision_option(experiment_cell, rng: np.random.Generator) -> Non
         assert selfw.distance(x) <= free.distance(x) + 1e-12
     ignored = CollisionWorld(free.robot, free.obstacles, self_collision=True, ignore_pairs=[["link2", "gripper"]])
     assert len(ignored._self_pairs) < len(selfw._self_pairs)
+
+
+def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray, size: np.ndarray) -> float:
+    """Exact capsule-box distance: the segment-to-box distance is convex along the segment."""
+    from scipy.optimize import minimize_scalar
+
+    h = size / 2.0
+
+    def seg(t: float) -> float:
+        p = T[:3, 3] + t * T[:3, 2]
+        local = (p - box_T[:3, 3]) @ box_T[:3, :3]
+        return float(np.linalg.norm(np.maximum(np.abs(local) - h, 0.0)))
+
+    half = length / 2.0
+    res = minimize_scalar(seg, bounds=(-half, half), method="bounded", options={"xatol": 1e-12})
+    return min(res.fun, seg(-half), seg(half)) - r
+
+
+def test_fcl_capsule_box_is_accurate_robot_first(rng: np.random.Generator) -> None:
+    """The order the world calls FCL in is accurate to its distance tolerance; the other is not."""
+    import fcl
+    from scipy.spatial.transform import Rotation
+
+    from planner.collision import DISTANCE_TOLERANCE
+
+    req = fcl.DistanceRequest(enable_signed_distance=True)
+    worst_first, worst_second, tried = 0.0, 0.0, 0
+    for i in range(1500):
+        size = rng.uniform(0.02, 0.4, 3)
+        box_T = make_transform(Rotation.random(random_state=i).as_matrix() if i % 2 else np.eye(3), [0, 0, 0])
+        r, length = rng.uniform(0.01, 0.08), rng.uniform(0.0, 0.35)
+        T = make_transform(Rotation.random(random_state=5000 + i).as_matrix() if i % 3 else np.eye(3), rng.uniform(-0.4, 0.4, 3))
+        truth = _capsule_box_truth(T, r, length, box_T, size)
+        if truth <= 1e-3:
+            continue
+        cap = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(T[:3, :3], T[:3, 3]))
+        box = fcl.CollisionObject(fcl.Box(*size), fcl.Transform(box_T[:3, :3], box_T[:3, 3]))
+        worst_first = max(worst_first, fcl.distance(cap, box, req, fcl.DistanceResult()) - truth)
+        worst_second = max(worst_second, fcl.distance(box, cap, req, fcl.DistanceResult()) - truth)
+        tried += 1
+    print(f"capsule-box: {tried} pairs, worst over-estimate capsule-first {worst_first:.2e} m, box-first {worst_second:.2e} m")
+    assert tried > 1000 and worst_first <= DISTANCE_TOLERANCE
+
+
+def test_world_matches_exhaustive_fcl(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    """The pruned broad phase gives FCL's minimum over all pairs, and the same collisions."""
+    import fcl
+
+    w = experiment_world
+    req = fcl.DistanceRequest(enable_signed_distance=True)
+    robot = w.robot
+    for q in rng.uniform(robot.lower, robot.upper, size=(300, robot.dof)):
+        poses = w.shape_poses(q)
+        full = np.full(robot.dof, np.inf)
+        for s, bs in enumerate(w.shapes):
+            w._pose_one(s, poses[s])
+            for ob in w._obstacle_objs:
+                full[bs.body] = min(full[bs.body], fcl.distance(w._objs[s], ob, req, fcl.DistanceResult()))
+        got = w.body_distances(q)
+        apart = full > 0
+        np.testing.assert_allclose(got[apart], full[apart], atol=1e-12)
+        assert np.all(got[~apart] <= 0)
+        assert w.collides(q) == w.collides(q, exhaustive=True) == bool((full <= 0).any())
+        lb = w.lower_bounds(poses)
+        for s in range(len(w.shapes)):
+            for o, ob in enumerate(w._obstacle_objs):
+                d = fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())
+                assert lb[s, o] <= max(d, 0.0) + 1e-9

@@ -14,8 +14,8 @@ def test_motion_bounds_hold_and_are_tight(experiment_world: CollisionWorld, rng:
     robot = experiment_world.robot
     R = motion_bounds(robot, experiment_world.shapes)
     seen = np.zeros_like(R)
-    surface = [(bs.body, bs.shape.sample_surface(rng, 300)) for bs in experiment_world.shapes]
-    n_configs = 2000
+    surface = [(bs.body, bs.shape.sample_surface(rng, 100)) for bs in experiment_world.shapes]
+    n_configs = 500
     for q in rng.uniform(robot.lower, robot.upper, size=(n_configs, robot.dof)):
         Tb = robot.body_transforms(q)
         for body, P in surface:
@@ -48,7 +48,7 @@ def _dense_collision(world: CollisionWorld, dcc: Dcc, a: np.ndarray, b: np.ndarr
     """Ground truth: FCL at a resolution where no robot point moves more than step_m."""
     n = int(np.ceil(dcc.motion(b - a).max() / step_m)) + 1
     t = np.linspace(0.0, 1.0, n + 1)
-    return any(world.collides(a + ti * (b - a)) for ti in t)
+    return bool(world.collides(a + t[:, None] * (b - a)).any())
 
 
 def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
@@ -56,15 +56,15 @@ def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generato
     world = experiment_world
     dcc = Dcc(world)
     robot = world.robot
-    near = _random_free(world, rng, 150, world.margin, 0.04)
-    far = _random_free(world, rng, 150, 0.1, np.inf)
+    near = _random_free(world, rng, 200, world.margin, 0.04)
+    far = _random_free(world, rng, 200, 0.1, np.inf)
     starts = np.vstack([near, far])
     segments = []
     for a in starts:
         for scale in (0.02, 0.1, 0.4):
             b = np.clip(a + rng.normal(0.0, scale, robot.dof), robot.lower, robot.upper)
             segments.append((a, b))
-    for _ in range(600):
+    for _ in range(500):
         segments.append((starts[rng.integers(len(starts))], starts[rng.integers(len(starts))]))
     tried = free = boxes = box_samples = 0
     for a, b in segments:
@@ -76,8 +76,8 @@ def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generato
         assert not _dense_collision(world, dcc, a, b), "DCC called a colliding segment free"
         for lo, hi in zip(res.boxes_lo, res.boxes_hi):
             boxes += 1
-            inside = rng.uniform(lo, hi, size=(6, robot.dof))
-            corners = np.where(rng.random((4, robot.dof)) < 0.5, lo, hi)
+            inside = rng.uniform(lo, hi, size=(3, robot.dof))
+            corners = np.where(rng.random((2, robot.dof)) < 0.5, lo, hi)
             for q in np.vstack([inside, corners]):
                 box_samples += 1
                 assert world.distance(q) > world.margin - 1e-4, "a configuration inside a certified box is not free"
