@@ -1,0 +1,185 @@
+"""The roadmap: built by OMPL PRM with DCC edges, stored, verified, and queried for regions."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.cell import load_cell
+from planner.collision import CollisionWorld
+from planner.dcc import Dcc
+from planner.regions import BoxIndex, Regions
+from planner.roadmap import Roadmap, RoadmapError, build_roadmap
+
+BUILD = """
+import sys, numpy as np
+from planner.cell import load_cell
+from planner.roadmap import build_roadmap
+rm = build_roadmap(load_cell("paper-experiment"), milestones=int(sys.argv[1]), seed=int(sys.argv[2]))
+rm.save(sys.argv[3])
+"""
+
+
+@pytest.fixture(scope="module")
+def small_roadmap(tmp_path_factory: pytest.TempPathFactory) -> tuple[Roadmap, Path]:
+    cell = load_cell("paper-experiment")
+    rm = build_roadmap(cell, milestones=150, seed=3)
+    path = tmp_path_factory.mktemp("rm") / "rm.npz"
+    rm.save(path)
+    return rm, path
+
+
+def test_roadmap_contents(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld) -> None:
+    rm, _ = small_roadmap
+    assert len(rm.milestones) >= 150 and len(rm.edges) > 150
+    assert rm.boxes_lo.shape == rm.boxes_hi.shape and len(rm.box_edge) == len(rm.boxes_lo)
+    assert set(np.unique(rm.box_edge)) == set(range(len(rm.edges))), "every edge stores its boxes"
+    robot = experiment_world.robot
+    assert np.all(rm.milestones >= robot.lower) and np.all(rm.milestones <= robot.upper)
+    for q, clear in zip(rm.milestones[:40], rm.clearance[:40]):
+        assert clear.min() > experiment_world.margin
+        np.testing.assert_allclose(clear, experiment_world.body_distances(q), atol=1e-9)
+    for e in range(0, len(rm.edges), 25):
+        i, j = rm.edges[e]
+        lo, hi = rm.edge_boxes(e)
+        assert np.all(lo[0] <= rm.milestones[i] + 1e-12) and np.all(rm.milestones[i] <= hi[0] + 1e-12), "first box holds the edge's start"
+        assert np.all(lo[-1] <= rm.milestones[j] + 1e-12) and np.all(rm.milestones[j] <= hi[-1] + 1e-12), "last box holds its end"
+    meta = rm.meta
+    assert meta["cell"] == "paper-experiment" and meta["seed"] == 3 and meta["build_seconds"] > 0
+    assert 0 < meta["certified_share"] <= 1
+
+
+def test_roadmap_boxes_are_free(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    rm, _ = small_roadmap
+    picks = rng.choice(len(rm.boxes_lo), size=min(300, len(rm.boxes_lo)), replace=False)
+    for b in picks:
+        for q in rng.uniform(rm.boxes_lo[b], rm.boxes_hi[b], size=(3, rm.dof)):
+            assert experiment_world.distance(q) > experiment_world.margin - 1e-4
+
+
+def test_save_load_roundtrip(small_roadmap: tuple[Roadmap, Path], experiment_cell) -> None:
+    rm, path = small_roadmap
+    back = Roadmap.load(path, experiment_cell)
+    for name in ("milestones", "clearance", "edges", "boxes_lo", "boxes_hi", "box_edge"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(rm, name))
+    assert back.meta["checksum"] == rm.meta["checksum"]
+
+
+def test_same_seed_same_roadmap(tmp_path: Path) -> None:
+    """Separate processes (as users run the CLI): same seed, same roadmap; another seed differs."""
+    paths = [tmp_path / f"{k}.npz" for k in range(3)]
+    for p, seed in zip(paths, (5, 5, 6)):
+        subprocess.run([sys.executable, "-c", BUILD, "60", str(seed), str(p)], check=True, capture_output=True)
+    a, b, c = (Roadmap.load(p) for p in paths)
+    assert a.meta["checksum"] == b.meta["checksum"]
+    np.testing.assert_array_equal(a.milestones, b.milestones)
+    assert a.meta["checksum"] != c.meta["checksum"]
+
+
+def test_truncated_file(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    _, path = small_roadmap
+    bad = tmp_path / "cut.npz"
+    bad.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(RoadmapError, match="cut.npz"):
+        Roadmap.load(bad)
+
+
+def test_corrupt_content_is_caught(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    _, path = small_roadmap
+    bad = tmp_path / "flip.npz"
+    with zipfile.ZipFile(path) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "boxes_hi.npy":
+                arr = bytearray(data)
+                arr[-3] ^= 0xFF
+                data = bytes(arr)
+            zout.writestr(item, data)
+    with pytest.raises(RoadmapError, match="checksum"):
+        Roadmap.load(bad)
+
+
+def test_not_a_roadmap(tmp_path: Path) -> None:
+    p = tmp_path / "other.npz"
+    np.savez(p, x=np.zeros(3))
+    with pytest.raises(RoadmapError, match="not a servoplan roadmap"):
+        Roadmap.load(p)
+    q = tmp_path / "text.npz"
+    q.write_text("hello")
+    with pytest.raises(RoadmapError, match="unreadable"):
+        Roadmap.load(q)
+    with pytest.raises(RoadmapError, match="not found"):
+        Roadmap.load(tmp_path / "missing.npz")
+
+
+def test_mismatched_cell(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    _, path = small_roadmap
+    with pytest.raises(RoadmapError, match="another robot"):
+        Roadmap.load(path, load_cell("paper-simulation"))
+    from importlib import resources
+
+    text = resources.files("planner.cells").joinpath("paper_experiment.toml").read_text()
+    moved = tmp_path / "moved.toml"
+    moved.write_text(text.replace("xyz = [-0.040, 0.440, 0.120]", "xyz = [-0.040, 0.420, 0.120]"))
+    with pytest.raises(RoadmapError, match="another scene"):
+        Roadmap.load(path, load_cell(moved))
+
+
+def test_box_index_matches_brute_force(small_roadmap: tuple[Roadmap, Path], rng: np.random.Generator) -> None:
+    rm, _ = small_roadmap
+    idx = BoxIndex(rm.boxes_lo, rm.boxes_hi)
+    Q = np.vstack([rm.milestones[rng.integers(0, len(rm.milestones), 300)] + rng.normal(0, 0.05, (300, rm.dof)),
+                   rng.uniform(rm.boxes_lo.min(0), rm.boxes_hi.max(0), (300, rm.dof)), rm.boxes_lo[:50], rm.boxes_hi[:50]])
+    hits = 0
+    for q in Q:
+        brute = np.nonzero(np.all((rm.boxes_lo <= q) & (q <= rm.boxes_hi), axis=1))[0]
+        assert sorted(idx.containing(q).tolist()) == brute.tolist()
+        hits += len(brute) > 0
+    assert hits > 100
+    assert len(BoxIndex(np.zeros((0, 6)), np.zeros((0, 6))).containing(np.zeros(6))) == 0
+
+
+def test_regions_and_corridor(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, experiment_cell) -> None:
+    from planner.ik import goal_configuration
+
+    rm, _ = small_roadmap
+    regions = Regions(Dcc(experiment_world), rm)
+    q = rm.milestones[0]
+    found = regions.at(q)
+    assert found and all(r.source == "roadmap" for r in found)
+    assert all(np.all(r.lo <= q) and np.all(q <= r.hi) for r in found)
+    lonely = experiment_cell.q0
+    got = regions.at(lonely)
+    assert got and np.all(got[0].lo <= lonely) and np.all(lonely <= got[0].hi)
+    goal = goal_configuration(experiment_cell, world=experiment_world, prefer=experiment_cell.q0)
+    corridor = regions.corridor(experiment_cell.q0, goal.q)
+    assert corridor is not None
+    np.testing.assert_array_equal(corridor.waypoints[0], experiment_cell.q0)
+    np.testing.assert_array_equal(corridor.waypoints[-1], goal.q)
+    assert np.all(corridor.boxes_lo[0] <= experiment_cell.q0 + 1e-12) and np.all(experiment_cell.q0 <= corridor.boxes_hi[0] + 1e-12)
+    assert np.all(corridor.boxes_lo[-1] <= goal.q + 1e-12) and np.all(goal.q <= corridor.boxes_hi[-1] + 1e-12)
+    # consecutive waypoints are joined by certified motions
+    dcc = Dcc(experiment_world)
+    for a, b in zip(corridor.waypoints[:-1], corridor.waypoints[1:]):
+        assert dcc.check(a, b).free
+
+
+def test_cli_build_and_info(tmp_path: Path) -> None:
+    exe = Path(sys.executable).parent / "servoplan"
+    out = tmp_path / "cli.npz"
+    r = subprocess.run([str(exe), "roadmap", "build", "paper-experiment", "--out", str(out), "--milestones", "40", "--seed", "1"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    info = subprocess.run([str(exe), "roadmap", "info", str(out), "--json"], capture_output=True, text=True)
+    assert info.returncode == 0
+    summary = json.loads(info.stdout)
+    assert summary["milestones"] >= 40 and summary["cell"] == "paper-experiment"
+    bad = subprocess.run([str(exe), "roadmap", "info", str(tmp_path / "nope.npz")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "not found" in bad.stderr
+    wrong = subprocess.run([str(exe), "roadmap", "info", str(out), "--cell", "paper-simulation"], capture_output=True, text=True)
+    assert wrong.returncode == 2 and "another robot" in wrong.stderr
