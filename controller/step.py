@@ -1,0 +1,48 @@
+"""What one servo step answers: the command, or a stop with a machine-readable reason."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from planner.transforms import Array
+
+STOP_REASONS = (
+    "lost_features",  # too few features tracked to servo on
+    "infeasible",  # the MPC found no command within the constraints
+    "not_certified",  # no part of the commanded motion could be certified collision-free
+    "no_region",  # q is in no certified box and has no clearance
+    "out_of_limits",  # the measured q is outside the joint limits
+    "halted",  # the session was halted (watchdog, client)
+    "converged",  # the task is done: the command is zero on purpose
+)
+
+
+@dataclass
+class StepResult:
+    qdot: Array  # commanded joint velocities (rad/s), held for dt
+    q_ref: Array  # q + dt·qdot: the reference the low-level loop tracks
+    status: str  # "moving", "converged", "stopped"
+    reason: str  # why stopped (STOP_REASONS) or why the command was shortened; "" otherwise
+    error_px: float  # mean pixel error of the tracked features
+    region: tuple[Array, Array] | None = None  # the certified box the motion stays in
+    region_source: str = ""  # "roadmap", "clearance", "bisection", "certified-path", ""
+    prediction_q: Array | None = None  # (Np, dof) predicted joints, q first
+    prediction_uv: Array | None = None  # (Np, n, 2) predicted (corrected) features
+    cost: float = float("nan")
+    iterations: int = 0
+    certified_fraction: float = 1.0  # share of the optimised step that was kept after DCC
+    timings: dict[str, float] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def stop(cls, q: Array, reason: str, detail: str = "", error_px: float = float("nan"), **kw: Any) -> StepResult:
+        q = np.asarray(q, dtype=float)
+        status = "converged" if reason == "converged" else "stopped"
+        return cls(np.zeros_like(q), q.copy(), status, reason, error_px, extra={"detail": detail, **kw.pop("extra", {})}, **kw)
+
+    @property
+    def stopped(self) -> bool:
+        return self.status != "moving"
