@@ -121,11 +121,11 @@ class Dcc:
                     certified_to = t1
                 continue
             if np.max(lk) < self.min_motion:
-                return self._result(False, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
+                return self._fail(qa, dq, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
             tm = (t0 + t1) / 2.0
             em = self.eta(qa + tm * dq)
             if np.any(em <= 0):
-                return self._result(False, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
+                return self._fail(qa, dq, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
             half = lk / 2.0
             push(t0, tm, e0, em, half)
             push(tm, t1, em, e1, half)
@@ -155,9 +155,15 @@ class Dcc:
 
     def _finish(self, qa: Array, dq: Array, done: list, q0: int) -> DccResult:
         res = self._result(True, done, q0, "", None, 1.0)
+        self._boxes(res, qa, dq, done)
+        return res
+
+    def _boxes(self, res: DccResult, qa: Array, dq: Array, done: list) -> None:
+        """The certified pieces' boxes, ordered along the segment (also after a failure:
+        then they cover the certified parts only)."""
         if not done:
-            return res
-        done.sort(key=lambda d: d[0])
+            return
+        done = sorted(done, key=lambda d: d[0])
         t0 = np.array([d[0] for d in done])
         t1 = np.array([d[1] for d in done])
         a = qa + t0[:, None] * dq
@@ -168,6 +174,10 @@ class Dcc:
             lo, hi = lo - grow, hi + grow
         res.boxes_lo, res.boxes_hi = self._clip(lo, hi)
         res.pieces = list(zip(t0.tolist(), t1.tolist()))
+
+    def _fail(self, qa: Array, dq: Array, done: list, q0: int, reason: str, t_fail: float, certified_to: float) -> DccResult:
+        res = self._result(False, done, q0, reason, t_fail, certified_to)
+        self._boxes(res, qa, dq, done)
         return res
 
     def _result(self, free: bool, done: list, q0: int, reason: str, t_fail: float | None, certified_to: float) -> DccResult:

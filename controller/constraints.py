@@ -1,0 +1,137 @@
+"""MPC constraints, each a small piece that adds rows to one QP (the way pink's limits do).
+
+The decision vector is u = (q̇_0, …, q̇_{Nc−1}); the prediction is q_i = q_0 + B_i·u for
+i = 1..H (H = Np − 1), with B_i = dt·(block sums, inputs held after Nc). A piece returns,
+at the current iterate u, either simple bounds on u or linear rows in the step δ:
+
+    lo <= A·δ <= hi       (δ = u_next − u)
+
+Linear constraints (joint limits, boxes, velocity) are exact; the field of view is
+linearised through the image Jacobian. When Nc = 1 every B_i is i·dt·I, so a box on all
+predicted configurations is just a bound on u: the intersection over i of
+[(lo − q_0) / (i·dt), (hi − q_0) / (i·dt)].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from planner.transforms import Array
+
+
+@dataclass
+class Iterate:
+    """The prediction at u: what every constraint and the cost need."""
+
+    u: Array  # (nu,)
+    q0: Array  # (dof,)
+    q: Array  # (H, dof) predicted configurations q_1..q_H
+    B: Array  # (H, dof, nu): ∂q_i/∂u
+    uv: Array  # (H, n, 2) corrected predicted features (model + disturbance)
+    duv: Array  # (H, 2n, nu): ∂uv_i/∂u, rows u1, v1, u2, …
+    depth: Array  # (H, n)
+    tracked: Array  # (n,) bool
+
+
+class Constraint(Protocol):
+    name: str
+
+    def bounds(self, it: Iterate) -> tuple[Array, Array] | None:
+        """Simple bounds (lb, ub) on u, or None."""
+
+    def rows(self, it: Iterate) -> tuple[Array, Array, Array] | None:
+        """(A, lo, hi) on δ, or None."""
+
+
+def _box_on_path(it: Iterate, lo: Array, hi: Array, single_input: bool) -> tuple[tuple[Array, Array] | None, tuple[Array, Array, Array] | None]:
+    if single_input:
+        steps = np.einsum("hjj->hj", it.B)  # (H, dof): i·dt
+        lb = np.max((lo - it.q0) / steps, axis=0)
+        ub = np.min((hi - it.q0) / steps, axis=0)
+        return (lb, ub), None
+    A = it.B.reshape(-1, it.B.shape[-1])
+    qv = it.q.reshape(-1)
+    return None, (A, np.tile(lo, len(it.q)) - qv, np.tile(hi, len(it.q)) - qv)
+
+
+class JointLimits:
+    """lower <= q_i <= upper at every predicted step (eq. 4)."""
+
+    name = "joint"
+
+    def __init__(self, lower: Array, upper: Array, nc: int) -> None:
+        self.lower, self.upper, self.single = lower, upper, nc == 1
+
+    def bounds(self, it: Iterate) -> tuple[Array, Array] | None:
+        return _box_on_path(it, self.lower, self.upper, self.single)[0]
+
+    def rows(self, it: Iterate) -> tuple[Array, Array, Array] | None:
+        return _box_on_path(it, self.lower, self.upper, self.single)[1]
+
+
+class Region(JointLimits):
+    """q_i inside a certified collision-free box at every predicted step (eq. 8 → eq. 20)."""
+
+    name = "region"
+
+
+class VelocityLimits:
+    """|q̇| <= q̇_max for every input (eq. 5)."""
+
+    name = "velocity"
+
+    def __init__(self, limit: Array, nc: int) -> None:
+        self.limit = np.tile(limit, nc)
+
+    def bounds(self, it: Iterate) -> tuple[Array, Array] | None:
+        return -self.limit, self.limit
+
+    def rows(self, it: Iterate) -> None:
+        return None
+
+
+class FieldOfView:
+    """Every tracked feature inside the image bounds, less a margin, at every predicted step
+    (eq. 6-7), linearised: bound − uv_i <= ∂uv_i/∂u · δ.
+
+    A feature already outside the margin must not get worse: its bound is relaxed to its
+    current value, so the problem stays feasible and the feature is pushed back in.
+    """
+
+    name = "fov"
+
+    def __init__(self, bounds: tuple[float, float, float, float], margin: float, current: Array | None = None) -> None:
+        umin, umax, vmin, vmax = bounds
+        self.lo = np.array([umin + margin, vmin + margin])
+        self.hi = np.array([umax - margin, vmax - margin])
+        self.current = current
+
+    def bounds(self, it: Iterate) -> None:
+        return None
+
+    def rows(self, it: Iterate) -> tuple[Array, Array, Array] | None:
+        keep = np.repeat(it.tracked, 2)
+        if not keep.any():
+            return None
+        lo = np.broadcast_to(self.lo, it.uv.shape)
+        hi = np.broadcast_to(self.hi, it.uv.shape)
+        if self.current is not None:
+            cur = np.where(np.isfinite(self.current), self.current, self.lo)
+            lo = np.minimum(lo, cur[None])
+            cur = np.where(np.isfinite(self.current), self.current, self.hi)
+            hi = np.maximum(hi, cur[None])
+        H = it.uv.shape[0]
+        uv = it.uv.reshape(H, -1)[:, keep]
+        A = it.duv[:, keep, :].reshape(-1, it.duv.shape[-1])
+        return A, (lo.reshape(H, -1)[:, keep] - uv).ravel(), (hi.reshape(H, -1)[:, keep] - uv).ravel()
+
+    def violation(self, it: Iterate) -> float:
+        """Largest excursion [px] of a tracked predicted feature outside the (relaxed) bounds."""
+        rows = self.rows(it)
+        if rows is None:
+            return 0.0
+        _, lo, hi = rows
+        return float(max(np.max(lo, initial=0.0), np.max(-hi, initial=0.0), 0.0))

@@ -1,0 +1,269 @@
+"""Model-predictive image-based visual servoing (paper Sections II-C and III, eq. 9-12).
+
+Decision variables: joint velocities over the control horizon, u = (q̇_0, …, q̇_{Nc−1}),
+held after Nc. Prediction (eq. 9): q_i = q_0 + dt·Σ_{k<i} q̇_k, i = 1..H, H = Np − 1.
+Error (eq. 10-11, REFERENCE sign): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
+so the corrected prediction equals the measurement at i = 0. Cost (eq. 12):
+
+    C(u) = ½ Σ_{i=1..H} ( ε_iᵀ Q ε_i + q̇_iᵀ W q̇_i )
+
+over the tracked features only (lost ones drop out of cost and constraints). Constraints
+are pieces (``controller.constraints``): joint limits, velocity limits, field of view,
+and the certified region.
+
+Solvers:
+- ``sqp`` (default): Gauss-Newton SQP. Each iteration linearises P through the analytic
+  image Jacobian ∂P/∂q (robot Jacobian ∘ camera twist ∘ interaction matrix) and solves
+  the QP  min ½ δᵀ(Σ GᵢᵀQGᵢ + W)δ + gᵀδ  under the pieces' rows with DAQP, then a
+  backtracking line search on the ℓ1 merit cost + μ·(field-of-view excess).
+- ``slsqp``: scipy's SLSQP on the same cost, gradient and constraints (the baseline);
+  ``gradients="fd"`` makes it use finite differences instead of the analytic gradients.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+
+import daqp
+import numpy as np
+from scipy.optimize import minimize
+
+from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, Region, VelocityLimits
+from controller.task import ServoTask
+from planner.transforms import Array
+
+
+@dataclass(frozen=True)
+class MpcSettings:
+    Np: int = 10
+    Nc: int = 1
+    dt: float = 0.1
+    Q: float = 1.0
+    W: float = 10000.0
+    fov_margin_px: float = 10.0
+    solver: str = "sqp"  # "sqp" or "slsqp"
+    gradients: str = "analytic"  # or "fd" (slsqp only)
+    max_iter: int = 12
+    tol: float = 1e-5  # rad/s: stop when the step is smaller
+    rel_tol: float = 1e-7  # or when the merit improves by less than this fraction
+    merit_weight: float = 1e4
+
+    @classmethod
+    def from_task(cls, task: ServoTask, **overrides: object) -> MpcSettings:
+        m = task.cell.mpc
+        return replace(cls(m.Np, m.Nc, m.dt, m.Q, m.W, m.fov_margin_px), **overrides)  # type: ignore[arg-type]
+
+
+@dataclass
+class MpcResult:
+    u: Array
+    qdot: Array  # first input, the command
+    status: str  # "ok", "max_iter", "infeasible", "no_features"
+    iterations: int
+    cost: float
+    q_pred: Array  # (H + 1, dof), q_0 first
+    uv_pred: Array  # (H + 1, n, 2) corrected predicted features, measurement first
+    depth_pred: Array  # (H + 1, n)
+    active: list[str] = field(default_factory=list)
+    fov_excess_px: float = 0.0
+    solve_ms: float = 0.0
+
+
+class Mpc:
+    def __init__(self, task: ServoTask, settings: MpcSettings | None = None) -> None:
+        self.task = task
+        self.s = settings or MpcSettings.from_task(task)
+        s = self.s
+        dof = task.robot.dof
+        self.dof = dof
+        self.H = max(1, s.Np - 1)
+        self.nu = dof * s.Nc
+        B = np.zeros((self.H, dof, self.nu))
+        reps = np.zeros(s.Nc)
+        for i in range(1, self.H + 1):
+            for k in range(i):
+                blk = min(k, s.Nc - 1)
+                B[i - 1, :, blk * dof : (blk + 1) * dof] += s.dt * np.eye(dof)
+                reps[blk] += 1
+        self.B = B
+        self.w_diag = np.repeat(s.W * reps, dof)  # input k weighted by how often it is applied
+        self.joint = JointLimits(task.robot.lower, task.robot.upper, s.Nc)
+        self.velocity = VelocityLimits(task.robot.velocity_limit, s.Nc)
+
+    # ------------------------------------------------------------------ model
+    def iterate(self, u: Array, q0: Array, d: Array, tracked: Array) -> Iterate:
+        q = q0 + self.B @ u
+        ev = self.task.model.evaluate_batch(q)
+        duv = ev.jacobian @ self.B
+        return Iterate(u, q0, q, self.B, ev.uv + d, duv, ev.depths, tracked)
+
+    def cost(self, it: Iterate, desired: Array) -> float:
+        e = (it.uv - desired)[:, it.tracked]
+        return 0.5 * (self.s.Q * float(np.sum(e * e)) + float(self.w_diag @ (it.u * it.u)))
+
+    def gradient(self, it: Iterate, desired: Array) -> Array:
+        keep = np.repeat(it.tracked, 2)
+        e = (it.uv - desired).reshape(self.H, -1)[:, keep]
+        G = it.duv[:, keep, :]
+        return self.s.Q * np.einsum("hr,hrn->n", e, G) + self.w_diag * it.u
+
+    # ----------------------------------------------------------------- solve
+    def solve(
+        self,
+        q0: Array,
+        measured: Array,
+        region: tuple[Array, Array] | None = None,
+        desired: Array | None = None,
+        warm: Array | None = None,
+        extra: list[Constraint] | None = None,
+    ) -> MpcResult:
+        """Optimise the inputs from q0 given the measured features (NaN rows: not tracked)."""
+        t0 = time.perf_counter()
+        task = self.task
+        q0 = np.asarray(q0, dtype=float)
+        measured = np.asarray(measured, dtype=float)
+        desired = task.desired if desired is None else desired
+        tracked = np.all(np.isfinite(measured), axis=1)
+        uv0 = task.model.features(q0)
+        d = np.where(tracked[:, None], measured - uv0, 0.0)
+        pieces: list[Constraint] = [self.joint, self.velocity, FieldOfView(task.camera.bounds, self.s.fov_margin_px, np.where(tracked[:, None], measured, np.nan))]
+        if region is not None:
+            pieces.append(Region(region[0], region[1], self.s.Nc))
+        pieces += extra or []
+        u = np.zeros(self.nu) if warm is None else np.array(warm, dtype=float)
+        if not tracked.any():
+            it = self.iterate(np.zeros(self.nu), q0, d, tracked)
+            return self._result(it, desired, d, "no_features", 0, t0)
+        lb, ub = self._bounds(pieces, self.iterate(np.zeros(self.nu), q0, d, tracked))
+        if np.any(lb > ub + 1e-12):
+            it = self.iterate(np.zeros(self.nu), q0, d, tracked)
+            return self._result(it, desired, d, "infeasible", 0, t0, active=[p.name for p in pieces])
+        u = np.clip(u, lb, ub)
+        if self.s.solver == "slsqp":
+            return self._solve_slsqp(u, q0, d, tracked, desired, pieces, lb, ub, t0)
+        return self._solve_sqp(u, q0, d, tracked, desired, pieces, lb, ub, t0)
+
+    def _bounds(self, pieces: list[Constraint], it: Iterate) -> tuple[Array, Array]:
+        lb, ub = np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
+        for p in pieces:
+            b = p.bounds(it)
+            if b is not None:
+                lb, ub = np.maximum(lb, b[0]), np.minimum(ub, b[1])
+        return lb, ub
+
+    def _rows(self, pieces: list[Constraint], it: Iterate) -> tuple[Array, Array, Array, list[tuple[str, int]]]:
+        A, lo, hi, owners = [], [], [], []
+        for p in pieces:
+            r = p.rows(it)
+            if r is not None and len(r[0]):
+                A.append(r[0])
+                lo.append(r[1])
+                hi.append(r[2])
+                owners.append((p.name, len(r[0])))
+        if not A:
+            return np.zeros((0, self.nu)), np.zeros(0), np.zeros(0), owners
+        return np.vstack(A), np.concatenate(lo), np.concatenate(hi), owners
+
+    def _merit(self, it: Iterate, desired: Array, pieces: list[Constraint]) -> float:
+        _, lo, hi, _ = self._rows(pieces, it)
+        excess = float(np.sum(np.maximum(lo, 0.0)) + np.sum(np.maximum(-hi, 0.0))) if len(lo) else 0.0
+        return self.cost(it, desired) + self.s.merit_weight * excess
+
+    def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub, t0) -> MpcResult:  # noqa: ANN001
+        keep = np.repeat(tracked, 2)
+        it = self.iterate(u, q0, d, tracked)
+        merit = self._merit(it, desired, pieces)
+        status, n_iter, sense = "max_iter", 0, None
+        for n_iter in range(1, self.s.max_iter + 1):
+            G = it.duv[:, keep, :]
+            e = (it.uv - desired).reshape(self.H, -1)[:, keep]
+            Hm = self.s.Q * np.einsum("hrn,hrm->nm", G, G) + np.diag(self.w_diag)
+            g = self.s.Q * np.einsum("hr,hrn->n", e, G) + self.w_diag * u
+            A, lo, hi, _ = self._rows(pieces, it)
+            blo = np.concatenate([lb - u, lo])
+            bhi = np.concatenate([ub - u, hi])
+            if sense is None or len(sense) != len(blo):
+                sense = np.zeros(len(blo), dtype=np.int32)
+            delta, _, flag, _ = daqp.solve(Hm, g, A if len(A) else np.zeros((0, self.nu)), bhi, blo, sense)
+            if flag < 0 or not np.all(np.isfinite(delta)):
+                if n_iter == 1:
+                    return self._result(it, desired, d, "infeasible", n_iter, t0, pieces=pieces)
+                status = "ok"
+                break
+            alpha = 1.0
+            while True:
+                trial = self.iterate(np.clip(u + alpha * delta, lb, ub), q0, d, tracked)
+                m = self._merit(trial, desired, pieces)
+                if m <= merit + 1e-12 or alpha < 1e-3:
+                    break
+                alpha *= 0.5
+            step = np.max(np.abs(trial.u - u))
+            gain = merit - m
+            u, it, merit = trial.u, trial, m
+            if step < self.s.tol or gain <= self.s.rel_tol * abs(merit):
+                status = "ok"
+                break
+        return self._result(it, desired, d, status, n_iter, t0, pieces=pieces)
+
+    def _solve_slsqp(self, u, q0, d, tracked, desired, pieces, lb, ub, t0) -> MpcResult:  # noqa: ANN001
+        cache: dict[bytes, Iterate] = {}
+
+        def at(x: Array) -> Iterate:
+            k = x.tobytes()
+            if k not in cache:
+                cache.clear()
+                cache[k] = self.iterate(np.array(x), q0, d, tracked)
+            return cache[k]
+
+        def cons(x: Array) -> Array:
+            _, lo, hi, _ = self._rows(pieces, at(x))
+            return np.concatenate([-lo, hi])
+
+        def cons_jac(x: Array) -> Array:
+            A, _, _, _ = self._rows(pieces, at(x))
+            return np.vstack([A, -A])
+
+        analytic = self.s.gradients == "analytic"
+        scale = 1.0 / max(self.cost(at(u), desired), 1.0)  # SLSQP's tolerances are absolute
+        res = minimize(
+            lambda x: scale * self.cost(at(x), desired),
+            u,
+            jac=(lambda x: scale * self.gradient(at(x), desired)) if analytic else None,
+            bounds=list(zip(lb, ub)),
+            constraints=[{"type": "ineq", "fun": cons, "jac": cons_jac if analytic else None}],
+            method="SLSQP",
+            options={"maxiter": 50, "ftol": 1e-10},
+        )
+        it = self.iterate(np.clip(res.x, lb, ub), q0, d, tracked)
+        status = "ok" if res.success else ("infeasible" if res.status in (4, 5, 6) else "max_iter")
+        return self._result(it, desired, d, status, int(res.nit), t0, pieces=pieces)
+
+    def _result(self, it: Iterate, desired: Array, d: Array, status: str, n_iter: int, t0: float, pieces: list[Constraint] | None = None, active: list[str] | None = None) -> MpcResult:
+        ev0 = self.task.model.evaluate_batch(it.q0[None])
+        q_pred = np.vstack([it.q0[None], it.q])
+        uv_pred = np.concatenate([ev0.uv + d, it.uv])
+        depth_pred = np.vstack([ev0.depths, it.depth])
+        excess = 0.0
+        act = list(active or [])
+        if pieces is not None:
+            for p in pieces:
+                if isinstance(p, FieldOfView):
+                    excess = p.violation(it)
+            lb, ub = self._bounds(pieces, it)
+            tight = (np.abs(it.u - lb) < 1e-9) | (np.abs(it.u - ub) < 1e-9)
+            if tight.any():
+                for p in pieces:
+                    b = p.bounds(it)
+                    if b is not None and np.any(tight & ((np.abs(it.u - b[0]) < 1e-9) | (np.abs(it.u - b[1]) < 1e-9))):
+                        act.append(p.name)
+            A, lo, hi, owners = self._rows(pieces, it)
+            start = 0
+            for name, n in owners:
+                if np.any(np.minimum(-lo[start : start + n], hi[start : start + n]) < 1e-6):
+                    act.append(name)
+                start += n
+        return MpcResult(
+            it.u.copy(), it.u[: self.dof].copy(), status, n_iter, self.cost(it, desired), q_pred, uv_pred, depth_pred,
+            sorted(set(act)), excess, (time.perf_counter() - t0) * 1e3,
+        )
