@@ -627,13 +627,14 @@ def figures_table(figures: list[Figure], title: str = "servoplan bench") -> tupl
     table.add_column("note", justify="right", style="dim")
     notes: list[str] = []
     prev = None
-    for f in figures:
+    for i, f in enumerate(figures):
+        last_of_section = i + 1 < len(figures) and figures[i + 1].section != f.section
         budget = "–" if f.budget is None else f"{'≤' if f.compare == '<=' else '≥'} {_fmt(f.budget)}"
         mark = ""
         if f.detail:
             notes.append(f.detail)
             mark = str(len(notes))
-        table.add_row(f.section if f.section != prev else "", f.name, _fmt(f.value), f.unit, budget, _met(f.met), mark, end_section=prev is not None and f.section != prev)
+        table.add_row(f.section if f.section != prev else "", f.name, _fmt(f.value), f.unit, budget, _met(f.met), mark, end_section=last_of_section)
         prev = f.section
     return table, notes
 

@@ -1,0 +1,427 @@
+"""The simulated cell: the real robot, the real camera and the real target, with ground truth.
+
+The plant is what a controller is tested against, so it uses the *actual* camera
+(``cell.actual_camera``: intrinsics and its own mounting cTe) and the *actual* target pose
+(``cell.target.actual``), each falling back to the nominal one when the cell gives none,
+and either can be overridden (the campaign randomizes them). The controller's model
+(``controller.task.ServoTask``) never sees them.
+
+One control period, as a cell controller lives it::
+
+    q, features, t = plant.measure()          # joints now, camera frame (maybe delayed)
+    result = controller.step(q, features, t)
+    plant.apply(result.qdot, dt)              # execute for dt seconds, record ground truth
+
+Measurement
+    ``features`` is (n, 2) in the cell's point order: the true projection through the
+    actual camera plus Gaussian pixel noise (``noise_px``, per coordinate), with NaN rows
+    for points that are not visible (outside the actual image bounds, or Z <= 0) or that
+    dropped out (``dropout``: probability per point per frame). A frame is captured at
+    reset and at the end of every ``apply``; with ``delay_steps = k`` ``measure`` returns
+    the frame captured k periods ago (the oldest one until k periods have passed). Joints
+    are measured without noise or delay; ``t`` is the plant's current time.
+
+Execution (``tracking``)
+    ``"ideal"``: q += dt·q̇ exactly, joint velocity = q̇ during the step.
+
+    ``"pid"``: the paper's inner loop. The joint reference over the period is a quintic
+    polynomial from the robot's state at the start of the period (measured position and
+    velocity, zero acceleration) to q_ref = q_measured + dt·q̇ with velocity q̇ and zero
+    acceleration: C¹ with the actual motion, so the tracking error starts at zero. Each
+    joint is a double integrator q̈ = a with |a| <= a_max (A465: 12.566 rad/s² for joints
+    1-3, 24.958 for 4-6), driven at 1 kHz (semi-implicit Euler) by PID with reference
+    feed-forward: a = clip(r̈ + Kp·(r − q) + Ki·∫(r − q) + Kd·(ṙ − q̇), ±a_max), Kp = ω²,
+    Kd = 2ω, Ki = ω³/10 (ω = 50 rad/s: closed-loop poles near −45 and −27 ± 8j rad/s;
+    the integral restarts each period, since the reference does, and is frozen while the
+    acceleration saturates). Why not start from the previous reference: when the robot
+    lags (dt = 10 ms against the A465's accelerations), q_ref = q_measured + dt·q̇ lies
+    *behind* the old reference, the quintic runs backwards and the robot never gets above
+    ~20 % of the commanded speed. What the physics implies either way: reaching q_ref on
+    time after a velocity change Δ needs more than the new velocity for part of the
+    period (about +0.44·|Δ| from rest at dt = 0.1 s; unreachable accelerations show up as
+    lag instead). The velocity-violation count of a pid run therefore includes these
+    inner-loop transients; ``max_velocity_ratio`` in the summary says by how much.
+
+Ground truth (recorded along the executed motion, never seen by the controller)
+    At every inner sample (pid: every 1 ms; ideal: enough linear substeps that no robot
+    point moves more than ``max_point_step`` = 2 mm between samples, by the DCC motion
+    bound Σ_j R[j, k]·|Δq_j|, and at least ``min_substeps``): the smallest robot-obstacle
+    clearance (``CollisionWorld.distance``; a sample is skipped only when the motion
+    bound from the last evaluated sample proves it can neither be in collision nor lower
+    the reported minimum by more than ``clearance_resolution`` = 1 mm), and per step, once
+    per kind, violations of: joint limits (q outside [lower, upper] by more than 1e-9),
+    velocity limits (|q̇| > limit·(1 + 1e-6)), field of view (a target point projected
+    outside the actual image bounds or behind the camera; dropout is not a violation)
+    and collision (clearance <= 0).
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from controller.camera import Camera
+from controller.image_model import ImageModel
+from planner.cell import CameraSpec, Cell, Pose
+from planner.collision import CollisionWorld
+from planner.dcc import Dcc
+from planner.transforms import Array, inv_transform
+
+TRACKING_MODES = ("ideal", "pid")
+VIOLATION_KINDS = ("joint", "velocity", "fov", "collision")
+A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², REFERENCE.md
+JOINT_TOL = 1e-9  # rad
+VELOCITY_RTOL = 1e-6
+
+
+def default_accel_limits(dof: int) -> Array:
+    """The A465's acceleration limits; joints past the sixth get the wrist value."""
+    a = np.full(dof, A465_ACCEL_LIMITS[-1])
+    a[: min(dof, 6)] = A465_ACCEL_LIMITS[: min(dof, 6)]
+    return a
+
+
+@dataclass
+class StepTruth:
+    """Ground truth of one executed step."""
+
+    min_clearance: float
+    violations: dict[str, bool]
+    max_velocity_ratio: float
+    samples: int
+    distance_queries: int
+
+
+@dataclass
+class _Frame:
+    features: Array  # (n, 2), NaN where not visible or dropped
+    t: float
+
+
+@dataclass
+class _PidState:
+    r: Array  # reference position at the end of the last segment
+    v: Array  # reference velocity there
+    integral: Array
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+class Plant:
+    """Simulated robot + actual camera + actual target; see the module docstring."""
+
+    def __init__(
+        self,
+        world: CollisionWorld,
+        camera: Camera,
+        eTc: ArrayLike,
+        bTo: ArrayLike,
+        points_o: ArrayLike,
+        desired: ArrayLike,
+        q0: ArrayLike,
+        dt: float,
+        *,
+        converged_px: float = 2.0,
+        noise_px: float = 0.0,
+        delay_steps: int = 0,
+        dropout: float = 0.0,
+        tracking: str = "ideal",
+        seed: int = 0,
+        accel_limit: ArrayLike | None = None,
+        pid_rate_hz: float = 1000.0,
+        pid_omega: float = 50.0,
+        max_point_step: float = 0.002,
+        min_substeps: int = 1,
+        clearance_resolution: float = 1e-3,
+    ) -> None:
+        if tracking not in TRACKING_MODES:
+            raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
+        if not (noise_px >= 0 and math.isfinite(noise_px)):
+            raise ValueError(f"noise_px must be finite and >= 0, got {noise_px}")
+        if not 0.0 <= dropout <= 1.0:
+            raise ValueError(f"dropout must be a probability in [0, 1], got {dropout}")
+        if delay_steps < 0 or int(delay_steps) != delay_steps:
+            raise ValueError(f"delay_steps must be a non-negative integer, got {delay_steps}")
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.world = world
+        self.robot = world.robot
+        self.camera = camera
+        self.model = ImageModel(self.robot, camera, eTc, bTo, points_o)
+        self.desired = np.asarray(desired, dtype=float).reshape(self.model.n, 2)
+        self.dt = float(dt)
+        self.converged_px = float(converged_px)
+        self.noise_px = float(noise_px)
+        self.delay_steps = int(delay_steps)
+        self.dropout = float(dropout)
+        self.tracking = tracking
+        self.seed = seed
+        dof = self.robot.dof
+        self.accel_limit = default_accel_limits(dof) if accel_limit is None else np.broadcast_to(np.asarray(accel_limit, dtype=float), (dof,)).copy()
+        self.pid_rate_hz = float(pid_rate_hz)
+        w = float(pid_omega)
+        self.kp, self.kd, self.ki = w * w, 2.0 * w, w**3 / 10.0
+        self.max_point_step = float(max_point_step)
+        self.min_substeps = max(1, int(min_substeps))
+        self.clearance_resolution = float(clearance_resolution)
+        self._dcc = Dcc(world)
+        self._R = self._dcc.R  # (dof, bodies) motion bounds
+        self._has_obstacles = bool(world.obstacles) or bool(world.self_collision)
+        self.q0 = np.asarray(q0, dtype=float).copy()
+        if self.q0.shape != (dof,):
+            raise ValueError(f"q0 must have {dof} joints, got shape {self.q0.shape}")
+        self.reset()
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_cell(
+        cls,
+        cell: Cell,
+        *,
+        noise_px: float = 0.0,
+        delay_steps: int = 0,
+        dropout: float = 0.0,
+        tracking: str = "ideal",
+        seed: int = 0,
+        target_pose: Pose | ArrayLike | None = None,
+        camera_spec: CameraSpec | None = None,
+        world: CollisionWorld | None = None,
+        q0: ArrayLike | None = None,
+        **kw: Any,
+    ) -> Plant:
+        """The cell's real robot, camera (``actual_camera`` or ``camera``) and target
+        (``target.actual`` or ``target.estimate``); ``target_pose`` (a Pose or a (4, 4)
+        bTo) and ``camera_spec`` override them. The desired image is the controller's
+        (``ServoTask.from_cell(cell).desired``): what the user asked for."""
+        from controller.task import ServoTask
+
+        world = world or CollisionWorld.from_cell(cell)
+        spec = camera_spec or cell.actual_camera or cell.camera
+        camera = Camera.from_config(spec)
+        eTc = inv_transform(spec.mount.matrix())
+        if target_pose is None:
+            target_pose = cell.target.actual or cell.target.estimate
+        bTo = target_pose.matrix() if isinstance(target_pose, Pose) else np.asarray(target_pose, dtype=float)
+        desired = ServoTask.from_cell(cell, world=world).desired
+        return cls(
+            world,
+            camera,
+            eTc,
+            bTo,
+            np.asarray(cell.target.points, dtype=float),
+            desired,
+            cell.q0 if q0 is None else q0,
+            cell.mpc.dt,
+            converged_px=cell.mpc.converged_px,
+            noise_px=noise_px,
+            delay_steps=delay_steps,
+            dropout=dropout,
+            tracking=tracking,
+            seed=seed,
+            **kw,
+        )
+
+    def reset(self, q0: ArrayLike | None = None, seed: int | None = None) -> None:
+        """Back to q0 at rest, t = 0, empty ground truth, fresh random stream."""
+        if q0 is not None:
+            self.q0 = np.asarray(q0, dtype=float).copy()
+        if seed is not None:
+            self.seed = seed
+        self.rng = np.random.default_rng(self.seed)
+        self.q = self.q0.copy()
+        self.qdot = np.zeros(self.robot.dof)
+        self.t = 0.0
+        self.steps = 0
+        self.violations = dict.fromkeys(VIOLATION_KINDS, 0)
+        self.path_length_rad = 0.0
+        self.max_velocity_ratio = 0.0
+        self.distance_queries = 0
+        self.samples = 0
+        self.last_truth: StepTruth | None = None
+        self._pid = _PidState(self.q.copy(), np.zeros(self.robot.dof), np.zeros(self.robot.dof))
+        self._anchor: tuple[Array, Array] | None = None  # (q, body distances) of the last evaluated sample
+        self.min_clearance = math.inf
+        if self._has_obstacles:
+            self.min_clearance = self._clearances(self.q[None])[0]
+        self._frames: collections.deque[_Frame] = collections.deque(maxlen=self.delay_steps + 1)
+        self._capture()
+
+    # ---------------------------------------------------------------- camera
+    def true_features(self, q: ArrayLike | None = None) -> Array:
+        """Noise-free projection (n, 2) of the actual target through the actual camera (no masking)."""
+        return self.model.features(self.q if q is None else q)
+
+    def visible(self, q: ArrayLike | None = None) -> Array:
+        """(n,) bool: inside the actual image bounds and in front of the camera."""
+        Pc = self.model.points_in_camera(self.q if q is None else q)
+        return self.camera.in_image(self.camera.project(Pc), 0.0, Z=Pc[:, 2])
+
+    def true_error_px(self, q: ArrayLike | None = None) -> float:
+        """Mean pixel distance of the true (noise-free) features to the desired ones, over
+        the points in front of the camera (nan if none)."""
+        q = self.q if q is None else q
+        Pc = self.model.points_in_camera(q)
+        front = Pc[:, 2] > 0
+        if not front.any():
+            return float("nan")
+        uv = self.camera.project(Pc[front])
+        return float(np.linalg.norm(uv - self.desired[front], axis=1).mean())
+
+    def _capture(self) -> None:
+        Pc = self.model.points_in_camera(self.q)
+        uv = self.camera.project(Pc)
+        ok = self.camera.in_image(uv, 0.0, Z=Pc[:, 2])
+        n = len(uv)
+        if self.dropout > 0:
+            ok &= self.rng.random(n) >= self.dropout
+        if self.noise_px > 0:
+            uv = uv + self.rng.normal(0.0, self.noise_px, size=(n, 2))
+        uv[~ok] = np.nan
+        self._frames.append(_Frame(uv, self.t))
+
+    def measure(self) -> tuple[Array, Array, float]:
+        """(q (dof,), features (n, 2) with NaN rows for untracked points, t): see the module docstring."""
+        frame = self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]
+        return self.q.copy(), frame.features.copy(), self.t
+
+    @property
+    def frame_time(self) -> float:
+        """Capture time of the frame ``measure`` returns now."""
+        return (self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]).t
+
+    # ---------------------------------------------------------------- execution
+    def apply(self, qdot: ArrayLike, dt: float | None = None) -> StepTruth:
+        """Execute the joint-velocity command for dt seconds (default the cell's), record ground truth."""
+        qdot = np.asarray(qdot, dtype=float)
+        dof = self.robot.dof
+        if qdot.shape != (dof,):
+            raise ValueError(f"qdot must have {dof} entries, got shape {qdot.shape}")
+        if not np.all(np.isfinite(qdot)):
+            raise ValueError(f"qdot must be finite, got {qdot}")
+        dt = self.dt if dt is None else float(dt)
+        if not dt > 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        if self.tracking == "ideal":
+            Q, V = self._ideal(qdot, dt)
+        else:
+            Q, V = self._pid_segment(qdot, dt)
+        truth = self._record(Q, V)
+        self.q = Q[-1].copy()
+        self.qdot = V[-1].copy()
+        self.t += dt
+        self.steps += 1
+        self._capture()
+        self.last_truth = truth
+        return truth
+
+    def _ideal(self, qdot: Array, dt: float) -> tuple[Array, Array]:
+        dq = dt * qdot
+        ell = float(self._dcc.motion(dq).max()) if self._has_obstacles else 0.0
+        n = max(self.min_substeps, int(math.ceil(ell / self.max_point_step)))
+        s = np.arange(1, n + 1)[:, None] / n
+        Q = self.q + s * dq
+        Q[-1] = self.q + dq  # exact
+        return Q, np.broadcast_to(qdot, Q.shape).copy()
+
+    def _pid_segment(self, qdot: Array, dt: float) -> tuple[Array, Array]:
+        st = self._pid
+        n = max(1, int(round(dt * self.pid_rate_hz)))
+        h = dt / n
+        q, v = self.q.copy(), self.qdot.copy()
+        r1 = q + dt * qdot  # q_ref as the controller computed it from the measured q
+        c = _quintic(q, v, r1, qdot, dt)  # from the robot's actual state: no jump in e or ė
+        integ = np.zeros_like(q)  # the reference is re-anchored each period; old error means nothing
+        amax = self.accel_limit
+        Q = np.empty((n, q.size))
+        V = np.empty((n, q.size))
+        for i in range(n):
+            r, rd, rdd = _quintic_eval(c, i * h)  # reference and state at the same instant
+            e = r - q
+            u = rdd + self.kp * e + self.kd * (rd - v) + self.ki * integ
+            a = np.clip(u, -amax, amax)
+            integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
+            v = v + h * a
+            q = q + h * v
+            Q[i], V[i] = q, v
+        st.r, st.v = r1, qdot.copy()
+        st.extra["end_error"] = q - r1
+        return Q, V
+
+    # ---------------------------------------------------------------- ground truth
+    def _clearances(self, Q: Array) -> Array:
+        """Distances at the samples Q (M, dof); samples the motion bound proves harmless
+        (no collision, cannot lower the minimum by more than the resolution) are +inf."""
+        out = np.full(len(Q), np.inf)
+        skip_ok = not self.world.self_collision
+        res = self.clearance_resolution
+        for i, q in enumerate(Q):
+            if skip_ok and self._anchor is not None:
+                qa, da = self._anchor
+                lower = float(np.min(da - np.abs(q - qa) @ self._R))
+                if lower > 0.0 and lower >= self.min_clearance - res:
+                    continue
+            d = self.world.body_distances(q)
+            self.distance_queries += 1
+            self._anchor = (q.copy(), d)
+            out[i] = float(d.min())
+            self.min_clearance = min(self.min_clearance, out[i])
+        return out
+
+    def _record(self, Q: Array, V: Array) -> StepTruth:
+        rob = self.robot
+        q0 = self.distance_queries
+        joint = bool(np.any(Q < rob.lower - JOINT_TOL) or np.any(Q > rob.upper + JOINT_TOL))
+        ratio = float(np.max(np.abs(V) / rob.velocity_limit))
+        velocity = ratio > 1.0 + VELOCITY_RTOL
+        Pc = self.model.points_in_camera_batch(Q)
+        uv = self.camera.project(Pc)
+        fov = not bool(np.all(self.camera.in_image(uv, 0.0, Z=Pc[..., 2])))
+        step_min = math.inf
+        if self._has_obstacles:
+            step_min = float(self._clearances(Q).min())
+        collision = step_min <= 0.0
+        flags = {"joint": joint, "velocity": velocity, "fov": fov, "collision": collision}
+        for k, hit in flags.items():
+            self.violations[k] += int(hit)
+        self.max_velocity_ratio = max(self.max_velocity_ratio, ratio)
+        self.path_length_rad += float(np.linalg.norm(np.diff(np.vstack([self.q, Q]), axis=0), axis=1).sum())
+        self.samples += len(Q)
+        return StepTruth(step_min, flags, ratio, len(Q), self.distance_queries - q0)
+
+    def summary(self, converged: bool) -> dict[str, Any]:
+        """The ground truth of the run so far, with the keys of ``servoplan sim --json``.
+
+        ``min_clearance_m`` is +inf when the cell has no obstacles (JSON writers turn it
+        into null); ``final_error_px`` is the true, noise-free error."""
+        return {
+            "converged": bool(converged),
+            "steps": int(self.steps),
+            "final_error_px": self.true_error_px(),
+            "min_clearance_m": float(self.min_clearance),
+            "violations": {k: int(v) for k, v in self.violations.items()},
+            "time_s": float(self.t),
+            "path_length_rad": float(self.path_length_rad),
+            "max_velocity_ratio": float(self.max_velocity_ratio),
+            "tracking": self.tracking,
+        }
+
+
+def _quintic(p0: Array, v0: Array, p1: Array, v1: Array, T: float) -> Array:
+    """Coefficients (6, dof) of p(t) = Σ c_i tⁱ with p, ṗ given at 0 and T and p̈ = 0 at both."""
+    d = p1 - p0
+    c3 = (20 * d - (8 * v1 + 12 * v0) * T) / (2 * T**3)
+    c4 = (30 * (-d) + (14 * v1 + 16 * v0) * T) / (2 * T**4)
+    c5 = (12 * d - 6 * (v1 + v0) * T) / (2 * T**5)
+    z = np.zeros_like(p0)
+    return np.stack([p0, v0, z, c3, c4, c5])
+
+
+def _quintic_eval(c: Array, t: float) -> tuple[Array, Array, Array]:
+    p = c[0] + t * (c[1] + t * (c[2] + t * (c[3] + t * (c[4] + t * c[5]))))
+    v = c[1] + t * (2 * c[2] + t * (3 * c[3] + t * (4 * c[4] + t * 5 * c[5])))
+    a = 2 * c[2] + t * (6 * c[3] + t * (12 * c[4] + t * 20 * c[5]))
+    return p, v, a
