@@ -351,7 +351,9 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
         f" + {len(truth_idx) - min(n_truth, n)} where the methods disagree; {int(collides.sum())} of {len(T)} collide"
     )
     res_step = resolution * space.getMaximumExtent()
-    fix_d = f"OMPL DiscreteMotionValidator, resolution {resolution:.3g} of extent ({res_step * 1e3:.2f} mrad), clearance > 1.5·δ"
+    # Σ_j r_j·|Δq_j| <= |r|₂·|Δq|₂: how far a robot point may move between two checked states
+    default_move = default_resolution * space.getMaximumExtent() * float(np.linalg.norm(dcc.r))
+    fix_d = f"OMPL DiscreteMotionValidator, resolution {resolution:.3g} of extent ({res_step * 1e3:.2f} mrad), clearance > 1.5·δ; endpoint s1 checked too"
     ratio_q = _ratio(q_fix.sum(), q_dcc.sum())
     ratio_t = _ratio(t_fix.sum(), t_dcc.sum())
     called = f"called free: DCC {free_dcc.mean():.0%}, fixed {free_fix.mean():.0%}, OMPL default {free_def.mean():.0%}"
@@ -368,7 +370,7 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("time ratio fixed/DCC", ratio_t, "×", 3.0, compare=">=", detail=f"total over the same {n} edges; ratio of medians {_ratio(np.median(t_fix), np.median(t_dcc)):.1f}; {called}"),
         Figure("DCC wrong (free, but collides)", wrong(free_dcc), "edges", 0.0, detail=truth_d),
         Figure("fixed-res wrong (free, but collides)", wrong(free_fix), "edges", 0.0, detail=f"of {len(T)} edges with ground truth"),
-        Figure("DCC conservative (blocked, but free)", conservative(free_dcc), "edges", detail=f"of {len(T)}; not wrong, a missed edge"),
+        Figure("DCC conservative (blocked, but free)", conservative(free_dcc), "edges", detail=f"of {len(T)}: blocked though nothing touches (passes within δ, or below DCC's smallest piece); not wrong, a missed edge"),
         Figure("fixed-res conservative (blocked, but free)", conservative(free_fix), "edges", detail=f"of {len(T)}"),
         Figure(
             "OMPL default queries/edge, mean",
@@ -376,7 +378,12 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
             "queries",
             detail=f"resolution {default_resolution:g} of extent ({default_resolution * space.getMaximumExtent():.3f} rad), clearance > δ; p50 time {np.median(t_def):.3f} ms",
         ),
-        Figure("OMPL default wrong (free, but collides)", wrong(free_def), "edges", detail=f"of {len(T)} with ground truth: why equal safety matters"),
+        Figure(
+            "OMPL default wrong (free, but collides)",
+            wrong(free_def),
+            "edges",
+            detail=f"of {len(T)} with ground truth; between its checked states a robot point may move up to {default_move * 100:.1f} cm (δ = {dcc.margin * 100:g} cm): no guarantee",
+        ),
         Figure("OMPL default conservative", conservative(free_def), "edges", detail=f"of {len(T)}"),
     ]
 

@@ -88,6 +88,44 @@ def demo() -> None:
 
 
 @app.command()
+def sim(
+    cell: Annotated[str, typer.Argument(help="bundled cell name (paper-experiment, paper-simulation) or a cell TOML file")],
+    controller: Annotated[str, typer.Option(help="mpc or ibvs")] = "mpc",
+    url: Annotated[Optional[str], typer.Option(help="drive a running service over REST instead of in-process")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
+    max_steps: Annotated[Optional[int], typer.Option(min=1, help="give up after this many steps (default: 60 s simulated)")] = None,
+    noise: Annotated[float, typer.Option(min=0.0, help="Gaussian pixel noise, std per coordinate [px]")] = 0.0,
+    seed: Annotated[int, typer.Option(help="random seed of noise and dropout")] = 0,
+    tracking: Annotated[str, typer.Option(help="ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID)")] = "ideal",
+    delay: Annotated[int, typer.Option(min=0, help="camera frames of delay")] = 0,
+    dropout: Annotated[float, typer.Option(min=0.0, max=1.0, help="probability a point is lost in a frame")] = 0.0,
+) -> None:
+    """A simulated cell controller: the actual camera and target, ground truth, a summary; exit 0 only when converged with zero violations."""
+    if url is not None:
+        _fail("--url: not implemented yet: the service is in a later issue")
+    if controller not in ("mpc", "ibvs"):
+        _fail(f"--controller must be mpc or ibvs, got {controller!r}")
+    if tracking not in ("ideal", "pid"):
+        _fail(f"--tracking must be ideal or pid, got {tracking!r}")
+    from clients.sim import sim_command
+
+    raise typer.Exit(
+        sim_command(
+            console,
+            cell,
+            controller=controller,
+            json_out=json_out,
+            max_steps=max_steps,
+            noise_px=noise,
+            seed=seed,
+            tracking=tracking,
+            delay_steps=delay,
+            dropout=dropout,
+        )
+    )
+
+
+@app.command()
 def bench(
     quick: Annotated[bool, typer.Option(help="small sizes: finishes in about a minute")] = False,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the figures as JSON")] = None,

@@ -242,6 +242,7 @@ class Plant:
         self.distance_queries = 0
         self.samples = 0
         self.last_truth: StepTruth | None = None
+        self.last_path: tuple[Array, Array, Array] | None = None  # (times, Q, Q̇) of the last step's samples
         self._pid = _PidState(self.q.copy(), np.zeros(self.robot.dof), np.zeros(self.robot.dof))
         self._anchor: tuple[Array, Array] | None = None  # (q, body distances) of the last evaluated sample
         self.min_clearance = math.inf
@@ -310,6 +311,7 @@ class Plant:
         else:
             Q, V = self._pid_segment(qdot, dt)
         truth = self._record(Q, V)
+        self.last_path = (self.t + dt * np.arange(1, len(Q) + 1) / len(Q), Q, V)
         self.q = Q[-1].copy()
         self.qdot = V[-1].copy()
         self.t += dt
@@ -336,13 +338,14 @@ class Plant:
         c = _quintic(q, v, r1, qdot, dt)  # from the robot's actual state: no jump in e or ė
         integ = np.zeros_like(q)  # the reference is re-anchored each period; old error means nothing
         amax = self.accel_limit
+        R, RD, RDD = _quintic_eval(c, (np.arange(n) * h)[:, None])  # reference and state at the same instants
         Q = np.empty((n, q.size))
         V = np.empty((n, q.size))
+        kp, kd, ki = self.kp, self.kd, self.ki
         for i in range(n):
-            r, rd, rdd = _quintic_eval(c, i * h)  # reference and state at the same instant
-            e = r - q
-            u = rdd + self.kp * e + self.kd * (rd - v) + self.ki * integ
-            a = np.clip(u, -amax, amax)
+            e = R[i] - q
+            u = RDD[i] + kp * e + kd * (RD[i] - v) + ki * integ
+            a = np.minimum(np.maximum(u, -amax), amax)
             integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
             v = v + h * a
             q = q + h * v

@@ -1,0 +1,226 @@
+"""The simulated cell controller, in-process: a controller against the plant, one episode.
+
+    measure → controller.step(q, features, t) → apply(q̇, dt) → …
+
+``run_episode`` works with any controller object that has ``.step(q, features, t) ->
+StepResult``, ``.reset()`` (and, for the report, ``.name``). It ends when
+
+- the controller says ``converged``: the episode counts as converged only if the *true*
+  mean pixel error (noise-free, through the actual camera) is also below
+  ``tolerance_factor`` × ``cell.mpc.converged_px`` (default 2×); otherwise it ends
+  unconverged with reason ``"false_convergence"``;
+- the controller answers ``stopped`` for ``stop_patience`` consecutive steps (the
+  stop's reason is recorded; stops shorter than that are executed as q̇ = 0 and time
+  goes on, so a controller can recover);
+- ``max_steps`` commands have been executed (reason ``"max_steps"``).
+
+``servoplan sim CELL`` (no ``--url``) is ``sim_command`` here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from clients.plant import Plant
+from controller.step import StepResult
+
+CONTROLLERS = ("mpc", "ibvs")
+DEFAULT_MAX_TIME_S = 60.0  # simulated time when max_steps is not given
+
+
+class ControllerUnavailable(RuntimeError):
+    """The named controller's module is not there (yet)."""
+
+
+def make_controller(name: str, task: Any, **kw: Any) -> Any:
+    """``"ibvs"`` → ``IbvsController(task, **kw)``; ``"mpc"`` → ``controller.mpc_servo.MpcServo(task, **kw)``."""
+    if name == "ibvs":
+        from controller.ibvs import IbvsController
+
+        return IbvsController(task, **kw)
+    if name == "mpc":
+        try:
+            mod = importlib.import_module("controller.mpc_servo")
+        except ModuleNotFoundError as exc:
+            if exc.name not in ("controller.mpc_servo", "controller"):
+                raise
+            raise ControllerUnavailable("the MPC controller is not available: module controller.mpc_servo is missing") from None
+        cls = getattr(mod, "MpcServo", None)
+        if cls is None:
+            raise ControllerUnavailable("the MPC controller is not available: controller.mpc_servo has no MpcServo")
+        return cls(task, **kw)
+    raise ValueError(f"unknown controller {name!r}; choose one of {', '.join(CONTROLLERS)}")
+
+
+def run_episode(
+    controller: Any,
+    plant: Plant,
+    max_steps: int | None = None,
+    on_step: Callable[[int, StepResult, Plant], None] | None = None,
+    *,
+    stop_patience: int = 20,
+    tolerance_factor: float = 2.0,
+    reset: bool = True,
+) -> dict[str, Any]:
+    """Run one episode; returns ``plant.summary(converged)`` plus ``reason``, ``controller``,
+    ``controller_error_px`` (the last error the controller reported), ``ms_per_step``
+    (controller and plant wall time) and ``history``: per controller step ``t`` (k,),
+    ``q`` (k, dof), ``qdot`` (k, dof), ``features`` (k, n, 2) as measured,
+    ``true_features`` (k, n, 2), ``error_px`` (controller's), ``true_error_px``,
+    ``status`` and ``reason`` (lists of str)."""
+    if reset:
+        controller.reset()
+    if max_steps is None:
+        max_steps = int(math.ceil(DEFAULT_MAX_TIME_S / plant.dt))
+    hist: dict[str, list] = {k: [] for k in ("t", "q", "qdot", "features", "true_features", "error_px", "true_error_px", "status", "reason")}
+    converged = False
+    reason = "max_steps"
+    stopped_run = 0
+    last_error = float("nan")
+    t_ctrl = t_plant = 0.0
+    k = 0
+    while True:
+        q, features, t = plant.measure()
+        t0 = time.perf_counter()
+        result = controller.step(q, features, t)
+        t_ctrl += time.perf_counter() - t0
+        last_error = float(result.error_px)
+        true_err = plant.true_error_px()
+        hist["t"].append(t)
+        hist["q"].append(q)
+        hist["qdot"].append(np.asarray(result.qdot, dtype=float))
+        hist["features"].append(features)
+        hist["true_features"].append(plant.true_features())
+        hist["error_px"].append(last_error)
+        hist["true_error_px"].append(true_err)
+        hist["status"].append(result.status)
+        hist["reason"].append(result.reason)
+        if on_step is not None:
+            on_step(k, result, plant)
+        k += 1
+        if result.status == "converged":
+            if true_err < tolerance_factor * plant.converged_px:
+                converged, reason = True, "converged"
+            else:
+                reason = "false_convergence"
+            break
+        if result.status == "stopped":
+            stopped_run += 1
+            if stopped_run >= stop_patience:
+                reason = result.reason or "stopped"
+                break
+        else:
+            stopped_run = 0
+        if plant.steps >= max_steps:
+            reason = "max_steps"
+            break
+        t0 = time.perf_counter()
+        plant.apply(result.qdot, plant.dt)
+        t_plant += time.perf_counter() - t0
+    out = plant.summary(converged)
+    out["reason"] = reason
+    out["controller"] = getattr(controller, "name", type(controller).__name__)
+    out["controller_error_px"] = last_error
+    out["ms_per_step"] = {"controller": 1e3 * t_ctrl / max(k, 1), "plant": 1e3 * t_plant / max(plant.steps, 1)}
+    out["history"] = {
+        key: (list(vals) if key in ("status", "reason") else np.asarray(vals, dtype=float)) for key, vals in hist.items()
+    }
+    return out
+
+
+def json_safe(obj: Any) -> Any:
+    """Plain JSON: non-finite floats become null, numpy scalars and arrays become Python."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (np.bool_, bool)):
+        return bool(obj)
+    if isinstance(obj, (np.integer, int)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj
+
+
+def episode_ok(summary: dict[str, Any]) -> bool:
+    """Converged with no violation of any kind."""
+    return bool(summary["converged"]) and not any(summary["violations"].values())
+
+
+def sim_command(
+    console: Any,
+    cell_name: str,
+    *,
+    controller: str = "mpc",
+    json_out: Path | None = None,
+    max_steps: int | None = None,
+    noise_px: float = 0.0,
+    seed: int = 0,
+    tracking: str = "ideal",
+    delay_steps: int = 0,
+    dropout: float = 0.0,
+) -> int:
+    """``servoplan sim CELL`` in-process: 0 when converged with zero violations, 1 otherwise,
+    2 for a usage problem (bad cell, unavailable controller)."""
+    from rich.table import Table
+
+    from controller.task import ServoTask
+    from planner.cell import CellError, load_cell
+
+    try:
+        cell = load_cell(cell_name)
+    except CellError as exc:
+        console.print(f"[bold red]error:[/] {exc}")
+        return 2
+    task = ServoTask.from_cell(cell)
+    try:
+        ctrl = make_controller(controller, task)
+    except (ControllerUnavailable, ValueError) as exc:
+        console.print(f"[bold red]error:[/] {exc}")
+        return 2
+    try:
+        plant = Plant.from_cell(cell, noise_px=noise_px, seed=seed, tracking=tracking, delay_steps=delay_steps, dropout=dropout)
+    except ValueError as exc:
+        console.print(f"[bold red]error:[/] {exc}")
+        return 2
+    t0 = time.perf_counter()
+    res = run_episode(ctrl, plant, max_steps=max_steps)
+    wall = time.perf_counter() - t0
+    summary = {k: v for k, v in res.items() if k != "history"}
+    summary["cell"] = cell.name
+    summary["wall_s"] = wall
+    ok = episode_ok(summary)
+
+    table = Table(title=f"sim {cell.name} · {summary['controller']} · tracking {tracking}", show_header=False)
+    verdict = "[bold green]yes[/]" if summary["converged"] else "[bold red]no[/]"
+    table.add_row("converged", f"{verdict} ({summary['reason']})")
+    table.add_row("steps", f"{summary['steps']}  ({summary['time_s']:.2f} s simulated, {wall:.2f} s wall)")
+    table.add_row("final error (true)", f"{summary['final_error_px']:.3g} px")
+    table.add_row("final error (controller)", f"{summary['controller_error_px']:.3g} px")
+    mc = summary["min_clearance_m"]
+    table.add_row("min clearance", "no obstacles" if not math.isfinite(mc) else f"{mc * 1e3:.1f} mm")
+    viol = summary["violations"]
+    table.add_row("violations", "  ".join(f"{k} {'[red]' if v else ''}{v}{'[/]' if v else ''}" for k, v in viol.items()))
+    table.add_row("max |q̇| / limit", f"{summary['max_velocity_ratio']:.3f}")
+    table.add_row("path length", f"{summary['path_length_rad']:.3f} rad")
+    ms = summary["ms_per_step"]
+    table.add_row("wall per step", f"controller {ms['controller']:.2f} ms, plant {ms['plant']:.2f} ms")
+    if noise_px or delay_steps or dropout:
+        table.add_row("disturbances", f"noise {noise_px} px, delay {delay_steps} frames, dropout {dropout:.0%}, seed {seed}")
+    table.add_row("result", "[bold green]OK[/]" if ok else "[bold red]FAIL[/] (needs convergence and zero violations)")
+    console.print(table)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
+    return 0 if ok else 1
