@@ -94,7 +94,7 @@ def _mutate(tmp_path: Path, old: str, new: str) -> Path:
         ("velocity_scale = 0.05", "velocity_scale = 5", "robot.velocity_scale", "less than or equal to 1"),
         ("umin = 1\numax = 1023", "umin = 1023\numax = 1", "camera", "umin < umax"),
         ('camera_pose = { xyz = [0.0, 0.0, 0.25], rot = "Rx(180)" }', "", "desired", "exactly one"),
-        ("[-0.078,  0.000, 0.012],", "[-0.078, 0.000],", "target.points.0", "at least 3"),
+        ("[-0.078,  0.000, 0.020],", "[-0.078, 0.000],", "target.points.0", "at least 3"),
         ("estimate = {", "estimated = {", "target.estimated", "unknown field"),
     ],
 )
