@@ -1,0 +1,182 @@
+"""Session recordings with rerun: one ``.rrd`` file per session, replayable in the viewer.
+
+Each session writes through its own ``rr.RecordingStream`` (never the global one) into
+``<recordings>/<session-id>.rrd``, flushed at least once a second so a killed service
+loses at most the last second. Timelines: ``step`` (sequence) and ``t`` (session time).
+
+Entities:
+
+- ``image/*``: the camera image plane with its bounds, the desired features, the tracked
+  features, the lost ones (at their last known place), the MPC's predicted paths;
+- ``world/*``: obstacles, the robot's collision shapes posed, the camera frustum, the
+  target (estimate), the predicted tool path;
+- ``series/*``: joints and velocities against their limits, the current box as per-joint
+  intervals, pixel error, MPC cost, solve time, clearance, iterations;
+- ``log``: status changes and stop reasons.
+
+A blueprint lays these out so the replay opens ready to read.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from controller.step import StepResult
+from controller.task import ServoTask
+from planner.transforms import Array
+
+APP_ID = "servoplan"
+
+
+def _quat_xyzw(R: Array) -> Array:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()
+
+
+def blueprint(dof: int) -> rrb.Blueprint:
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(origin="image", name="camera image"),
+                rrb.TextLogView(origin="log", name="events"),
+                row_shares=[3, 1],
+            ),
+            rrb.Spatial3DView(origin="world", name="cell"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="series/joints", name="joints, limits and box [rad]"),
+                rrb.TimeSeriesView(origin="series/velocity", name="joint velocities and limits [rad/s]"),
+                rrb.TimeSeriesView(origin="series/servo", name="error px, cost, solve ms, clearance, iterations"),
+            ),
+            column_shares=[3, 3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+class SessionRecorder:
+    def __init__(self, path: Path, task: ServoTask, session_id: str, flush_every_s: float = 0.5) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.task = task
+        self.session_id = session_id
+        self.flush_every_s = flush_every_s
+        self._last_flush = time.monotonic()
+        self._last_status = ""
+        self._last_seen: Array = np.full((task.n_points, 2), np.nan)
+        self.rec = rr.RecordingStream(APP_ID, recording_id=session_id)
+        self.rec.save(str(self.path), default_blueprint=blueprint(task.robot.dof))
+        self._log_static()
+        self.rec.flush()
+        self.closed = False
+
+    # ------------------------------------------------------------------ static
+    def _log_static(self) -> None:
+        rec, task = self.rec, self.task
+        cell = task.cell
+        umin, umax, vmin, vmax = task.camera.bounds
+        rec.log("image/bounds", rr.Boxes2D(mins=[umin, vmin], sizes=[umax - umin, vmax - vmin], colors=[128, 128, 128]), static=True)
+        rec.log("image/desired", rr.Points2D(task.desired, colors=[220, 40, 40], radii=4.0, labels=[f"p*{j + 1}" for j in range(task.n_points)]), static=True)
+        obs = cell.obstacles
+        if obs:
+            boxes = [o for o in obs if o.shape == "box"]
+            if boxes:
+                mats = [o.pose.matrix() for o in boxes]
+                rec.log(
+                    "world/obstacles",
+                    rr.Boxes3D(
+                        centers=[m[:3, 3] for m in mats],
+                        half_sizes=[np.asarray(o.size) / 2 for o in boxes],
+                        quaternions=[rr.Quaternion(xyzw=_quat_xyzw(m[:3, :3])) for m in mats],
+                        labels=[o.name for o in boxes],
+                        colors=[150, 120, 90],
+                    ),
+                    static=True,
+                )
+        rec.log("world/target", rr.Points3D(task.model.points_b, colors=[40, 180, 40], radii=0.004), static=True)
+        cam = task.camera
+        rec.log("world/camera/image", rr.Pinhole(image_from_camera=cam.matrix, width=cam.width, height=cam.height, image_plane_distance=0.05), static=True)
+        rec.log("log", rr.TextLog(f"session {self.session_id}: cell {cell.name}, {task.robot.dof} joints, {task.n_points} points", level="INFO"), static=False)
+
+    # -------------------------------------------------------------------- steps
+    def log_step(self, step_index: int, t: float, q: Array, features: Array, result: StepResult) -> None:
+        if self.closed:
+            return
+        rec, task = self.rec, self.task
+        robot = task.robot
+        rec.set_time("step", sequence=int(step_index))
+        rec.set_time("t", duration=float(t))
+        features = np.asarray(features, dtype=float)
+        ok = np.all(np.isfinite(features), axis=1)
+        self._last_seen[ok] = features[ok]
+        rec.log("image/features", rr.Points2D(features[ok], colors=[30, 110, 230], radii=3.0))
+        lost = ~ok & np.all(np.isfinite(self._last_seen), axis=1)
+        rec.log("image/lost", rr.Points2D(self._last_seen[lost], colors=[250, 160, 0], radii=5.0, labels=["lost"] * int(lost.sum())))
+        if result.prediction_uv is not None:
+            strips = [result.prediction_uv[:, j, :] for j in range(task.n_points) if ok[j]]
+            rec.log("image/prediction", rr.LineStrips2D(strips, colors=[120, 120, 255], radii=1.0))
+
+        world = task.world
+        poses = world.shape_poses(q)
+        shapes = world.shapes
+        caps = [(i, bs.shape) for i, bs in enumerate(shapes) if bs.shape.kind == "capsule"]
+        if caps:
+            starts = [poses[i][:3, 3] - poses[i][:3, 2] * s.size[1] / 2 for i, s in caps]
+            rec.log(
+                "world/robot",
+                rr.Capsules3D(
+                    lengths=[s.size[1] for _, s in caps],
+                    radii=[s.size[0] for _, s in caps],
+                    translations=starts,
+                    quaternions=[rr.Quaternion(xyzw=_quat_xyzw(poses[i][:3, :3])) for i, _ in caps],
+                    colors=[200, 200, 210],
+                ),
+            )
+        Tc = task.model.camera_pose(q)
+        rec.log("world/camera", rr.Transform3D(translation=Tc[:3, 3], quaternion=rr.Quaternion(xyzw=_quat_xyzw(Tc[:3, :3]))))
+        if result.prediction_q is not None:
+            tool = robot.fk(result.prediction_q)[:, :3, 3]
+            rec.log("world/prediction", rr.LineStrips3D([tool], colors=[120, 120, 255], radii=0.002))
+
+        for j in range(robot.dof):
+            rec.log(f"series/joints/q{j + 1}", rr.Scalars(q[j]))
+            rec.log(f"series/joints/q{j + 1}_limits", rr.Scalars([robot.lower[j], robot.upper[j]]))
+            rec.log(f"series/velocity/qd{j + 1}", rr.Scalars(result.qdot[j]))
+            rec.log(f"series/velocity/qd{j + 1}_limits", rr.Scalars([-robot.velocity_limit[j], robot.velocity_limit[j]]))
+            if result.region is not None:
+                rec.log(f"series/joints/q{j + 1}_box", rr.Scalars([result.region[0][j], result.region[1][j]]))
+        rec.log("series/servo/error_px", rr.Scalars(result.error_px if np.isfinite(result.error_px) else np.nan))
+        rec.log("series/servo/cost", rr.Scalars(result.cost if np.isfinite(result.cost) else np.nan))
+        rec.log("series/servo/solve_ms", rr.Scalars(float(result.timings.get("total_ms", np.nan))))
+        rec.log("series/servo/iterations", rr.Scalars(float(result.iterations)))
+        rec.log("series/servo/clearance_m", rr.Scalars(float(np.min(world.body_distances(q)))))
+
+        status = f"{result.status}:{result.reason}"
+        if status != self._last_status:
+            level = "WARN" if result.status == "stopped" else "INFO"
+            detail = result.extra.get("detail", "") if result.extra else ""
+            rec.log("log", rr.TextLog(f"step {step_index}: {result.status} {result.reason} {detail}".strip(), level=level))
+            self._last_status = status
+        now = time.monotonic()
+        if now - self._last_flush >= self.flush_every_s:
+            rec.flush()
+            self._last_flush = now
+
+    def log_event(self, text: str, level: str = "info") -> None:
+        if not self.closed:
+            self.rec.log("log", rr.TextLog(text, level=level.upper()))
+
+    def flush(self) -> None:
+        if not self.closed:
+            self.rec.flush()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.rec.flush()
+            self.rec.disconnect()
+            self.closed = True
