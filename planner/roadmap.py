@@ -205,19 +205,18 @@ def build_roadmap(
 ) -> Roadmap:
     """Grow an OMPL PRM until it holds ``milestones`` valid states; every edge DCC-certified.
 
-    The same cell, seed and parameters give the same roadmap (OMPL's RNG is seeded and the
-    PRM grows until a milestone count, not a time).
+    The same cell, seed and parameters give the same roadmap, in a fresh process or not:
+    milestones come from a seeded numpy sampler (``SeededSampler``) and the PRM grows until
+    a milestone count, not a time.
     """
     from ompl import base as ob
     from ompl import geometric as og
     from ompl import util as ou
 
-    from planner.validity import ClearanceChecker, DccMotionValidator, joint_space, state_array
+    from planner.validity import ClearanceChecker, DccMotionValidator, SeededSampler, joint_space, state_array
 
     if milestones < 2:
         raise ValueError("a roadmap needs at least 2 milestones")
-    ou.setLogLevel(ou.LOG_ERROR)
-    ou.RNG.setSeed(int(seed))
     ou.setLogLevel(ou.LOG_WARN)
     world = world or CollisionWorld.from_cell(cell)
     robot = world.robot
@@ -228,6 +227,14 @@ def build_roadmap(
     validator = DccMotionValidator(si, dcc)
     si.setStateValidityChecker(checker)
     si.setMotionValidator(validator)
+    rng = np.random.default_rng(int(seed))
+    samplers: list[SeededSampler] = []  # keeps the Python objects alive while OMPL uses them
+
+    def allocate(si_: ob.SpaceInformation) -> SeededSampler:
+        samplers.append(SeededSampler(si_, checker, robot.lower, robot.upper, rng))
+        return samplers[-1]
+
+    si.setValidStateSamplerAllocator(allocate)
     si.setup()
     prm = og.PRM(si)
     prm.setMaxNearestNeighbors(int(k_neighbors))

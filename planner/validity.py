@@ -98,3 +98,31 @@ class FixedResolutionChecker(ob.StateValidityChecker):
         world = self.dcc.world
         d = world.body_distances(state_array(state, self.dof)) - self.dcc.margin - world.distance_tolerance
         return bool(np.all(d > self.need))
+
+
+class SeededSampler(ob.ValidStateSampler):
+    """Uniform valid states from a numpy generator, so a roadmap depends on its seed alone.
+
+    OMPL's own RNG takes a seed only before its first use in the process (any earlier
+    ``SpaceInformation.setup()`` starts it), so builds after other OMPL use would not
+    repeat; this sampler makes them repeat.
+    """
+
+    def __init__(self, si: ob.SpaceInformation, checker: ClearanceChecker, lower: Array, upper: Array, rng: np.random.Generator, attempts: int = 1000) -> None:
+        super().__init__(si)
+        self.checker = checker
+        self.lower, self.upper = lower, upper
+        self.rng = rng
+        self.attempts = attempts
+
+    def sample(self, state: ob.State) -> bool:
+        for _ in range(self.attempts):
+            q = self.rng.uniform(self.lower, self.upper)
+            for i, x in enumerate(q.tolist()):
+                state[i] = x
+            if self.checker.isValid(state):
+                return True
+        return False
+
+    def sampleNear(self, state: ob.State, near: ob.State, distance: float) -> bool:
+        return self.sample(state)

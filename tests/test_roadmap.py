@@ -80,6 +80,12 @@ def test_same_seed_same_roadmap(tmp_path: Path) -> None:
     assert a.meta["checksum"] == b.meta["checksum"]
     np.testing.assert_array_equal(a.milestones, b.milestones)
     assert a.meta["checksum"] != c.meta["checksum"]
+    # and in this process, after other OMPL use
+    cell = load_cell("paper-experiment")
+    again = [build_roadmap(cell, milestones=60, seed=5) for _ in range(2)]
+    for rm in again:
+        np.testing.assert_array_equal(rm.milestones, a.milestones)
+        np.testing.assert_array_equal(rm.edges, a.edges)
 
 
 def test_truncated_file(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
