@@ -180,3 +180,18 @@ class SessionRecorder:
             self.rec.flush()
             self.rec.disconnect()
             self.closed = True
+
+
+def snapshot(path: Path, out: Path) -> Path:
+    """A consistent, verifiable copy of a recording that is still being written or whose
+    writer died (no footer yet): rerun's own ``rrd optimize`` re-encodes what is there."""
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).parent / "rerun"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "wb") as fh:
+        r = subprocess.run([str(exe) if exe.exists() else "rerun", "rrd", "optimize", str(path)], stdout=fh, stderr=subprocess.PIPE, text=False)
+    if r.returncode != 0:
+        raise RuntimeError(f"{path}: rerun could not read the recording: {r.stderr.decode(errors='replace').strip().splitlines()[-1:]}")
+    return out

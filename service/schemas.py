@@ -1,0 +1,247 @@
+"""Request and response bodies of the HTTP API (version 1), with OpenAPI examples.
+
+Requests are strict: unknown fields are rejected, numbers must be finite JSON numbers
+(strings are not coerced), sizes and horizons are bounded. Sizes that depend on the cell
+(``q`` has one value per joint, ``features`` one entry per target point) are checked by
+the session, which knows the cell.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+MAX_DOF = 32
+MAX_POINTS = 64
+
+_EXAMPLE_Q = [1.5708, 0.3491, 1.0472, 0.0, 1.3963, -0.7854]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class MpcOverrides(_Strict):
+    """Overrides of the cell's ``[mpc]`` parameters for this session (bounded so one solve stays cheap)."""
+
+    Np: int | None = Field(None, ge=2, le=30, description="prediction horizon (steps)")
+    Nc: int | None = Field(None, ge=1, le=5, description="control horizon (steps), <= Np")
+    Q: Finite | None = Field(None, gt=0.0, le=1e9, description="image error weight")
+    W: Finite | None = Field(None, gt=0.0, le=1e12, description="joint velocity weight")
+    fov_margin_px: Finite | None = Field(None, ge=0.0, le=200.0, description="keep features this far inside the image [px]")
+    solver: Literal["sqp", "slsqp"] | None = Field(None, description="MPC solver")
+    max_iter: int | None = Field(None, ge=1, le=50, description="SQP iterations per solve")
+
+    def overrides(self) -> dict[str, Any]:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
+class SessionCreate(_Strict):
+    """Create a servo session."""
+
+    cell: str | dict[str, Any] = Field(
+        description="a bundled cell's name (paper-experiment, paper-simulation) or a whole cell object (the TOML schema as JSON; "
+        "robot.urdf must name a bundled robot)"
+    )
+    roadmap: str | None = Field(None, min_length=1, max_length=200, description="id of a loaded roadmap (GET /v1/roadmaps) built for this cell")
+    q0: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | None = Field(
+        None, description="where the robot is now [rad]; the goal configuration is chosen near it (default: the cell's start)"
+    )
+    mpc: MpcOverrides | None = None
+    controller: Literal["mpc"] = Field("mpc", description="the controller: only the DCC-certified MPC is served")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {"cell": "paper-experiment"},
+                {"cell": "paper-experiment", "roadmap": "paper-experiment-2000", "q0": _EXAMPLE_Q, "mpc": {"Np": 10, "Nc": 1, "W": 10000}},
+            ]
+        },
+    )
+
+
+class SessionCreated(BaseModel):
+    id: str
+    cell: str
+    cell_hash: str
+    dof: int
+    n_points: int
+    dt: float = Field(description="control period the commands are computed for [s]")
+    roadmap: str | None
+    goal_q: list[float] | None = Field(description="goal configuration from the desired camera pose, if IK found one")
+    recording: bool
+    watchdog_s: float
+    mpc: dict[str, Any]
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "id": "3f2a9c41d07b6e18",
+                    "cell": "paper-experiment",
+                    "cell_hash": "9b1c...",
+                    "dof": 6,
+                    "n_points": 10,
+                    "dt": 0.1,
+                    "roadmap": None,
+                    "goal_q": _EXAMPLE_Q,
+                    "recording": True,
+                    "watchdog_s": 5.0,
+                    "mpc": {"Np": 10, "Nc": 1, "dt": 0.1, "Q": 1.0, "W": 10000.0, "fov_margin_px": 10.0, "solver": "sqp"},
+                }
+            ]
+        }
+    )
+
+
+class StepRequest(_Strict):
+    """One servo step: the measurement."""
+
+    q: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] = Field(description="measured joints [rad], one per joint")
+    features: Annotated[list[Pixel | None], Field(min_length=1, max_length=MAX_POINTS)] = Field(
+        description="measured pixels, one [u, v] per target point in the cell's order; null for a point not tracked"
+    )
+    t: Finite = Field(description="time of the measurement [s]")
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={
+            "examples": [
+                {
+                    "q": _EXAMPLE_Q,
+                    "features": [[412.3, 300.1], [455.0, 310.2], None, [470.9, 351.0], [430.2, 360.7], [401.0, 333.3], [444.4, 320.0], [460.1, 340.2], [420.0, 345.5], [437.7, 333.9]],
+                    "t": 12.3,
+                }
+            ]
+        },
+    )
+
+
+class Region(BaseModel):
+    lo: list[float]
+    hi: list[float]
+    source: str = Field(description="roadmap, clearance, bisection or certified-path")
+
+
+class Prediction(BaseModel):
+    q: list[list[float]] = Field(description="(Np, dof) predicted joints, the measured q first")
+    features: list[list[list[float | None]]] = Field(description="(Np, n, 2) predicted (disturbance-corrected) pixels")
+
+
+class StepResponse(BaseModel):
+    """The command, or a stop (qdot = 0) with a machine-readable reason."""
+
+    step: int = Field(description="index of this step in the session, from 0")
+    status: Literal["moving", "converged", "stopped"]
+    reason: str = Field(description="why stopped (lost_features, infeasible, not_certified, no_region, out_of_limits, halted, converged) or why shortened (shortened_to_certified); empty otherwise")
+    detail: str = Field(description="a sentence for people")
+    qdot: list[float] = Field(description="joint velocities [rad/s] to hold for dt")
+    q_ref: list[float] = Field(description="q + dt·qdot: the reference for the joint loop [rad]")
+    error_px: float | None = Field(description="mean pixel error of the tracked features")
+    region: Region | None = Field(description="the certified box the commanded motion stays in")
+    prediction: Prediction | None
+    certified_fraction: float
+    timings_ms: dict[str, float]
+
+    model_config = ConfigDict(
+        json_schema_extra={
+            "examples": [
+                {
+                    "step": 41,
+                    "status": "moving",
+                    "reason": "",
+                    "detail": "",
+                    "qdot": [0.0021, -0.0105, 0.0087, 0.0, 0.0043, 0.0011],
+                    "q_ref": _EXAMPLE_Q,
+                    "error_px": 37.2,
+                    "region": {"lo": [1.4, 0.2, 0.9, -0.1, 1.2, -0.9], "hi": [1.7, 0.5, 1.2, 0.1, 1.5, -0.6], "source": "certified-path"},
+                    "prediction": None,
+                    "certified_fraction": 1.0,
+                    "timings_ms": {"solve_free_ms": 1.4, "dcc_ms": 0.3, "total_ms": 1.9, "service_ms": 2.1},
+                },
+                {
+                    "step": 7,
+                    "status": "stopped",
+                    "reason": "halted",
+                    "detail": "no step for 6.1 s (watchdog 5 s): the session is halted; stop the robot and create a new session",
+                    "qdot": [0, 0, 0, 0, 0, 0],
+                    "q_ref": _EXAMPLE_Q,
+                    "error_px": None,
+                    "region": None,
+                    "prediction": None,
+                    "certified_fraction": 0.0,
+                    "timings_ms": {"service_ms": 0.05},
+                },
+            ]
+        }
+    )
+
+
+class LastStep(BaseModel):
+    step: int
+    t: float
+    status: str
+    reason: str
+    error_px: float | None
+
+
+class SessionState(BaseModel):
+    id: str
+    state: Literal["active", "halted"] = Field(description="active, or halted by the watchdog (every step then answers halted)")
+    cell: str
+    cell_hash: str
+    roadmap: str | None
+    dof: int
+    n_points: int
+    dt: float
+    lower: list[float]
+    upper: list[float]
+    velocity_limit: list[float]
+    desired_features: list[list[float]]
+    goal_q: list[float] | None
+    q0: list[float]
+    steps: int
+    created_at: float = Field(description="UNIX time")
+    idle_s: float = Field(description="seconds since the last step (or creation)")
+    last: LastStep | None
+    halted_detail: str | None
+    recording: bool
+    mpc: dict[str, Any]
+
+
+class RoadmapInfo(BaseModel):
+    id: str
+    cell: str | None
+    cell_hash: str | None
+    dof: int
+    milestones: int
+    edges: int
+    boxes: int
+    created: Any = None
+    code_version: str | None = None
+
+
+class RoadmapList(BaseModel):
+    roadmaps: list[RoadmapInfo]
+    skipped: list[dict[str, str]] = Field(description="files in the roadmap directory that were not loaded, and why")
+
+
+class ErrorBody(BaseModel):
+    """Every 4xx/5xx answer."""
+
+    error: str = Field(description="machine-readable kind: unauthorized, not_found, validation, conflict, too_many_sessions, too_large, ...")
+    message: str = Field(description="what is wrong and what to do")
+    detail: list[dict[str, Any]] | None = None
+
+    model_config = ConfigDict(json_schema_extra={"examples": [{"error": "validation", "message": "q: expected 6 joint values (one per joint, rad), got 5"}]})
+
+
+class Health(BaseModel):
+    status: Literal["ok"]
+    version: str
+    sessions: int
+    roadmaps: int

@@ -1,0 +1,119 @@
+"""Service settings: plain environment variables, overridable by ``servoplan serve`` options.
+
+| variable | default | meaning |
+| --- | --- | --- |
+| ``SERVOPLAN_TOKEN`` | unset | bearer token every ``/v1`` route requires; without it the service binds loopback only |
+| ``SERVOPLAN_HOST`` | ``127.0.0.1`` | address to bind |
+| ``SERVOPLAN_PORT`` | ``8000`` | port |
+| ``SERVOPLAN_ROADMAPS`` | unset | directory whose ``*.npz`` roadmaps are loaded at start-up |
+| ``SERVOPLAN_RECORDINGS`` | unset | directory for ``<session-id>.rrd`` recordings (unset: no recording) |
+| ``SERVOPLAN_MAX_SESSIONS`` | ``16`` | live sessions at once (more: 429) |
+| ``SERVOPLAN_WATCHDOG_S`` | ``5`` | a session not stepped for this long is halted |
+| ``SERVOPLAN_BODY_LIMIT`` | ``262144`` | largest request body in bytes (more: 413) |
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+TOKEN_ENV = "SERVOPLAN_TOKEN"
+
+
+class SettingsError(ValueError):
+    """An environment variable or option that cannot be used."""
+
+
+@dataclass(frozen=True)
+class Settings:
+    token: str | None = None
+    host: str = "127.0.0.1"
+    port: int = 8000
+    roadmaps_dir: Path | None = None
+    recordings_dir: Path | None = None
+    max_sessions: int = 16
+    watchdog_s: float = 5.0
+    body_limit: int = 256 * 1024
+    q_tolerance: float = 0.05  # rad beyond the joint limits a measured q may be before it is rejected (422)
+    lock_timeout_s: float = 5.0  # a step waits this long for the session's previous step (then 409)
+    halted_ttl_s: float = 3600.0  # halted sessions nobody deletes are forgotten after this long
+    ended_kept: int = 1000  # how many ended sessions' recordings stay downloadable by id
+    sweep_interval_s: float | None = None  # watchdog scan period; default min(1, watchdog_s / 4)
+
+    def __post_init__(self) -> None:
+        if self.token is not None and not self.token.strip():
+            object.__setattr__(self, "token", None)
+        if not 0 < self.port < 65536:
+            raise SettingsError(f"port must be in 1..65535, got {self.port}")
+        if self.max_sessions < 1:
+            raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
+        if not self.watchdog_s > 0:
+            raise SettingsError(f"watchdog_s must be > 0, got {self.watchdog_s}")
+        if self.body_limit < 1024:
+            raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
+        for name in ("roadmaps_dir", "recordings_dir"):
+            v = getattr(self, name)
+            if v is not None and not isinstance(v, Path):
+                object.__setattr__(self, name, Path(v))
+
+    @property
+    def sweep_s(self) -> float:
+        return self.sweep_interval_s if self.sweep_interval_s else min(1.0, self.watchdog_s / 4)
+
+    @classmethod
+    def from_env(cls, env: dict[str, str] | None = None, token_env: str = TOKEN_ENV, **overrides: Any) -> Settings:
+        """Settings from the environment (``env`` defaults to ``os.environ``); ``overrides``
+        that are not None win."""
+        env = os.environ if env is None else env
+        vals: dict[str, Any] = {}
+
+        def num(name: str, conv: type) -> Any:
+            raw = env.get(name)
+            if raw is None or raw == "":
+                return None
+            try:
+                return conv(raw)
+            except ValueError:
+                raise SettingsError(f"{name}={raw!r} is not a valid {conv.__name__}") from None
+
+        vals["token"] = env.get(token_env) or None
+        vals["host"] = env.get("SERVOPLAN_HOST") or None
+        vals["port"] = num("SERVOPLAN_PORT", int)
+        vals["roadmaps_dir"] = Path(env["SERVOPLAN_ROADMAPS"]) if env.get("SERVOPLAN_ROADMAPS") else None
+        vals["recordings_dir"] = Path(env["SERVOPLAN_RECORDINGS"]) if env.get("SERVOPLAN_RECORDINGS") else None
+        vals["max_sessions"] = num("SERVOPLAN_MAX_SESSIONS", int)
+        vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
+        vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
+        vals.update({k: v for k, v in overrides.items() if v is not None})
+        known = {f.name for f in fields(cls)}
+        unknown = set(vals) - known
+        if unknown:
+            raise SettingsError(f"unknown settings: {', '.join(sorted(unknown))}")
+        return cls(**{k: v for k, v in vals.items() if v is not None})
+
+    def with_(self, **changes: Any) -> Settings:
+        return replace(self, **changes)
+
+
+def is_loopback(host: str) -> bool:
+    """True for localhost and loopback addresses (127.0.0.0/8, ::1)."""
+    h = host.strip().strip("[]").lower()
+    if h == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(h).is_loopback
+    except ValueError:
+        return False  # a host name other than localhost: could resolve to anything
+
+
+def check_bind(host: str, token: str | None) -> None:
+    """Raise SettingsError when ``host`` is not loopback and there is no token."""
+    if not token and not is_loopback(host):
+        raise SettingsError(
+            f"refusing to bind {host!r} without a token: set {TOKEN_ENV} (a long random string; clients send "
+            f"'Authorization: Bearer <token>'), e.g. `docker run -e {TOKEN_ENV}=$(openssl rand -hex 32) ...`, "
+            "or bind 127.0.0.1"
+        )

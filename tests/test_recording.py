@@ -1,0 +1,150 @@
+"""Recordings read back with rerun's own tools: entities, one entry per step, crash safety, isolation."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from clients.plant import Plant
+from clients.replay import rerun_executable, start_viewer, stop_viewer, wait_for_port
+from clients.sim import run_episode
+from controller.mpc_servo import MpcServo
+from controller.task import ServoTask
+from planner.cell import load_cell
+from service.recording import SessionRecorder, snapshot
+
+CHUNK = re.compile(r"with (\d+) rows .* - (/\S+) - data columns")
+os.environ.setdefault("RERUN_ANALYTICS", "0")
+
+
+def rows_per_entity(path: Path) -> tuple[dict[str, int], set[str]]:
+    """Rows per entity path and the recording ids, from ``rerun rrd print``."""
+    out = subprocess.run([rerun_executable(), "rrd", "print", str(path)], capture_output=True, text=True, check=True).stdout
+    rows: dict[str, int] = defaultdict(int)
+    for m in CHUNK.finditer(out):
+        rows[m.group(2)] += int(m.group(1))
+    ids = set(re.findall(r'Recording,\s*"servoplan",\s*"([^"]+)"', out))
+    return rows, ids
+
+
+def verify(path: Path) -> None:
+    r = subprocess.run([rerun_executable(), "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.fixture(scope="module")
+def task() -> ServoTask:
+    return ServoTask.from_cell(load_cell("paper-experiment"))
+
+
+def record(task: ServoTask, path: Path, session_id: str, steps: int) -> SessionRecorder:
+    rec = SessionRecorder(path, task, session_id)
+    plant = Plant.from_cell(task.cell, world=task.world)
+    last: dict[str, np.ndarray] = {}
+
+    def on_step(k, r, p):  # noqa: ANN001, ANN202
+        rec.log_step(k, last["t"], last["q"], last["f"], r)
+
+    class Recording(MpcServo):
+        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+            last.update(q=q, f=features, t=t)
+            return super().step(q, features, t)
+
+    run_episode(Recording(task), plant, max_steps=steps, on_step=on_step)
+    return rec
+
+
+def test_recording_contents(task: ServoTask, tmp_path: Path) -> None:
+    path = tmp_path / "a.rrd"
+    rec = record(task, path, "session-a", 30)
+    rec.close()
+    verify(path)
+    rows, ids = rows_per_entity(path)
+    assert ids == {"session-a"}
+    expected = ["/image/bounds", "/image/desired", "/image/features", "/image/prediction", "/world/obstacles", "/world/target",
+                "/world/robot", "/world/camera", "/world/camera/image", "/world/prediction", "/series/servo/error_px",
+                "/series/servo/cost", "/series/servo/solve_ms", "/series/servo/clearance_m", "/series/servo/iterations", "/log"]
+    expected += [f"/series/joints/q{j}" for j in range(1, 7)] + [f"/series/velocity/qd{j}" for j in range(1, 7)]
+    missing = [e for e in expected if e not in rows]
+    assert not missing, missing
+    steps = 31  # 30 commands executed plus the final measurement's step
+    for series in ("/series/servo/error_px", "/series/joints/q1", "/series/velocity/qd6", "/world/robot", "/image/features"):
+        assert rows[series] == steps, (series, rows[series])
+
+
+def test_killed_writer_leaves_a_readable_file(tmp_path: Path) -> None:
+    path = tmp_path / "killed.rrd"
+    script = f"""
+import sys, time
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_recording import record
+from controller.task import ServoTask
+from planner.cell import load_cell
+task = ServoTask.from_cell(load_cell("paper-experiment"))
+print("ready", flush=True)
+record(task, __import__("pathlib").Path({str(path)!r}), "killed", 100000)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(4.0)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    rows, _ = rows_per_entity(path)  # readable as it is (no footer: the writer died)
+    assert rows["/series/servo/error_px"] > 10
+    fixed = snapshot(path, tmp_path / "snapshot.rrd")
+    verify(fixed)
+    assert rows_per_entity(fixed)[0]["/series/servo/error_px"] == rows["/series/servo/error_px"]
+
+
+def test_concurrent_recordings_do_not_mix(task: ServoTask, tmp_path: Path) -> None:
+    paths = {sid: tmp_path / f"{sid}.rrd" for sid in ("left", "right")}
+    lengths = {"left": 12, "right": 20}
+    recs: dict[str, SessionRecorder] = {}
+
+    def go(sid: str) -> None:
+        recs[sid] = record(task, paths[sid], sid, lengths[sid])
+
+    threads = [threading.Thread(target=go, args=(sid,)) for sid in paths]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for sid, rec in recs.items():
+        rec.close()
+        verify(paths[sid])
+        rows, ids = rows_per_entity(paths[sid])
+        assert ids == {sid}
+        assert rows["/series/servo/error_px"] == lengths[sid] + 1
+
+
+def test_web_replay_serves_on_loopback(task: ServoTask, tmp_path: Path) -> None:
+    path = tmp_path / "web.rrd"
+    record(task, path, "web", 5).close()
+    import socket
+
+    ports = []
+    for _ in range(2):
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(s.getsockname()[1])
+    proc = start_viewer(path, web=True, web_port=ports[0], grpc_port=ports[1])
+    try:
+        assert wait_for_port(ports[0]), "web viewer did not start"
+        with urllib.request.urlopen(f"http://127.0.0.1:{ports[0]}/", timeout=5) as r:
+            assert r.status == 200
+        out = subprocess.run(["ss", "-ltn"], capture_output=True, text=True).stdout
+        listening = [line for line in out.splitlines() if f":{ports[0]} " in line]
+        assert listening and all("127.0.0.1" in line for line in listening)
+    finally:
+        stop_viewer(proc)
