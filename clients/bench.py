@@ -720,3 +720,7 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
         console.print(f"wrote {json_out}")
     return 1 if failed else 0
 
+
+
+# Sections that live in their own modules register themselves on import.
+import clients.bench_servo  # noqa: E402,F401
