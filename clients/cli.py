@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated, Optional
@@ -58,6 +59,7 @@ def roadmap_info(
     file: Annotated[Path, typer.Argument(help="roadmap file (.npz)")],
     cell: Annotated[Optional[str], typer.Option(help="also check that the roadmap matches this cell")] = None,
     as_json: Annotated[bool, typer.Option("--json", help="print JSON instead of a table")] = False,
+    rerun_out: Annotated[Optional[Path], typer.Option("--rerun", help="also write the milestones as tool positions in 3-D with the obstacles (.rrd)")] = None,
 ) -> None:
     """What a roadmap holds."""
     from planner.roadmap import Roadmap, RoadmapError
@@ -66,6 +68,16 @@ def roadmap_info(
         rm = Roadmap.load(file, _load_cell(cell) if cell else None)
     except RoadmapError as exc:
         _fail(str(exc))
+    if rerun_out is not None:
+        from clients.roadmap_view import write_roadmap_recording
+
+        target_cell = _load_cell(cell or str(rm.meta.get("cell")))
+        try:
+            rm.check_cell(target_cell, file)
+        except RoadmapError as exc:
+            _fail(f"{exc}; pass --cell with the cell it was built for")
+        write_roadmap_recording(rm, target_cell, rerun_out)
+        err.print(f"wrote {rerun_out}: open it with `servoplan replay {rerun_out}`")
     if as_json:
         print(json.dumps(rm.summary(), indent=2))
     else:
@@ -135,6 +147,88 @@ def bench(
     from clients.bench import run_bench
 
     raise typer.Exit(run_bench(console, quick=quick, json_out=json_out, only=only.split(",") if only else None))
+
+
+@app.command()
+def replay(
+    file: Annotated[Path, typer.Argument(help="a session recording (.rrd)")],
+    web: Annotated[bool, typer.Option(help="serve the web viewer on 127.0.0.1 instead of opening the native viewer")] = False,
+    web_port: Annotated[int, typer.Option(min=1, max=65535, help="HTTP port of the web viewer")] = 9090,
+    grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port the web viewer reads from")] = 9876,
+) -> None:
+    """Open a recording in the rerun viewer (native, or --web on 127.0.0.1)."""
+    from clients.replay import check_recording, start_viewer, stop_viewer, wait_for_port, web_url
+
+    if not file.is_file():
+        _fail(f"{file}: no such recording")
+    problem = check_recording(file)
+    if problem and "footer" not in problem:
+        _fail(f"{file}: not a readable rerun recording: {problem}")
+    if not web and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
+        _fail("no display for the native viewer; use --web to serve the web viewer on 127.0.0.1")
+    proc = start_viewer(file, web, web_port, grpc_port)
+    try:
+        if web:
+            if not wait_for_port(web_port):
+                _fail(f"the web viewer did not start on 127.0.0.1:{web_port}")
+            console.print(f"web viewer: {web_url(web_port, grpc_port)}  (Ctrl-C to stop)")
+        proc.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop_viewer(proc)
+
+
+@app.command()
+def campaign(
+    cell: Annotated[str, typer.Argument(help="bundled cell name or a cell TOML file")],
+    episodes: Annotated[int, typer.Option(min=1, max=10_000, help="randomized episodes")] = 20,
+    seed: Annotated[int, typer.Option(help="campaign seed: same seed, same episodes")] = 0,
+    controllers: Annotated[str, typer.Option(help="comma-separated: mpc, mpc-roadmap, ibvs")] = "mpc,mpc-roadmap,ibvs",
+    out: Annotated[Optional[Path], typer.Option(help="directory for episodes.csv, summary.json and campaign.png")] = None,
+    json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, help="processes (default: one per core)")] = None,
+    milestones: Annotated[int, typer.Option(min=50, help="roadmap size for mpc-roadmap (built once, cached)")] = 1000,
+) -> None:
+    """Randomized episodes, MPC and IBVS side by side: success, clearance, violations."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from clients.campaign import CONTROLLERS, run_campaign
+    from clients.sim import json_safe
+
+    c = _load_cell(cell)
+    names = [x.strip() for x in controllers.split(",") if x.strip()]
+    bad = [x for x in names if x not in CONTROLLERS]
+    if bad or not names:
+        _fail(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    roadmap_path = None
+    if "mpc-roadmap" in names:
+        from clients.demo import cached_roadmap
+
+        _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err)
+        err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
+    with Progress(TextColumn("[bold]campaign[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
+        task = bar.add_task(c.name, total=episodes * len(names))
+        result = run_campaign(c, episodes, seed, names, out, roadmap_path, workers=workers, progress=lambda done, total: bar.update(task, completed=done))
+    summary = result["summary"]
+    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}")
+    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "median steps", "median time", "median final error"):
+        table.add_column(col)
+    for name, s in summary["controllers"].items():
+        v = s["violations"]
+        clear = "n/a" if s["min_clearance_m"] is None else f"{s['min_clearance_m'] * 1000:.1f} mm"
+        table.add_row(
+            name, f"{s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %)", f"{v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']}", clear,
+            "–" if s["median_steps_to_converge"] is None else f"{s['median_steps_to_converge']:.0f}",
+            "–" if s["median_time_to_converge_s"] is None else f"{s['median_time_to_converge_s']:.1f} s",
+            "–" if s["median_final_error_px"] is None else f"{s['median_final_error_px']:.2f} px",
+        )
+    console.print(table)
+    if out is not None:
+        console.print(f"wrote {out}/episodes.csv, summary.json, campaign.png")
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n")
 
 
 def main() -> None:  # pragma: no cover

@@ -1,0 +1,234 @@
+"""``servoplan campaign``: randomized episodes, the same for every controller.
+
+Each episode draws, from the campaign seed and its index:
+
+- a start configuration near the cell's, collision-free with every actual feature in view;
+- the controller's estimate of the target pose: the actual pose moved by up to ±3 cm per
+  axis and turned by up to 15° about a random axis;
+- the controller's camera: the real one with focal length off by up to ±5 % and the
+  principal point off by up to ±10 px;
+- pixel noise (0.3 px) and occasional feature dropout (1 % per point and frame).
+
+Every controller runs the same episodes (``mpc``: online DCC; ``mpc-roadmap``: with the
+cell's roadmap and its corridor; ``ibvs``: the baseline). Ground truth comes from the
+simulated plant: convergence, steps, final error, smallest clearance (dense FCL) and
+violation counts. Episodes run in parallel, one process per core.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from planner.cell import Cell, CameraSpec, Pose
+
+CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
+
+
+@dataclass(frozen=True)
+class Episode:
+    index: int
+    q0: tuple[float, ...]
+    estimate: Pose
+    camera: CameraSpec
+    seed: int
+
+
+def _pose_string(R: np.ndarray) -> str:
+    x, y, z = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    return f"Rx({x:.6f}) Ry({y:.6f}) Rz({z:.6f})"
+
+
+def draw_episodes(cell: Cell, n: int, seed: int, world: Any) -> list[Episode]:
+    from controller.camera import Camera
+    from controller.image_model import ImageModel
+    from planner.transforms import inv_transform
+
+    robot = world.robot
+    actual = cell.target.actual or cell.target.estimate
+    bTo = actual.matrix()
+    real_cam = cell.actual_camera or cell.camera
+    real_model = ImageModel(robot, Camera.from_config(real_cam), inv_transform(real_cam.mount.matrix()), bTo, cell.target.points)
+    umin, umax, vmin, vmax = real_cam.bounds
+    out = []
+    for i in range(n):
+        rng = np.random.default_rng([seed, i])
+        for _ in range(2000):
+            q = np.clip(cell.q0 + rng.normal(0.0, 0.12, robot.dof), robot.lower, robot.upper)
+            uv = real_model.features(q)
+            m = 25.0
+            if (np.all((uv[:, 0] > umin + m) & (uv[:, 0] < umax - m) & (uv[:, 1] > vmin + m) & (uv[:, 1] < vmax - m))
+                    and np.all(real_model.depths(q) > 0.05) and world.distance(q) > cell.collision.margin + 0.01):
+                break
+        else:
+            raise RuntimeError(f"episode {i}: no start configuration with the target in view")
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        angle = np.radians(rng.uniform(0.0, 15.0))
+        R = bTo[:3, :3] @ Rotation.from_rotvec(axis * angle).as_matrix()
+        estimate = Pose(xyz=(bTo[:3, 3] + rng.uniform(-0.03, 0.03, 3)).tolist(), rot=_pose_string(R))
+        camera = real_cam.model_copy(update={
+            "f": real_cam.f * (1.0 + rng.uniform(-0.05, 0.05)),
+            "u0": real_cam.u0 + rng.uniform(-10.0, 10.0),
+            "v0": real_cam.v0 + rng.uniform(-10.0, 10.0),
+            "mount": cell.camera.mount,
+        })
+        out.append(Episode(i, tuple(q.tolist()), estimate, camera, int(rng.integers(0, 2**31))))
+    return out
+
+
+# ------------------------------------------------------------------ workers
+_W: dict[str, Any] = {}
+
+
+def _init(cell_source: str, roadmap_path: str | None) -> None:
+    from planner.cell import load_cell
+    from planner.collision import CollisionWorld
+    from planner.roadmap import Roadmap
+
+    cell = load_cell(cell_source)
+    _W["cell"] = cell
+    _W["world"] = CollisionWorld.from_cell(cell)
+    _W["roadmap"] = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+
+
+def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float) -> dict[str, Any]:
+    from clients.plant import Plant
+    from clients.sim import run_episode
+    from controller.ibvs import IbvsController
+    from controller.mpc_servo import MpcServo
+    from controller.task import ServoTask
+    from planner.dcc import Dcc
+    from planner.ik import goal_configuration
+    from planner.regions import Regions
+
+    cell: Cell = _W["cell"]
+    world = _W["world"]
+    target = cell.target.model_copy(update={"estimate": ep.estimate, "actual": cell.target.actual or cell.target.estimate})
+    believed = cell.model_copy(update={"camera": ep.camera, "target": target, "actual_camera": cell.actual_camera or cell.camera})
+    task = ServoTask.from_cell(believed, world)
+    if controller == "ibvs":
+        ctrl: Any = IbvsController(task)
+    else:
+        roadmap = _W["roadmap"] if controller == "mpc-roadmap" else None
+        goal = None
+        if roadmap is not None:
+            try:
+                goal = goal_configuration(believed, robot=world.robot, world=world, prefer=np.array(ep.q0)).q
+            except ValueError:
+                goal = None
+        ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap), goal_q=goal)
+    plant = Plant.from_cell(believed, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
+    res = run_episode(ctrl, plant, max_steps=max_steps)
+    res.pop("history", None)
+    v = res["violations"]
+    res.update(episode=ep.index, controller=controller, success=bool(res["converged"] and not any(v.values())))
+    return res
+
+
+# ------------------------------------------------------------------ campaign
+def run_campaign(
+    cell: Cell,
+    episodes: int,
+    seed: int,
+    controllers: list[str],
+    out_dir: Path | None,
+    roadmap_path: Path | None,
+    workers: int | None = None,
+    max_steps: int = 2000,
+    noise_px: float = 0.3,
+    dropout: float = 0.01,
+    progress: Any = None,
+) -> dict[str, Any]:
+    from planner.collision import CollisionWorld
+
+    unknown = [c for c in controllers if c not in CONTROLLERS]
+    if unknown:
+        raise ValueError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLERS)}")
+    world = CollisionWorld.from_cell(cell)
+    eps = draw_episodes(cell, episodes, seed, world)
+    source = cell.source or cell.name
+    workers = workers or max(1, os.cpu_count() or 1)
+    rows: list[dict[str, Any]] = []
+    jobs = [(ep, c) for ep in eps for c in controllers]
+    with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(source, str(roadmap_path) if roadmap_path else None)) as pool:
+        futures = [pool.submit(run_one, ep, c, max_steps, noise_px, dropout) for ep, c in jobs]
+        for fut in as_completed(futures):
+            rows.append(fut.result())
+            if progress is not None:
+                progress(len(rows), len(jobs))
+    rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
+    summary = summarize(rows, controllers)
+    summary.update(cell=cell.name, episodes=episodes, seed=seed)
+    if out_dir is not None:
+        write_outputs(rows, summary, out_dir)
+    return {"summary": summary, "rows": rows}
+
+
+def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {"controllers": {}}
+    for c in controllers:
+        mine = [r for r in rows if r["controller"] == c]
+        ok = [r for r in mine if r["success"]]
+        viol = {k: int(sum(r["violations"][k] for r in mine)) for k in ("joint", "velocity", "fov", "collision")}
+        clear = [r["min_clearance_m"] for r in mine if r["min_clearance_m"] is not None and math.isfinite(r["min_clearance_m"])]
+        out["controllers"][c] = {
+            "episodes": len(mine),
+            "successes": len(ok),
+            "success_rate": len(ok) / max(len(mine), 1),
+            "episodes_with_violations": sum(1 for r in mine if any(r["violations"].values())),
+            "violations": viol,
+            "min_clearance_m": min(clear) if clear else None,
+            "median_steps_to_converge": float(np.median([r["steps"] for r in ok])) if ok else None,
+            "median_time_to_converge_s": float(np.median([r["time_s"] for r in ok])) if ok else None,
+            "median_final_error_px": float(np.median([r["final_error_px"] for r in mine])) if mine else None,
+            "reasons": {k: sum(1 for r in mine if r["reason"] == k) for k in sorted({r["reason"] for r in mine})},
+        }
+    return out
+
+
+def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: Path) -> None:
+    import json
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from clients.sim import json_safe
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    fields = ["episode", "controller", "success", "converged", "reason", "steps", "time_s", "final_error_px", "min_clearance_m",
+              "joint", "velocity", "fov", "collision"]
+    with open(out_dir / "episodes.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({**{k: r.get(k) for k in fields[:9]}, **r["violations"]})
+    (out_dir / "summary.json").write_text(json.dumps(json_safe(summary), indent=2) + "\n")
+    names = list(summary["controllers"])
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
+    rates = [summary["controllers"][c]["success_rate"] * 100 for c in names]
+    a1.bar(names, rates, color=["tab:blue", "tab:green", "tab:red"][: len(names)])
+    a1.set_ylabel("success [%] (converged, no violation)")
+    a1.set_ylim(0, 100)
+    for c in names:
+        vals = [r["min_clearance_m"] * 1000 for r in rows if r["controller"] == c and r["min_clearance_m"] is not None and math.isfinite(r["min_clearance_m"])]
+        if vals:
+            a2.hist(vals, bins=20, alpha=0.5, label=c)
+    a2.axvline(0, color="r", ls="--")
+    a2.set_xlabel("smallest clearance along the executed motion [mm]")
+    a2.set_ylabel("episodes")
+    a2.legend()
+    fig.suptitle(f"campaign {summary.get('cell', '')}: {summary.get('episodes', '')} episodes, seed {summary.get('seed', '')}")
+    fig.tight_layout()
+    fig.savefig(out_dir / "campaign.png", dpi=110)
+    plt.close(fig)
