@@ -63,8 +63,11 @@ class BoxIndex:
             return self._empty
         c = ((q - self.origin) * self.scale).astype(np.int64)
         np.clip(c, 0, self._top, out=c)
-        rows = self._bits[self._joints, c]
-        acc = np.bitwise_and.reduce(rows, axis=0)
+        bits = self._bits
+        idx = c.tolist()
+        acc = bits[0, idx[0]] & bits[1, idx[1]]
+        for d in range(2, len(idx)):
+            np.bitwise_and(acc, bits[d, idx[d]], out=acc)
         nz = np.flatnonzero(acc)
         if len(nz) == 0:
             return self._empty
