@@ -724,3 +724,4 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
 
 # Sections that live in their own modules register themselves on import.
 import clients.bench_servo  # noqa: E402,F401
+import clients.bench_service  # noqa: E402,F401
