@@ -111,12 +111,20 @@ def sim(
     tracking: Annotated[str, typer.Option(help="ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID)")] = "ideal",
     delay: Annotated[int, typer.Option(min=0, help="camera frames of delay")] = 0,
     dropout: Annotated[float, typer.Option(min=0.0, max=1.0, help="probability a point is lost in a frame")] = 0.0,
+    token: Annotated[Optional[str], typer.Option(help="bearer token for --url (default: $SERVOPLAN_TOKEN)")] = None,
+    roadmap: Annotated[Optional[str], typer.Option(help="with --url: roadmap id on the service; default: one loaded for this cell, if any; 'none' for none")] = None,
 ) -> None:
     """A simulated cell controller: the actual camera and target, ground truth, a summary; exit 0 only when converged with zero violations."""
-    if url is not None:
-        _fail("--url: not implemented yet: the service is in a later issue")
+    import os
+
     if controller not in ("mpc", "ibvs"):
         _fail(f"--controller must be mpc or ibvs, got {controller!r}")
+    if url is None and (token is not None or roadmap is not None):
+        _fail("--token and --roadmap only make sense with --url")
+    if url is not None and controller != "mpc":
+        _fail("--controller ibvs: the service serves only the DCC-certified MPC controller; run IBVS in-process (no --url)")
+    if url is not None and token is None:
+        token = os.environ.get("SERVOPLAN_TOKEN") or None
     if tracking not in ("ideal", "pid"):
         _fail(f"--tracking must be ideal or pid, got {tracking!r}")
     from clients.sim import sim_command
@@ -133,8 +141,42 @@ def sim(
             tracking=tracking,
             delay_steps=delay,
             dropout=dropout,
+            url=url,
+            token=token,
+            roadmap=roadmap,
         )
     )
+
+
+@app.command()
+def serve(
+    host: Annotated[Optional[str], typer.Option(help="address to bind (default $SERVOPLAN_HOST or 127.0.0.1); non-loopback needs a token")] = None,
+    port: Annotated[Optional[int], typer.Option(min=1, max=65535, help="port (default $SERVOPLAN_PORT or 8000)")] = None,
+    roadmaps: Annotated[Optional[Path], typer.Option(help="directory of roadmaps (*.npz) to load and serve (default $SERVOPLAN_ROADMAPS)")] = None,
+    recordings: Annotated[Optional[Path], typer.Option(help="directory for the sessions' .rrd recordings (default $SERVOPLAN_RECORDINGS; unset: no recording)")] = None,
+    token_env: Annotated[str, typer.Option(help="environment variable that holds the bearer token (never pass a token on the command line)")] = "SERVOPLAN_TOKEN",
+    max_sessions: Annotated[Optional[int], typer.Option(min=1, help="live sessions at once (default $SERVOPLAN_MAX_SESSIONS or 16)")] = None,
+    watchdog: Annotated[Optional[float], typer.Option(min=0.01, help="halt a session not stepped for this many seconds (default $SERVOPLAN_WATCHDOG_S or 5)")] = None,
+    log_level: Annotated[str, typer.Option(help="uvicorn and event log level")] = "info",
+) -> None:
+    """The servo service (uvicorn). Without a token it binds loopback only."""
+    from service.settings import Settings, SettingsError, check_bind
+
+    try:
+        settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog)
+        check_bind(settings.host, settings.token)
+    except SettingsError as exc:
+        _fail(str(exc))
+    if settings.roadmaps_dir is not None and not settings.roadmaps_dir.is_dir():
+        _fail(f"--roadmaps: {settings.roadmaps_dir} is not a directory")
+    import uvicorn
+
+    from service import logs
+    from service.app import create_app
+
+    logs.configure(log_level)
+    app_ = create_app(settings)
+    uvicorn.run(app_, host=settings.host, port=settings.port, log_level=log_level, access_log=False, timeout_graceful_shutdown=10)
 
 
 @app.command()

@@ -170,9 +170,17 @@ def sim_command(
     tracking: str = "ideal",
     delay_steps: int = 0,
     dropout: float = 0.0,
+    url: str | None = None,
+    token: str | None = None,
+    roadmap: str | None = None,
 ) -> int:
-    """``servoplan sim CELL`` in-process: 0 when converged with zero violations, 1 otherwise,
-    2 for a usage problem (bad cell, unavailable controller)."""
+    """``servoplan sim CELL``: 0 when converged with zero violations, 1 otherwise, 2 for a
+    usage problem (bad cell, unavailable controller, unreachable service).
+
+    In-process by default; with ``url`` the controller is a session of the service there
+    (``clients.client.RemoteServo``), created from the cell (by name when it is a bundled
+    one, else inline) and ``roadmap`` (default: a loaded roadmap whose cell hash matches,
+    if any; ``"none"``: no roadmap), deleted at the end; the summary adds ``session_id``."""
     from rich.table import Table
 
     from controller.task import ServoTask
@@ -183,26 +191,57 @@ def sim_command(
     except CellError as exc:
         console.print(f"[bold red]error:[/] {exc}")
         return 2
-    task = ServoTask.from_cell(cell)
-    try:
-        ctrl = make_controller(controller, task)
-    except (ControllerUnavailable, ValueError) as exc:
-        console.print(f"[bold red]error:[/] {exc}")
-        return 2
+    remote = None
+    if url is not None:
+        from clients.client import ServiceError
+
+        try:
+            ctrl = remote = remote_controller(cell, cell_name, url, token, roadmap)
+        except ServiceError as exc:
+            console.print(f"[bold red]error:[/] {exc}")
+            return 2
+    else:
+        task = ServoTask.from_cell(cell)
+        try:
+            ctrl = make_controller(controller, task)
+        except (ControllerUnavailable, ValueError) as exc:
+            console.print(f"[bold red]error:[/] {exc}")
+            return 2
     try:
         plant = Plant.from_cell(cell, noise_px=noise_px, seed=seed, tracking=tracking, delay_steps=delay_steps, dropout=dropout)
     except ValueError as exc:
         console.print(f"[bold red]error:[/] {exc}")
         return 2
     t0 = time.perf_counter()
-    res = run_episode(ctrl, plant, max_steps=max_steps)
+    if remote is not None:
+        from clients.client import ServiceError
+
+        try:
+            res = run_episode(ctrl, plant, max_steps=max_steps)
+        except ServiceError as exc:
+            console.print(f"[bold red]error:[/] the service failed the episode: {exc}")
+            remote.client.close()
+            return 2
+        finally:
+            try:
+                remote.close()
+            except ServiceError:
+                pass
+        remote.client.close()
+    else:
+        res = run_episode(ctrl, plant, max_steps=max_steps)
     wall = time.perf_counter() - t0
     summary = {k: v for k, v in res.items() if k != "history"}
     summary["cell"] = cell.name
     summary["wall_s"] = wall
+    if remote is not None:
+        summary["session_id"] = remote.session_id
+        summary["url"] = url
+        summary["roadmap"] = remote.roadmap
     ok = episode_ok(summary)
 
-    table = Table(title=f"sim {cell.name} · {summary['controller']} · tracking {tracking}", show_header=False)
+    where = f" · session {summary['session_id']} at {url}" if remote is not None else ""
+    table = Table(title=f"sim {cell.name} · {summary['controller']} · tracking {tracking}{where}", show_header=False)
     verdict = "[bold green]yes[/]" if summary["converged"] else "[bold red]no[/]"
     table.add_row("converged", f"{verdict} ({summary['reason']})")
     table.add_row("steps", f"{summary['steps']}  ({summary['time_s']:.2f} s simulated, {wall:.2f} s wall)")
@@ -224,3 +263,25 @@ def sim_command(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
     return 0 if ok else 1
+
+
+def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, roadmap: str | None = None) -> Any:
+    """A ``RemoteServo`` on the service at ``url`` for ``cell``; its session is created by
+    ``run_episode``'s ``reset()``. Raises ``ServiceError`` when the service is unreachable
+    or refuses."""
+    from clients.client import RemoteServo, ServoClient
+    from planner.cell import BUNDLED_CELLS
+
+    client = ServoClient(url, token=token)
+    try:
+        client.health()
+        if roadmap is None:
+            want = cell.content_hash()
+            roadmap = next((r["id"] for r in client.roadmaps() if r.get("cell_hash") == want), None)
+        elif roadmap.lower() == "none":
+            roadmap = None
+    except Exception:
+        client.close()
+        raise
+    payload = cell_name if cell_name in BUNDLED_CELLS else cell
+    return RemoteServo(client, payload, roadmap=roadmap, q0=cell.q0, name="mpc")

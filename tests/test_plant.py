@@ -275,7 +275,7 @@ def test_cli_sim_in_process(tmp_path) -> None:  # noqa: ANN001
     assert DESIGN_KEYS <= set(data) and set(data["violations"]) == VIOLATION_KEYS
     assert r.exit_code == (0 if episode_ok(data) else 1), r.output
     r = CliRunner().invoke(app, ["sim", "paper-experiment", "--url", "http://127.0.0.1:1"])
-    assert r.exit_code == 2 and "not implemented yet" in r.output
+    assert r.exit_code == 2 and "cannot reach" in r.output, r.output
 
 
 def test_target_pose_override_as_matrix(simulation_cell: Cell, sim_world: CollisionWorld) -> None:

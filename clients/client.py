@@ -1,0 +1,221 @@
+"""The Python client of the servoplan service, for cell controllers.
+
+    from clients.client import ServoClient
+
+    with ServoClient("http://127.0.0.1:8000", token=os.environ.get("SERVOPLAN_TOKEN")) as c:
+        sid = c.create_session("paper-experiment")
+        while True:
+            q, features, t = read_robot_and_camera()          # features: (n, 2), NaN = not tracked
+            answer = c.step(sid, q, features, t)
+            send_joint_velocities(answer["qdot"])             # zero on a stop; see answer["reason"]
+        c.delete(sid)
+
+One ``httpx.Client`` is reused, so steps go over one kept-alive connection. Every error
+answer (and a service that cannot be reached) raises ``ServiceError(status, message)``
+with the server's message; ``status`` is 0 when there was no HTTP answer at all.
+
+``RemoteServo`` makes a service session look like an in-process controller
+(``.step(q, features, t) -> StepResult``, ``.reset()``, ``.name``), so
+``clients.sim.run_episode`` drives a real session unchanged.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+from controller.step import StepResult
+
+
+class ServiceError(RuntimeError):
+    """An error answer of the service (or no answer: status 0)."""
+
+    def __init__(self, status: int, message: str, code: str | None = None, body: Any = None) -> None:
+        super().__init__(f"{status}: {message}" if status else message)
+        self.status = status
+        self.message = message
+        self.code = code
+        self.body = body
+
+
+def _pixels(features: Any) -> list[list[float] | None]:
+    """(n, 2) with NaN rows → [[u, v] | None]."""
+    out: list[list[float] | None] = []
+    for row in np.asarray(features, dtype=float).reshape(-1, 2):
+        out.append(None if not np.all(np.isfinite(row)) else [float(row[0]), float(row[1])])
+    return out
+
+
+def _cell_payload(cell: Any) -> Any:
+    """A cell name, a cell mapping, or a ``planner.cell.Cell`` (sent as its JSON)."""
+    if isinstance(cell, (str, dict)):
+        return cell
+    dump = getattr(cell, "model_dump", None)
+    if dump is None:
+        raise TypeError(f"cell must be a name, a mapping or a Cell, got {type(cell).__name__}")
+    return dump(mode="json", exclude={"source"})
+
+
+class ServoClient:
+    def __init__(self, base_url: str, token: str | None = None, timeout: float = 10.0, transport: httpx.BaseTransport | None = None) -> None:
+        headers = {"User-Agent": "servoplan-client"}
+        if token:
+            headers["Authorization"] = f"Bearer {token}"
+        self.base_url = base_url.rstrip("/")
+        self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
+
+    # --------------------------------------------------------------- plumbing
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> ServoClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _request(self, method: str, path: str, *, body: Any = None, ok: tuple[int, ...] = (200,)) -> httpx.Response:
+        kw: dict[str, Any] = {}
+        if body is not None:
+            kw["content"] = json.dumps(body, allow_nan=False).encode()
+            kw["headers"] = {"Content-Type": "application/json"}
+        try:
+            r = self._http.request(method, path, **kw)
+        except httpx.HTTPError as exc:
+            raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {type(exc).__name__}: {exc}") from None
+        if r.status_code not in ok:
+            try:
+                data = r.json()
+                message = str(data.get("message") or data.get("detail") or r.text)
+                code = data.get("error")
+            except (ValueError, AttributeError):
+                data, message, code = r.text, r.text or r.reason_phrase, None
+            raise ServiceError(r.status_code, message, code, data)
+        return r
+
+    # -------------------------------------------------------------------- API
+    def health(self) -> dict[str, Any]:
+        return self._request("GET", "/healthz").json()
+
+    def metrics(self) -> str:
+        return self._request("GET", "/metrics").text
+
+    def roadmaps(self) -> list[dict[str, Any]]:
+        return self._request("GET", "/v1/roadmaps").json()["roadmaps"]
+
+    def create_session(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None) -> str:
+        return self.create_session_full(cell, roadmap, q0, mpc)["id"]
+
+    def create_session_full(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None) -> dict[str, Any]:
+        """Like ``create_session`` but returns the whole 201 body (dof, n_points, dt, goal_q, ...)."""
+        body: dict[str, Any] = {"cell": _cell_payload(cell)}
+        if roadmap is not None:
+            body["roadmap"] = roadmap
+        if q0 is not None:
+            body["q0"] = [float(x) for x in np.asarray(q0, dtype=float).ravel()]
+        if mpc:
+            body["mpc"] = mpc
+        return self._request("POST", "/v1/sessions", body=body, ok=(201,)).json()
+
+    def step(self, session_id: str, q: Any, features: Any, t: float) -> dict[str, Any]:
+        body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
+        return self._request("POST", f"/v1/sessions/{session_id}/step", body=body).json()
+
+    def state(self, session_id: str) -> dict[str, Any]:
+        return self._request("GET", f"/v1/sessions/{session_id}").json()
+
+    def delete(self, session_id: str) -> dict[str, Any]:
+        return self._request("DELETE", f"/v1/sessions/{session_id}").json()
+
+    def recording(self, session_id: str, path: str | Path) -> Path:
+        """Download the session's .rrd to ``path``."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with self._http.stream("GET", f"/v1/sessions/{session_id}/recording") as r:
+                if r.status_code != 200:
+                    r.read()
+                    try:
+                        data = r.json()
+                        raise ServiceError(r.status_code, str(data.get("message", r.text)), data.get("error"), data)
+                    except ValueError:
+                        raise ServiceError(r.status_code, r.text) from None
+                tmp = path.with_name(path.name + ".part")
+                with open(tmp, "wb") as fh:
+                    for chunk in r.iter_bytes():
+                        fh.write(chunk)
+                tmp.replace(path)
+        except httpx.HTTPError as exc:
+            raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {exc}") from None
+        return path
+
+
+def step_result_from_json(d: dict[str, Any]) -> StepResult:
+    """A step answer as a ``controller.step.StepResult`` (None → NaN)."""
+
+    def arr(x: Any) -> np.ndarray:
+        return np.asarray(x, dtype=float)  # None becomes nan
+
+    region = d.get("region")
+    pred = d.get("prediction")
+    err = d.get("error_px")
+    return StepResult(
+        qdot=arr(d["qdot"]),
+        q_ref=arr(d["q_ref"]),
+        status=d["status"],
+        reason=d.get("reason", ""),
+        error_px=float("nan") if err is None else float(err),
+        region=None if region is None else (arr(region["lo"]), arr(region["hi"])),
+        region_source="" if region is None else region.get("source", ""),
+        prediction_q=None if pred is None else arr(pred["q"]),
+        prediction_uv=None if pred is None else arr(pred["features"]),
+        certified_fraction=float(d.get("certified_fraction", math.nan)),
+        timings=dict(d.get("timings_ms", {})),
+        extra={"detail": d.get("detail", ""), "step": d.get("step")},
+    )
+
+
+class RemoteServo:
+    """A service session as a controller: ``.step(q, features, t) -> StepResult``.
+
+    ``reset()`` (which ``run_episode`` calls first) deletes the current session, if any,
+    and creates a fresh one; ``close()`` deletes it. ``session_id`` is the live (or last)
+    session's id."""
+
+    def __init__(self, client: ServoClient, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None, name: str = "mpc") -> None:
+        self.client = client
+        self.cell = cell
+        self.roadmap = roadmap
+        self.q0 = q0
+        self.mpc = mpc
+        self.name = name
+        self.session_id: str | None = None
+        self.created: dict[str, Any] | None = None
+        self._live = False
+
+    def reset(self) -> None:
+        self.close()
+        self.created = self.client.create_session_full(self.cell, self.roadmap, self.q0, self.mpc)
+        self.session_id = self.created["id"]
+        self._live = True
+
+    def step(self, q: Any, features: Any, t: float = 0.0) -> StepResult:
+        if not self._live:
+            self.reset()
+        assert self.session_id is not None
+        return step_result_from_json(self.client.step(self.session_id, q, features, t))
+
+    def close(self) -> dict[str, Any] | None:
+        if self._live and self.session_id is not None:
+            self._live = False
+            try:
+                return self.client.delete(self.session_id)
+            except ServiceError as exc:
+                if exc.status != 404:
+                    raise
+        return None

@@ -1,0 +1,524 @@
+"""Servo sessions: one cell, one controller state, one lock, one recording each.
+
+A session is created from a cell (a bundled name, or an inline object validated by the
+same schema as cell files) and an optional roadmap id that must have been built for that
+cell. It holds a ``ServoTask``, the ``Regions`` of its roadmap, the goal configuration
+(IK of the desired camera pose, when the cell gives one and IK finds one) and an
+``MpcServo``: the controller that enforces the safety invariant. The service adds no
+algorithm; it validates, serializes, times, records and answers.
+
+Concurrency: each session has a lock. Two steps of one session sent at once are
+*serialized* (the second waits for the first, up to ``lock_timeout_s``, then gets 409).
+Steps of different sessions run in parallel threads.
+
+Watchdog: a session that has not been stepped for ``watchdog_s`` (counted from its last
+answered step, or from its creation) is halted: its recording is closed, its controller
+released, and every later step is answered ``status="stopped", reason="halted"`` with a
+detail. A halted session does not count against ``max_sessions``; it stays inspectable
+until it is deleted (or forgotten after ``halted_ttl_s``). Halting is sticky: a cell
+controller that lost contact must stop the robot and create a new session.
+
+Validation happens before the lock is taken and before anything changes, so a rejected
+request (4xx) leaves the session exactly as it was.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import math
+import os
+import secrets
+import shutil
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from controller.mpc import MpcSettings
+from controller.mpc_servo import MpcServo
+from controller.step import StepResult
+from controller.task import ServoTask
+from planner.cell import BUNDLED_CELLS, Cell, CellError, load_cell, parse_cell
+from planner.dcc import Dcc
+from planner.regions import Regions
+from planner.roadmap import RoadmapError
+from service.errors import ApiError, not_found, validation
+from service.logs import log_event
+from service.metrics import Metrics
+from service.record_worker import RecorderWorker
+from service.roadmaps import RoadmapRegistry
+from service.schemas import SessionCreate, StepRequest
+from service.settings import Settings
+
+log = logging.getLogger("servoplan.service")
+
+RecorderFactory = Callable[[Path, ServoTask, str], Any]
+
+
+def default_recorder_factory() -> RecorderFactory | None:
+    """``service.recording.SessionRecorder``, or None when that module is not there."""
+    try:
+        from service.recording import SessionRecorder
+    except ImportError as exc:
+        log_event("recording.unavailable", level="warning", reason=f"{type(exc).__name__}: {exc}")
+        return None
+    return SessionRecorder
+
+
+def _floats(a: Any) -> Any:
+    """Array to nested lists of floats, non-finite values as None (JSON null)."""
+    a = np.asarray(a, dtype=float)
+    if np.isfinite(a).all():
+        return a.tolist()
+    return np.where(np.isfinite(a), a, None).tolist()
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+@dataclass
+class Session:
+    id: str
+    cell: Cell
+    task: ServoTask
+    servo: MpcServo | None
+    mpc: MpcSettings
+    roadmap_id: str | None
+    q0: np.ndarray
+    goal_q: np.ndarray | None
+    created_at: float
+    last_activity: float  # time.monotonic() of the last answered step, or creation
+    recorder: Any = None
+    recording_path: Path | None = None
+    state: str = "active"  # "active", "halted", "ended"
+    halted_detail: str | None = None
+    halted_at: float | None = None
+    steps: int = 0
+    last: dict[str, Any] | None = None
+    last_key: tuple[str, str] = ("moving", "")
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    @property
+    def dof(self) -> int:
+        return self.task.robot.dof
+
+    @property
+    def n_points(self) -> int:
+        return self.task.n_points
+
+    def mpc_dict(self) -> dict[str, Any]:
+        s = self.mpc
+        return {"Np": s.Np, "Nc": s.Nc, "dt": s.dt, "Q": s.Q, "W": s.W, "fov_margin_px": s.fov_margin_px, "solver": s.solver, "max_iter": s.max_iter}
+
+
+class SessionManager:
+    def __init__(
+        self,
+        settings: Settings,
+        roadmaps: RoadmapRegistry,
+        metrics: Metrics,
+        recorder_factory: RecorderFactory | None | str = "default",
+    ) -> None:
+        self.settings = settings
+        self.roadmaps = roadmaps
+        self.metrics = metrics
+        self._lock = threading.Lock()
+        self._sessions: dict[str, Session] = {}
+        self._ended: collections.OrderedDict[str, Path | None] = collections.OrderedDict()
+        self._cells: dict[str, Cell] = {}
+        self.recordings_dir = settings.recordings_dir
+        self.recorder_factory: RecorderFactory | None = None
+        if self.recordings_dir is not None:
+            self.recordings_dir.mkdir(parents=True, exist_ok=True)
+            self.recorder_factory = default_recorder_factory() if recorder_factory == "default" else recorder_factory  # type: ignore[assignment]
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def recording_enabled(self) -> bool:
+        return self.recordings_dir is not None and self.recorder_factory is not None
+
+    def live_count(self) -> int:
+        with self._lock:
+            return sum(1 for s in self._sessions.values() if s.state == "active")
+
+    def __len__(self) -> int:
+        return self.live_count()
+
+    def _update_gauge(self) -> None:
+        self.metrics.live_sessions.set(self.live_count())
+
+    def _lookup(self, sid: str) -> Session:
+        with self._lock:
+            s = self._sessions.get(sid)
+            ended = sid in self._ended
+        if s is None:
+            if ended:
+                raise not_found(f"session {sid!r} has ended (it was deleted or the service forgot it); create a new session")
+            raise not_found(f"no session {sid!r}: create one with POST /v1/sessions")
+        return s
+
+    def _bundled(self, name: str) -> Cell:
+        cell = self._cells.get(name)
+        if cell is None:
+            cell = self._cells[name] = load_cell(name)
+        return cell
+
+    def _resolve_cell(self, spec: str | dict[str, Any]) -> tuple[Cell, str]:
+        if isinstance(spec, str):
+            if spec not in BUNDLED_CELLS:
+                raise validation(f"cell: {spec!r} is not a bundled cell; use one of {', '.join(BUNDLED_CELLS)} or send the whole cell object")
+            try:
+                return self._bundled(spec), spec
+            except CellError as exc:  # pragma: no cover - bundled cells are tested
+                raise ApiError(500, "bad_bundled_cell", str(exc)) from None
+        urdf = spec.get("robot", {}).get("urdf") if isinstance(spec.get("robot"), dict) else None
+        if isinstance(urdf, str) and ("/" in urdf or "\\" in urdf or urdf.startswith(".")):
+            raise validation(f"cell.robot.urdf: an inline cell can only name a bundled robot file (e.g. 'crs_a465.urdf'), not a path ({urdf!r})")
+        try:
+            cell = parse_cell(spec, "cell")
+        except CellError as exc:
+            raise validation(str(exc)) from None
+        from importlib import resources
+
+        bundled = Path(str(resources.files("planner.robots").joinpath(cell.robot.urdf)))
+        if cell.urdf_path().resolve() != bundled.resolve():
+            raise validation(f"cell.robot.urdf: {cell.robot.urdf!r} is not a bundled robot file")
+        return cell, "inline"
+
+    def _check_q(self, task: ServoTask, q: list[float], what: str) -> np.ndarray:
+        robot = task.robot
+        arr = np.asarray(q, dtype=float)
+        if arr.shape != (robot.dof,):
+            raise validation(f"{what}: expected {robot.dof} joint values (one per joint, rad), got {arr.size}")
+        if not np.all(np.isfinite(arr)):  # the schema already refuses these; belt and braces
+            raise validation(f"{what}: every joint value must be a finite number")
+        tol = self.settings.q_tolerance
+        bad = [i for i in range(robot.dof) if not (robot.lower[i] - tol <= arr[i] <= robot.upper[i] + tol)]
+        if bad:
+            parts = [f"joint {i + 1} = {arr[i]:.4f} rad not in [{robot.lower[i]:.4f}, {robot.upper[i]:.4f}]" for i in bad]
+            raise validation(f"{what}: outside the joint limits by more than the {tol:g} rad tolerance: {'; '.join(parts)}")
+        return arr
+
+    # ------------------------------------------------------------------ create
+    def create(self, body: SessionCreate) -> Session:
+        st = self.settings
+        if self.live_count() >= st.max_sessions:
+            raise self._too_many()
+        cell, cell_ref = self._resolve_cell(body.cell)
+        loaded = None
+        if body.roadmap is not None:
+            loaded = self.roadmaps.get(body.roadmap)
+            if loaded is None:
+                known = ", ".join(self.roadmaps.items) or "none"
+                raise validation(f"roadmap: {body.roadmap!r} is not loaded (loaded: {known}; GET /v1/roadmaps)")
+            try:
+                loaded.roadmap.check_cell(cell, loaded.id)
+            except RoadmapError as exc:
+                raise ApiError(409, "roadmap_mismatch", f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
+        task = ServoTask.from_cell(cell)
+        q0 = cell.q0 if body.q0 is None else self._check_q(task, body.q0, "q0")
+        overrides = body.mpc.overrides() if body.mpc is not None else {}
+        mpc = MpcSettings.from_task(task, **overrides)
+        if mpc.Nc > mpc.Np:
+            raise validation(f"mpc: control horizon Nc={mpc.Nc} must not exceed prediction horizon Np={mpc.Np}")
+        goal_q = None
+        if cell.desired.camera_pose is not None:
+            from planner.ik import goal_configuration
+
+            try:
+                res = goal_configuration(cell, robot=task.robot, world=task.world, prefer=q0)
+                goal_q = np.asarray(res.q, dtype=float) if res.ok else None
+            except ValueError as exc:
+                log_event("session.no_goal", level="warning", cell=cell.name, reason=str(exc))
+        regions = Regions(Dcc(task.world), loaded.roadmap if loaded else None)
+        servo = MpcServo(task, regions, mpc, goal_q=goal_q)
+        sid = secrets.token_hex(8)
+        session = Session(sid, cell, task, servo, mpc, loaded.id if loaded else None, q0, goal_q, time.time(), time.monotonic())
+        if self.recording_enabled:
+            assert self.recordings_dir is not None and self.recorder_factory is not None
+            path = self.recordings_dir / f"{sid}.rrd"
+            session.recording_path = path
+            try:
+                # the recorder gets its own task (own collision world): it runs in another thread
+                raw = self.recorder_factory(path, ServoTask.from_cell(cell), sid)
+            except Exception as exc:  # noqa: BLE001 - recording must never stop servoing
+                log_event("recording.failed", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}")
+            else:
+                session.recorder = RecorderWorker(raw, sid, path)
+                session.recorder.log_event(f"session created: cell {cell.name}, roadmap {session.roadmap_id}, goal {'found' if goal_q is not None else 'none'}")
+        with self._lock:
+            live = sum(1 for s in self._sessions.values() if s.state == "active")
+            if live >= st.max_sessions:
+                over = True
+            else:
+                over = False
+                self._sessions[sid] = session
+        if over:
+            self._close_recorder(session, "not created: too many sessions")
+            raise self._too_many()
+        self.metrics.sessions_created.inc()
+        self._update_gauge()
+        log_event(
+            "session.created", session=sid, cell=cell.name, cell_source=cell_ref, roadmap=session.roadmap_id,
+            goal=goal_q is not None, mpc=session.mpc_dict(), recording=str(session.recording_path) if session.recorder else None,
+        )
+        return session
+
+    def _too_many(self) -> ApiError:
+        n = self.settings.max_sessions
+        return ApiError(429, "too_many_sessions", f"the service already runs {n} live sessions (its limit); DELETE finished sessions or retry later", headers={"Retry-After": "1"})
+
+    def created_body(self, s: Session) -> dict[str, Any]:
+        return {
+            "id": s.id,
+            "cell": s.cell.name,
+            "cell_hash": s.cell.content_hash(),
+            "dof": s.dof,
+            "n_points": s.n_points,
+            "dt": s.task.dt,
+            "roadmap": s.roadmap_id,
+            "goal_q": None if s.goal_q is None else s.goal_q.tolist(),
+            "recording": s.recorder is not None,
+            "watchdog_s": self.settings.watchdog_s,
+            "mpc": s.mpc_dict(),
+        }
+
+    # -------------------------------------------------------------------- step
+    def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
+        """Validate, step the session's controller, answer. With ``defer`` (a list), the
+        recording of this step is appended to it as a callable for the caller to run
+        after the answer is sent (so the recorder thread does not compete with sending
+        the answer); otherwise it is queued at once."""
+        t_in = time.perf_counter()
+        s = self._lookup(sid)
+        task = s.task
+        q = self._check_q(task, req.q, "q")
+        n = task.n_points
+        if len(req.features) != n:
+            raise validation(f"features: expected {n} entries (one [u, v] or null per target point, in the cell's order), got {len(req.features)}")
+        feats = np.full((n, 2), np.nan)
+        for i, f in enumerate(req.features):
+            if f is not None:
+                feats[i] = f
+        t = float(req.t)
+        t_lock = time.perf_counter()
+        if not s.lock.acquire(timeout=self.settings.lock_timeout_s):
+            raise ApiError(409, "busy", f"session {sid!r} is still busy with an earlier step after {self.settings.lock_timeout_s:g} s; send one step at a time")
+        try:
+            lock_wait = (time.perf_counter() - t_lock) * 1e3
+            if s.state == "ended":
+                raise not_found(f"session {sid!r} has ended (deleted while this step waited)")
+            if s.state == "active":
+                idle = time.monotonic() - s.last_activity
+                if idle > self.settings.watchdog_s:
+                    self._halt(s, idle)
+            if s.state == "halted":
+                result = StepResult.stop(q, "halted", s.halted_detail or "the session was halted", task.image_error(feats))
+            else:
+                assert s.servo is not None
+                try:
+                    result = s.servo.step(q, feats, t)
+                except Exception as exc:  # noqa: BLE001 - answer a stop, never leave the cell guessing
+                    log.exception("servo step failed in session %s", sid)
+                    s.servo.reset()
+                    result = StepResult.stop(q, "internal_error", f"the controller failed on this input ({type(exc).__name__}: {exc}); the session was reset", task.image_error(feats))
+                s.last_activity = time.monotonic()
+            index = s.steps
+            s.steps += 1
+            if s.recorder is not None:  # queued: written by the session's recorder thread
+                rec = s.recorder
+                if defer is None:
+                    rec.log_step(index, t, q, feats, result)
+                else:
+                    defer.append(lambda: rec.log_step(index, t, q, feats, result))
+            s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
+            key = (result.status, result.reason)
+            if key != s.last_key and result.status != "moving":
+                log_event("session.stopped" if result.status == "stopped" else "session.converged", session=sid, step=index, status=result.status,
+                          reason=result.reason, detail=str(result.extra.get("detail", "")), error_px=_num(result.error_px))
+            s.last_key = key
+        finally:
+            s.lock.release()
+        service_ms = (time.perf_counter() - t_in) * 1e3
+        self._count(result, service_ms)
+        return self.step_body(result, index, service_ms, lock_wait)
+
+    def _count(self, r: StepResult, service_ms: float) -> None:
+        m = self.metrics
+        m.steps.labels(r.status).inc()
+        m.step_latency.observe(service_ms / 1e3)
+        solve = sum(v for k, v in r.timings.items() if k.startswith("solve"))
+        if solve > 0:
+            m.solve_time.observe(solve / 1e3)
+        if r.status != "moving":
+            m.stops.labels(r.reason or r.status).inc()
+
+    @staticmethod
+    def step_body(r: StepResult, index: int, service_ms: float, lock_wait_ms: float = 0.0) -> dict[str, Any]:
+        region = None
+        if r.region is not None:
+            region = {"lo": _floats(r.region[0]), "hi": _floats(r.region[1]), "source": r.region_source}
+        prediction = None
+        if r.prediction_q is not None and r.prediction_uv is not None:
+            prediction = {"q": _floats(r.prediction_q), "features": _floats(r.prediction_uv)}
+        timings = {k: float(v) for k, v in r.timings.items() if math.isfinite(v)}
+        timings["service_ms"] = service_ms
+        timings["lock_wait_ms"] = lock_wait_ms
+        return {
+            "step": index,
+            "status": r.status,
+            "reason": r.reason,
+            "detail": str(r.extra.get("detail", "")),
+            "qdot": _floats(r.qdot),
+            "q_ref": _floats(r.q_ref),
+            "error_px": _num(r.error_px),
+            "region": region,
+            "prediction": prediction,
+            "certified_fraction": float(r.certified_fraction) if r.status == "moving" else 0.0,
+            "timings_ms": timings,
+        }
+
+    # ---------------------------------------------------------------- watchdog
+    def _halt(self, s: Session, idle: float) -> None:
+        """Halt ``s`` (caller holds its lock)."""
+        wd = self.settings.watchdog_s
+        s.state = "halted"
+        s.halted_at = time.monotonic()
+        s.halted_detail = (
+            f"no step for {idle:.1f} s (watchdog {wd:g} s): the session is halted; "
+            "stop the robot and create a new session"
+        )
+        s.servo = None
+        self.metrics.sessions_halted.inc()
+        self._close_recorder(s, f"halted by the watchdog after {idle:.1f} s without a step")
+        log_event("session.halted", level="warning", session=s.id, idle_s=round(idle, 3), watchdog_s=wd, steps=s.steps)
+        self._update_gauge()
+
+    def sweep(self) -> None:
+        """Halt idle sessions; forget halted ones nobody deleted after ``halted_ttl_s``."""
+        now = time.monotonic()
+        with self._lock:
+            items = list(self._sessions.values())
+        for s in items:
+            if s.state == "active" and now - s.last_activity > self.settings.watchdog_s:
+                if s.lock.acquire(blocking=False):  # busy means it is being stepped: not idle
+                    try:
+                        idle = time.monotonic() - s.last_activity
+                        if s.state == "active" and idle > self.settings.watchdog_s:
+                            self._halt(s, idle)
+                    finally:
+                        s.lock.release()
+            elif s.state == "halted" and s.halted_at is not None and now - s.halted_at > self.settings.halted_ttl_s:
+                self._end(s, "forgotten", wait=False)
+
+    # ------------------------------------------------------------------ state
+    def state(self, sid: str) -> dict[str, Any]:
+        s = self._lookup(sid)
+        task = s.task
+        robot = task.robot
+        return {
+            "id": s.id,
+            "state": s.state if s.state != "ended" else "halted",
+            "cell": s.cell.name,
+            "cell_hash": s.cell.content_hash(),
+            "roadmap": s.roadmap_id,
+            "dof": s.dof,
+            "n_points": s.n_points,
+            "dt": task.dt,
+            "lower": robot.lower.tolist(),
+            "upper": robot.upper.tolist(),
+            "velocity_limit": robot.velocity_limit.tolist(),
+            "desired_features": _floats(task.desired),
+            "goal_q": None if s.goal_q is None else s.goal_q.tolist(),
+            "q0": s.q0.tolist(),
+            "steps": s.steps,
+            "created_at": s.created_at,
+            "idle_s": time.monotonic() - s.last_activity,
+            "last": s.last,
+            "halted_detail": s.halted_detail,
+            "recording": s.recording_path is not None and (s.recorder is not None or s.recording_path.is_file()),
+            "mpc": s.mpc_dict(),
+        }
+
+    # ----------------------------------------------------------------- delete
+    def delete(self, sid: str) -> dict[str, Any]:
+        s = self._lookup(sid)
+        self._end(s, "deleted", wait=True)
+        return {"id": sid, "steps": s.steps, "recording": s.recording_path is not None and s.recording_path.is_file()}
+
+    def _end(self, s: Session, why: str, wait: bool) -> None:
+        with self._lock:
+            if self._sessions.pop(s.id, None) is None:
+                return
+            self._ended[s.id] = s.recording_path
+            while len(self._ended) > self.settings.ended_kept:
+                self._ended.popitem(last=False)
+        got = s.lock.acquire(timeout=self.settings.lock_timeout_s) if wait else s.lock.acquire(blocking=False)
+        try:
+            was = s.state
+            s.state = "ended"
+            s.servo = None
+            self._close_recorder(s, f"session {why}")
+        finally:
+            if got:
+                s.lock.release()
+        log_event(f"session.{why}", session=s.id, steps=s.steps, was=was)
+        self._update_gauge()
+
+    def _close_recorder(self, s: Session, text: str | None) -> None:
+        rec, s.recorder = s.recorder, None
+        if rec is None:
+            return
+        if text:
+            rec.log_event(text, "warn" if "halted" in text else "info")
+        rec.close()
+        if rec.dropped:
+            log_event("recording.dropped", level="warning", session=s.id, steps=rec.dropped)
+
+    def close_all(self, why: str = "shutdown") -> None:
+        """Graceful shutdown: end every session, closing its recording."""
+        with self._lock:
+            items = list(self._sessions.values())
+        for s in items:
+            self._end(s, why, wait=True)
+
+    # -------------------------------------------------------------- recording
+    def recording_file(self, sid: str) -> tuple[Path, bool]:
+        """(file to send, whether it is a temporary snapshot to delete afterwards)."""
+        if not self.recording_enabled:
+            why = "no recordings directory is configured (servoplan serve --recordings DIR)" if self.recordings_dir is None else "the recording module (service.recording) is not available"
+            raise not_found(f"recording is disabled on this service: {why}")
+        with self._lock:
+            s = self._sessions.get(sid)
+            ended_path = self._ended.get(sid)
+            known = s is not None or sid in self._ended
+        if not known:
+            raise not_found(f"no session {sid!r}")
+        if s is None:
+            if ended_path is not None and ended_path.is_file():
+                return ended_path, False
+            raise not_found(f"session {sid!r} has no recording")
+        rec = s.recorder
+        path = s.recording_path
+        if rec is None:
+            if path is not None and path.is_file():
+                return path, False  # halted: the file is finished
+            raise not_found(f"session {sid!r} has no recording (the recorder failed to start; see the service log)")
+        fd, tmp = tempfile.mkstemp(prefix=f"{sid}-", suffix=".rrd")
+        with rec.pause() as consistent:
+            if not rec.path.is_file():
+                os.close(fd)
+                Path(tmp).unlink(missing_ok=True)
+                raise not_found(f"session {sid!r}: the recording has no data yet")
+            with open(fd, "wb") as dst, open(rec.path, "rb") as src:
+                shutil.copyfileobj(src, dst)
+        if not consistent:
+            log_event("recording.snapshot_torn", level="warning", session=sid)
+        return Path(tmp), True
