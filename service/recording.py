@@ -10,8 +10,9 @@ Entities:
   features, the lost ones (at their last known place), the MPC's predicted paths;
 - ``world/*``: obstacles, the robot's collision shapes posed, the camera frustum, the
   target (estimate), the predicted tool path;
-- ``series/*``: joints and velocities against their limits, the current box as per-joint
-  intervals, pixel error, MPC cost, solve time, clearance, iterations;
+- ``series/*``: joints (``series/joints/q``, one line per joint) and velocities against
+  their limits, the current box as per-joint intervals (``box_lo``, ``box_hi``), pixel
+  error, MPC cost, solve time, clearance, iterations;
 - ``log``: status changes and stop reasons.
 
 A blueprint lays these out so the replay opens ready to read.
@@ -34,9 +35,18 @@ APP_ID = "servoplan"
 
 
 def _quat_xyzw(R: Array) -> Array:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat()
+    """Unit quaternions (x, y, z, w) of rotation matrices (..., 3, 3), vectorised."""
+    R = np.asarray(R, dtype=float)
+    m00, m11, m22 = R[..., 0, 0], R[..., 1, 1], R[..., 2, 2]
+    w = np.sqrt(np.maximum(0.0, 1.0 + m00 + m11 + m22)) / 2.0
+    x = np.sqrt(np.maximum(0.0, 1.0 + m00 - m11 - m22)) / 2.0
+    y = np.sqrt(np.maximum(0.0, 1.0 - m00 + m11 - m22)) / 2.0
+    z = np.sqrt(np.maximum(0.0, 1.0 - m00 - m11 + m22)) / 2.0
+    x = np.copysign(x, R[..., 2, 1] - R[..., 1, 2])
+    y = np.copysign(y, R[..., 0, 2] - R[..., 2, 0])
+    z = np.copysign(z, R[..., 1, 0] - R[..., 0, 1])
+    q = np.stack([x, y, z, w], axis=-1)
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
 def blueprint(dof: int) -> rrb.Blueprint:
@@ -69,6 +79,7 @@ class SessionRecorder:
         self._last_flush = time.monotonic()
         self._last_status = ""
         self._last_seen: Array = np.full((task.n_points, 2), np.nan)
+        self._limits_pending = True
         self.rec = rr.RecordingStream(APP_ID, recording_id=session_id)
         self.rec.save(str(self.path), default_blueprint=blueprint(task.robot.dof))
         self._log_static()
@@ -92,13 +103,21 @@ class SessionRecorder:
                     rr.Boxes3D(
                         centers=[m[:3, 3] for m in mats],
                         half_sizes=[np.asarray(o.size) / 2 for o in boxes],
-                        quaternions=[rr.Quaternion(xyzw=_quat_xyzw(m[:3, :3])) for m in mats],
+                        quaternions=_quat_xyzw(np.array([m[:3, :3] for m in mats])),
                         labels=[o.name for o in boxes],
                         colors=[150, 120, 90],
                     ),
                     static=True,
                 )
         rec.log("world/target", rr.Points3D(task.model.points_b, colors=[40, 180, 40], radii=0.004), static=True)
+        dof = task.robot.dof
+        joints = [f"q{j + 1}" for j in range(dof)]
+        rec.log("series/joints/q", rr.SeriesLines(names=joints), static=True)
+        rec.log("series/velocity/qd", rr.SeriesLines(names=[f"q̇{j + 1}" for j in range(dof)]), static=True)
+        rec.log("series/joints/box_lo", rr.SeriesLines(names=[f"box lo {n}" for n in joints], widths=0.5), static=True)
+        rec.log("series/joints/box_hi", rr.SeriesLines(names=[f"box hi {n}" for n in joints], widths=0.5), static=True)
+        rec.log("series/joints/limits", rr.SeriesPoints(names=[f"lower {n}" for n in joints] + [f"upper {n}" for n in joints], marker_sizes=1.0), static=True)
+        rec.log("series/velocity/limits", rr.SeriesPoints(names=[f"-max {n}" for n in joints] + [f"+max {n}" for n in joints], marker_sizes=1.0), static=True)
         cam = task.camera
         rec.log("world/camera/image", rr.Pinhole(image_from_camera=cam.matrix, width=cam.width, height=cam.height, image_plane_distance=0.05), static=True)
         rec.log("log", rr.TextLog(f"session {self.session_id}: cell {cell.name}, {task.robot.dof} joints, {task.n_points} points", level="INFO"), static=False)
@@ -133,7 +152,7 @@ class SessionRecorder:
                     lengths=[s.size[1] for _, s in caps],
                     radii=[s.size[0] for _, s in caps],
                     translations=starts,
-                    quaternions=[rr.Quaternion(xyzw=_quat_xyzw(poses[i][:3, :3])) for i, _ in caps],
+                    quaternions=_quat_xyzw(poses[[i for i, _ in caps], :3, :3]),
                     colors=[200, 200, 210],
                 ),
             )
@@ -143,13 +162,15 @@ class SessionRecorder:
             tool = robot.fk(result.prediction_q)[:, :3, 3]
             rec.log("world/prediction", rr.LineStrips3D([tool], colors=[120, 120, 255], radii=0.002))
 
-        for j in range(robot.dof):
-            rec.log(f"series/joints/q{j + 1}", rr.Scalars(q[j]))
-            rec.log(f"series/joints/q{j + 1}_limits", rr.Scalars([robot.lower[j], robot.upper[j]]))
-            rec.log(f"series/velocity/qd{j + 1}", rr.Scalars(result.qdot[j]))
-            rec.log(f"series/velocity/qd{j + 1}_limits", rr.Scalars([-robot.velocity_limit[j], robot.velocity_limit[j]]))
-            if result.region is not None:
-                rec.log(f"series/joints/q{j + 1}_box", rr.Scalars([result.region[0][j], result.region[1][j]]))
+        rec.log("series/joints/q", rr.Scalars(q))
+        rec.log("series/velocity/qd", rr.Scalars(result.qdot))
+        if result.region is not None:
+            rec.log("series/joints/box_lo", rr.Scalars(result.region[0]))
+            rec.log("series/joints/box_hi", rr.Scalars(result.region[1]))
+        if step_index % 25 == 0 or self._limits_pending:
+            rec.log("series/joints/limits", rr.Scalars(np.concatenate([robot.lower, robot.upper])))
+            rec.log("series/velocity/limits", rr.Scalars(np.concatenate([-robot.velocity_limit, robot.velocity_limit])))
+            self._limits_pending = False
         rec.log("series/servo/error_px", rr.Scalars(result.error_px if np.isfinite(result.error_px) else np.nan))
         rec.log("series/servo/cost", rr.Scalars(result.cost if np.isfinite(result.cost) else np.nan))
         rec.log("series/servo/solve_ms", rr.Scalars(float(result.timings.get("total_ms", np.nan))))

@@ -75,12 +75,14 @@ def test_recording_contents(task: ServoTask, tmp_path: Path) -> None:
     expected = ["/image/bounds", "/image/desired", "/image/features", "/image/prediction", "/world/obstacles", "/world/target",
                 "/world/robot", "/world/camera", "/world/camera/image", "/world/prediction", "/series/servo/error_px",
                 "/series/servo/cost", "/series/servo/solve_ms", "/series/servo/clearance_m", "/series/servo/iterations", "/log"]
-    expected += [f"/series/joints/q{j}" for j in range(1, 7)] + [f"/series/velocity/qd{j}" for j in range(1, 7)]
+    expected += ["/series/joints/q", "/series/joints/limits", "/series/joints/box_lo", "/series/joints/box_hi", "/series/velocity/qd", "/series/velocity/limits"]
     missing = [e for e in expected if e not in rows]
     assert not missing, missing
     steps = 31  # 30 commands executed plus the final measurement's step
-    for series in ("/series/servo/error_px", "/series/joints/q1", "/series/velocity/qd6", "/world/robot", "/image/features"):
+    for series in ("/series/servo/error_px", "/world/robot", "/image/features"):
         assert rows[series] == steps, (series, rows[series])
+    for series in ("/series/joints/q", "/series/velocity/qd"):  # plus one static row of line names
+        assert rows[series] == steps + 1, (series, rows[series])
 
 
 def test_killed_writer_leaves_a_readable_file(tmp_path: Path) -> None:
