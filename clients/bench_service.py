@@ -12,11 +12,11 @@ import numpy as np
 from clients.bench import BenchContext, Figure, _pct, _ratio, section
 
 
-def _service(tmp: Path):  # noqa: ANN202
+def _service(tmp: Path, record: bool = False):  # noqa: ANN202
     from clients.demo import free_port, start_service, wait_healthy
 
     port = free_port()
-    proc = start_service(port, tmp / "roadmaps", tmp / "recordings", tmp / "service.log")
+    proc = start_service(port, tmp / "roadmaps", tmp / "recordings" if record else None, tmp / "service.log")
     url = f"http://127.0.0.1:{port}"
     if not wait_healthy(url, proc):
         raise RuntimeError(f"service did not start: {(tmp / 'service.log').read_text()[-2000:]}")
@@ -36,7 +36,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
 
     cell = ctx.cell()
     steps = 150 if quick else 600
-    times: dict[str, list[float]] = {"rest": [], "local": []}
+    times: dict[str, list[float]] = {"rest": [], "local": [], "rest-rec": []}
 
     class Timed:
         def __init__(self, inner, key: str) -> None:  # noqa: ANN001
@@ -57,18 +57,19 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
         (tmp / "roadmaps").mkdir()
-        ctx.status("rest: starting the service")
-        proc, url = _service(tmp)
-        try:
-            client = ServoClient(url)
-            ctx.status("rest: episode over HTTP")
-            remote = RemoteServo(client, cell.name)
-            run_episode(Timed(remote, "rest"), Plant.from_cell(cell, world=task.world), max_steps=steps)
-            remote.close()
-            client.close()
-        finally:
-            stop_service(proc)
-    rest, local = times["rest"], times["local"]
+        for key, record in (("rest", False), ("rest-rec", True)):
+            ctx.status(f"rest: starting the service ({'recording' if record else 'no recording'})")
+            proc, url = _service(tmp, record)
+            try:
+                client = ServoClient(url)
+                ctx.status("rest: episode over HTTP")
+                remote = RemoteServo(client, cell.name)
+                run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps)
+                remote.close()
+                client.close()
+            finally:
+                stop_service(proc)
+    rest, local, rec = times["rest"], times["local"], times["rest-rec"]
     return [
         Figure("REST step p50", _pct(rest, 50), "ms", 5.0, detail=f"{len(rest)} steps of paper-experiment, client-side, one session, keep-alive"),
         Figure("REST step p99", _pct(rest, 99), "ms", 15.0),
@@ -76,6 +77,8 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("in-process step p99", _pct(local, 99), "ms"),
         Figure("HTTP overhead p50", _pct(rest, 50) - _pct(local, 50), "ms"),
         Figure("REST / in-process p50", _ratio(_pct(rest, 50), _pct(local, 50)), "×"),
+        Figure("REST step p50, recording on", _pct(rec, 50), "ms", detail="same, with the session recorded to .rrd"),
+        Figure("REST step p99, recording on", _pct(rec, 99), "ms"),
     ]
 
 

@@ -57,10 +57,12 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_service(port: int, roadmaps: Path, recordings: Path, log: Path) -> subprocess.Popen:
+def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path) -> subprocess.Popen:
     exe = Path(sys.executable).parent / "servoplan"
-    cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps), "--recordings", str(recordings)]
-    env = {k: v for k, v in os.environ.items() if k != "SERVOPLAN_TOKEN"}
+    cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps)]
+    if recordings is not None:
+        cmd += ["--recordings", str(recordings)]
+    env = {k: v for k, v in os.environ.items() if k not in ("SERVOPLAN_TOKEN", "SERVOPLAN_RECORDINGS")}
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
 
 
