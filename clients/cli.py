@@ -105,7 +105,7 @@ def sim(
     controller: Annotated[str, typer.Option(help="mpc or ibvs")] = "mpc",
     url: Annotated[Optional[str], typer.Option(help="drive a running service over REST instead of in-process")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
-    max_steps: Annotated[Optional[int], typer.Option(min=1, help="give up after this many steps (default: 60 s simulated)")] = None,
+    max_steps: Annotated[Optional[int], typer.Option(min=1, help="give up after this many steps (default: 180 s simulated)")] = None,
     noise: Annotated[float, typer.Option(min=0.0, help="Gaussian pixel noise, std per coordinate [px]")] = 0.0,
     seed: Annotated[int, typer.Option(help="random seed of noise and dropout")] = 0,
     tracking: Annotated[str, typer.Option(help="ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID)")] = "ideal",
@@ -113,6 +113,7 @@ def sim(
     dropout: Annotated[float, typer.Option(min=0.0, max=1.0, help="probability a point is lost in a frame")] = 0.0,
     token: Annotated[Optional[str], typer.Option(help="bearer token for --url (default: $SERVOPLAN_TOKEN)")] = None,
     roadmap: Annotated[Optional[str], typer.Option(help="with --url: roadmap id on the service; default: one loaded for this cell, if any; 'none' for none")] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="write the paper's Figures 3-6 (PNG) for this episode to this directory")] = None,
 ) -> None:
     """A simulated cell controller: the actual camera and target, ground truth, a summary; exit 0 only when converged with zero violations."""
     import os
@@ -144,6 +145,7 @@ def sim(
             url=url,
             token=token,
             roadmap=roadmap,
+            plot_dir=plot,
         )
     )
 

@@ -33,7 +33,7 @@ from clients.plant import Plant
 from controller.step import StepResult
 
 CONTROLLERS = ("mpc", "ibvs")
-DEFAULT_MAX_TIME_S = 60.0  # simulated time when max_steps is not given
+DEFAULT_MAX_TIME_S = 180.0  # simulated time when max_steps is not given
 
 
 class ControllerUnavailable(RuntimeError):
@@ -173,6 +173,7 @@ def sim_command(
     url: str | None = None,
     token: str | None = None,
     roadmap: str | None = None,
+    plot_dir: Path | None = None,
 ) -> int:
     """``servoplan sim CELL``: 0 when converged with zero violations, 1 otherwise, 2 for a
     usage problem (bad cell, unavailable controller, unreachable service).
@@ -262,6 +263,12 @@ def sim_command(
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
+    if plot_dir is not None:
+        from clients.plots import plot_episode
+        from controller.task import ServoTask
+
+        files = plot_episode(res["history"], ServoTask.from_cell(cell), Path(plot_dir), cell.name)
+        console.print("figures: " + ", ".join(str(f) for f in files))
     return 0 if ok else 1
 
 
