@@ -26,7 +26,7 @@ from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service.auth import require_token
+from service.auth import TokenGate, require_token
 from service.errors import ApiError
 from service.logs import log_event
 from service.metrics import Metrics
@@ -148,7 +148,12 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     metrics = Metrics()
     roadmaps = RoadmapRegistry(settings.roadmaps_dir)
     metrics.roadmaps.set(len(roadmaps))
-    manager = SessionManager(settings, roadmaps, metrics, recorder_factory)
+    if settings.workers > 1:
+        from service.shards import ShardedSessions
+
+        manager: Any = ShardedSessions(settings, metrics, settings.workers)
+    else:
+        manager = SessionManager(settings, roadmaps, metrics, recorder_factory)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -188,6 +193,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     app.state.roadmaps = roadmaps
     app.state.sessions = manager
     app.add_middleware(BodyLimit, limit=settings.body_limit, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
+    # added last, so outermost: an unauthenticated /v1 request is refused before its body is read
+    app.add_middleware(TokenGate, token=settings.token, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -203,6 +210,12 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
 
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == "There was an error parsing the body":
+            # FastAPI's answer to a body it cannot even decode (not UTF-8): the same 422 as malformed JSON
+            cause = exc.__cause__
+            why = f"{type(cause).__name__}: {cause}" if cause is not None else "unreadable"
+            metrics.rejected.labels("422").inc()
+            return JSONResponse({"error": "validation", "message": f"the request body is not valid JSON ({why}); send UTF-8 JSON with Content-Type: application/json"}, status_code=422)
         metrics.rejected.labels(str(exc.status_code)).inc()
         code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
         message = f"no route {request.method} {request.url.path}; see /docs" if exc.status_code in (404, 405) else str(exc.detail)

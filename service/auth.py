@@ -8,6 +8,8 @@ routes are open, and ``servoplan serve`` refuses to bind anything but loopback.
 from __future__ import annotations
 
 import hmac
+import json
+from typing import Any
 
 from fastapi import Request
 
@@ -32,3 +34,36 @@ def check_token(expected: str | None, header: str | None) -> None:
 def require_token(request: Request) -> None:
     """FastAPI dependency for the ``/v1`` routers."""
     check_token(request.app.state.settings.token, request.headers.get("authorization"))
+
+
+class TokenGate:
+    """ASGI middleware: with a token configured, a ``/v1`` request without the right bearer
+    token is answered 401 before anything reads its body (the ``require_token`` dependency
+    alone runs only after FastAPI has parsed the body, so an unauthenticated request with a
+    malformed or oversized body got 422 or 413 instead of 401)."""
+
+    def __init__(self, app: Any, token: str | None, on_reject: Any = None) -> None:
+        self.app = app
+        self.token = token
+        self.on_reject = on_reject
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        path = scope.get("path", "") if scope["type"] == "http" else ""
+        if self.token and (path == "/v1" or path.startswith("/v1/")):
+            header = None
+            for name, value in scope.get("headers", []):
+                if name == b"authorization":
+                    header = value.decode("latin-1")
+                    break
+            try:
+                check_token(self.token, header)
+            except ApiError as exc:
+                if self.on_reject is not None:
+                    self.on_reject(exc.status)
+                body = json.dumps(exc.body()).encode()
+                headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+                headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (exc.headers or {}).items()]
+                await send({"type": "http.response.start", "status": exc.status, "headers": headers})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)

@@ -16,6 +16,7 @@ Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 MAX_DOF = 32
 MAX_POINTS = 64
+MAX_T = 9e9  # seconds; beyond this t does not fit a recording's int64-nanosecond timeline
 
 _EXAMPLE_Q = [1.5708, 0.3491, 1.0472, 0.0, 1.3963, -0.7854]
 
@@ -105,7 +106,13 @@ class StepRequest(_Strict):
     features: Annotated[list[Pixel | None], Field(min_length=1, max_length=MAX_POINTS)] = Field(
         description="measured pixels, one [u, v] per target point in the cell's order; null for a point not tracked"
     )
-    t: Finite = Field(description="time of the measurement [s]")
+    t: Finite = Field(
+        ge=-MAX_T,
+        le=MAX_T,
+        description="time of the measurement [s] (any clock: session, monotonic or UNIX time; |t| <= 9e9). It must not decrease "
+        "within a session (an earlier t than the last step's is a stale or reordered frame: 422); the same t again is answered "
+        "like any other step",
+    )
 
     model_config = ConfigDict(
         extra="forbid",

@@ -18,8 +18,11 @@ detail. A halted session does not count against ``max_sessions``; it stays inspe
 until it is deleted (or forgotten after ``halted_ttl_s``). Halting is sticky: a cell
 controller that lost contact must stop the robot and create a new session.
 
-Validation happens before the lock is taken and before anything changes, so a rejected
-request (4xx) leaves the session exactly as it was.
+Validation happens before anything changes, so a rejected request (4xx) leaves the
+session exactly as it was. Most of it happens before the lock is taken; the one check that
+needs the session's history, that ``t`` does not go backwards (an earlier ``t`` than the
+last answered step's is a stale or reordered frame: 422), is made under the lock. The same
+``t`` again (a re-sent frame) is answered like any other step, from the ``q`` it carries.
 """
 
 from __future__ import annotations
@@ -103,6 +106,7 @@ class Session:
     steps: int = 0
     last: dict[str, Any] | None = None
     last_key: tuple[str, str] = ("moving", "")
+    last_t: float | None = None  # t of the last step answered while active
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
@@ -323,6 +327,12 @@ class SessionManager:
                 result = StepResult.stop(q, "halted", s.halted_detail or "the session was halted", task.image_error(feats))
             else:
                 assert s.servo is not None
+                if s.last_t is not None and t < s.last_t:
+                    raise validation(
+                        f"t: {t:.6g} s is earlier than the last step's t ({s.last_t:.6g} s): t must not decrease within a session "
+                        "(a stale or reordered measurement); send the newest measurement, or create a new session after a clock reset"
+                    )
+                s.last_t = t
                 try:
                     result = s.servo.step(q, feats, t)
                 except Exception as exc:  # noqa: BLE001 - answer a stop, never leave the cell guessing

@@ -42,12 +42,15 @@ class Settings:
     halted_ttl_s: float = 3600.0  # halted sessions nobody deletes are forgotten after this long
     ended_kept: int = 1000  # how many ended sessions' recordings stay downloadable by id
     sweep_interval_s: float | None = None  # watchdog scan period; default min(1, watchdog_s / 4)
+    workers: int = 1  # processes that hold sessions; 1: sessions live in the HTTP process
 
     def __post_init__(self) -> None:
         if self.token is not None and not self.token.strip():
             object.__setattr__(self, "token", None)
         if not 0 < self.port < 65536:
             raise SettingsError(f"port must be in 1..65535, got {self.port}")
+        if not 1 <= self.workers <= 64:
+            raise SettingsError(f"workers must be in 1..64, got {self.workers}")
         if self.max_sessions < 1:
             raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
         if not self.watchdog_s > 0:
@@ -87,6 +90,7 @@ class Settings:
         vals["max_sessions"] = num("SERVOPLAN_MAX_SESSIONS", int)
         vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
         vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
+        vals["workers"] = num("SERVOPLAN_WORKERS", int)
         vals.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known

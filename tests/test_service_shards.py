@@ -1,0 +1,81 @@
+"""Sessions spread over worker processes (``servoplan serve --workers 2``): same answers."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from clients.client import RemoteServo, ServiceError, ServoClient
+from clients.demo import free_port, stop_service, wait_healthy
+from clients.plant import Plant
+from clients.sim import episode_ok, run_episode
+from planner.cell import load_cell
+
+
+@pytest.fixture(scope="module")
+def sharded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    tmp = tmp_path_factory.mktemp("shards")
+    (tmp / "roadmaps").mkdir()
+    port = free_port()
+    exe = Path(os.environ.get("VIRTUAL_ENV", "")) / "bin" / "servoplan"
+    if not exe.exists():
+        import sys
+
+        exe = Path(sys.executable).parent / "servoplan"
+    env = {k: v for k, v in os.environ.items() if k != "SERVOPLAN_TOKEN"}
+    proc = subprocess.Popen([str(exe), "serve", "--port", str(port), "--workers", "2", "--watchdog", "1.0", "--roadmaps", str(tmp / "roadmaps"),
+                             "--recordings", str(tmp / "rec")], stdout=open(tmp / "log", "w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
+    url = f"http://127.0.0.1:{port}"
+    assert wait_healthy(url, proc), (tmp / "log").read_text()
+    yield url, tmp
+    stop_service(proc)
+    assert proc.returncode == 0, (tmp / "log").read_text()[-3000:]
+
+
+def test_two_episodes_in_parallel_converge(sharded) -> None:  # noqa: ANN001
+    url, tmp = sharded
+    cell = load_cell("paper-experiment")
+    results: dict[int, dict] = {}
+
+    def run(i: int) -> None:
+        with ServoClient(url) as c:
+            remote = RemoteServo(c, "paper-experiment")
+            results[i] = run_episode(remote, Plant.from_cell(cell, seed=i), max_steps=900)
+            results[i]["sid"] = remote.session_id
+            path = c.recording(remote.session_id, tmp / f"{i}.rrd")
+            assert path.stat().st_size > 1000
+            remote.close()
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(results) == 2 and results[0]["sid"] != results[1]["sid"]
+    for r in results.values():
+        assert episode_ok(r), r["reason"]
+
+
+def test_errors_and_watchdog_across_processes(sharded) -> None:  # noqa: ANN001
+    url, _ = sharded
+    cell = load_cell("paper-experiment")
+    with ServoClient(url) as c:
+        with pytest.raises(ServiceError) as e:
+            c.step("nope", cell.q0, [[1.0, 1.0]] * 10, 0.0)
+        assert e.value.status == 404
+        sid = c.create_session("paper-experiment")
+        with pytest.raises(ServiceError) as e:
+            c.step(sid, [0.0] * 5, [[1.0, 1.0]] * 10, 0.0)
+        assert e.value.status == 422 and "6 joint values" in str(e.value)
+        assert c.state(sid)["id"] == sid
+        time.sleep(2.5)
+        answer = c.step(sid, cell.q0, [[500.0, 400.0]] * 10, 1.0)
+        assert answer["status"] == "stopped" and answer["reason"] == "halted"
+        c.delete(sid)
+        metrics = c.metrics()
+        assert "servoplan_steps_total" in metrics
