@@ -77,6 +77,23 @@ class BoxIndex:
         return cand[(self._lo_neg_hi[cand] <= np.concatenate((q, -q))).all(axis=1)]
 
 
+def _shared_structures(roadmap: Roadmap) -> tuple[BoxIndex | None, cKDTree | None, csr_matrix | None]:
+    """The box index, milestone tree and edge graph of a roadmap, built once per roadmap
+    object and shared by every ``Regions`` (every session) that uses it."""
+    cached = getattr(roadmap, "_query_structures", None)
+    if cached is not None:
+        return cached
+    index = BoxIndex(roadmap.boxes_lo, roadmap.boxes_hi) if len(roadmap.boxes_lo) else None
+    tree = graph = None
+    if len(roadmap.milestones):
+        tree = cKDTree(roadmap.milestones)
+        V, E = len(roadmap.milestones), roadmap.edges
+        w = np.linalg.norm(roadmap.milestones[E[:, 0]] - roadmap.milestones[E[:, 1]], axis=1)
+        graph = csr_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(V, V))
+    roadmap._query_structures = (index, tree, graph)  # type: ignore[attr-defined]
+    return roadmap._query_structures  # type: ignore[attr-defined]
+
+
 @dataclass
 class Region:
     """A box of joint space certified free, and where it came from."""
@@ -106,20 +123,12 @@ class Regions:
         self.dcc = dcc
         self.roadmap = roadmap
         self.k_connect = k_connect
-        if roadmap is not None and len(roadmap.boxes_lo):
-            self.index: BoxIndex | None = BoxIndex(roadmap.boxes_lo, roadmap.boxes_hi)
-        else:
-            self.index = None
-        if roadmap is not None and len(roadmap.milestones):
-            self._tree = cKDTree(roadmap.milestones)
+        self.index: BoxIndex | None = None
+        self._tree: cKDTree | None = None
+        if roadmap is not None:
+            self.index, self._tree, self._graph = _shared_structures(roadmap)
             for q, d in zip(roadmap.milestones, roadmap.clearance):
                 dcc.remember(q, d)
-            V = len(roadmap.milestones)
-            E = roadmap.edges
-            w = np.linalg.norm(roadmap.milestones[E[:, 0]] - roadmap.milestones[E[:, 1]], axis=1)
-            self._graph = csr_matrix((np.r_[w, w], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(V, V))
-        else:
-            self._tree = None
 
     def containing(self, q: Array) -> list[Region]:
         """The roadmap boxes that contain q."""

@@ -37,7 +37,8 @@ schemathesis = pytest.importorskip("schemathesis")
 
 from planner.cell import load_cell  # noqa: E402
 from service.app import create_app  # noqa: E402
-from planner.robot import Robot  # noqa: E402
+from controller.task import ServoTask  # noqa: E402
+from planner.dcc import Dcc  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
 TOKEN = "fuzz-token-0123456789abcdef"
@@ -87,6 +88,8 @@ class Live:
         self.requests = 0
         self.statuses: dict[int, int] = {}
         self.auth: dict[str, int] = {}
+        self.outcomes: dict[str, int] = {}  # step answers by status:reason
+        self.moving_checked = 0
 
     def create(self) -> str:
         r = httpx.post(self.url + "/v1/sessions", json={"cell": "paper-experiment"}, headers=self.headers, timeout=30)
@@ -131,7 +134,30 @@ def live(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactor
     with _serve(st_) as url:
         live = Live(url, token)
         yield live
-        print(f"fuzz[{request.param}]: {live.requests} requests, statuses {dict(sorted(live.statuses.items()))}, auth {live.auth}")
+        print(f"fuzz[{request.param}]: {live.requests} requests, statuses {dict(sorted(live.statuses.items()))}, auth {live.auth}, "
+              f"step answers {dict(sorted(live.outcomes.items()))} ({live.moving_checked} moving, re-checked)")
+
+
+def check_moving(q: np.ndarray, features: list[Any], ans: dict[str, Any]) -> None:
+    """A moving answer to a fuzzed measurement obeys the safety invariant: velocity and joint
+    limits, q_ref = q + dt·qdot from the (clipped) measured q, a segment that dense FCL
+    sampling (1 mm of point motion) finds collision-free, tracked features predicted in view."""
+    qdot = np.asarray(ans["qdot"], dtype=float)
+    q_ref = np.asarray(ans["q_ref"], dtype=float)
+    assert np.all(np.abs(qdot) <= _robot.velocity_limit * (1 + 1e-9)), ans
+    assert np.all(q_ref >= _robot.lower - 1e-12) and np.all(q_ref <= _robot.upper + 1e-12), ans
+    q0 = np.clip(q, _robot.lower, _robot.upper)
+    np.testing.assert_allclose(q_ref, q0 + _cell.mpc.dt * qdot, atol=1e-9)
+    n = max(10, int(np.ceil(float(_dcc.motion(q_ref - q0).max()) / 1e-3)))
+    Q = q0 + np.linspace(0.0, 1.0, n + 1)[:, None] * (q_ref - q0)
+    assert not np.any(_world.collides(Q)), ("the commanded segment collides", ans)
+    f = np.array([[np.nan, np.nan] if p is None else p for p in features], dtype=float)
+    tracked = np.all(np.isfinite(f), axis=1)
+    model = _task.model
+    uv = model.features(q_ref) + np.where(tracked[:, None], f - model.features(q0), 0.0)
+    umin, umax, vmin, vmax = _task.camera.bounds
+    inside = (uv[:, 0] >= umin) & (uv[:, 0] <= umax) & (uv[:, 1] >= vmin) & (uv[:, 1] <= vmax) & (model.depths(q_ref) > 0)
+    assert np.all(inside[tracked]), ("a tracked feature is predicted outside the image", ans)
 
 
 # The schema is the app's own (the same ``create_app`` the server runs; ``test_served_schema``
@@ -140,7 +166,10 @@ def live(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactor
 # pytest internals (``Node._nodeid``) that pytest 9 no longer has.
 SPEC = create_app(Settings(), recorder_factory=None).openapi()
 schema = schemathesis.openapi.from_dict(SPEC)
-_robot = Robot.from_urdf(_cell.urdf_path())
+_task = ServoTask.from_cell(_cell)
+_world = _task.world
+_robot = _task.robot
+_dcc = Dcc(_world)
 _step_body = _near_valid_step(_robot.lower, _robot.upper, len(_cell.target.points))
 LIVE = "__live__"
 # what the Authorization header carries: the right token, none, a wrong token, a malformed header
@@ -200,6 +229,16 @@ def test_api_fuzz(case: Any, live: Live) -> None:
     live.auth[auth] = live.auth.get(auth, 0) + 1
     live.requests += 1
     live.statuses[response.status_code] = live.statuses.get(response.status_code, 0) + 1
+    if response.status_code == 200 and case.path.endswith("/step"):
+        ans = response.json()
+        key = f"{ans['status']}:{ans['reason']}"
+        live.outcomes[key] = live.outcomes.get(key, 0) + 1
+        assert ans["reason"] != "internal_error", ans  # the controller raised on this input
+        if ans["status"] == "moving":
+            check_moving(np.asarray(case.body["q"], dtype=float), case.body["features"], ans)
+            live.moving_checked += 1
+        else:
+            assert all(v == 0 for v in ans["qdot"]) and ans["reason"], ans
     if response.status_code >= 400:
         body = response.json()
         assert isinstance(body, dict) and set(body) >= {"error", "message"}, response.text
