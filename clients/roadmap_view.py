@@ -11,6 +11,7 @@ import rerun as rr
 from planner.cell import Cell
 from planner.robot import Robot
 from planner.roadmap import Roadmap
+from service.recording import log_obstacles
 
 
 def write_roadmap_recording(roadmap: Roadmap, cell: Cell, out: Path, max_edges: int = 20_000) -> Path:
@@ -25,22 +26,7 @@ def write_roadmap_recording(roadmap: Roadmap, cell: Cell, out: Path, max_edges: 
     rec.log("world/milestones", rr.Points3D(tool, colors=colors, radii=0.004), static=True)
     E = roadmap.edges[:max_edges]
     rec.log("world/edges", rr.LineStrips3D(np.stack([tool[E[:, 0]], tool[E[:, 1]]], axis=1), colors=[120, 120, 120, 60], radii=0.0005), static=True)
-    boxes = [o for o in cell.obstacles if o.shape == "box"]
-    if boxes:
-        from scipy.spatial.transform import Rotation
-
-        mats = [o.pose.matrix() for o in boxes]
-        rec.log(
-            "world/obstacles",
-            rr.Boxes3D(
-                centers=[m[:3, 3] for m in mats],
-                half_sizes=[np.asarray(o.size) / 2 for o in boxes],
-                quaternions=[rr.Quaternion(xyzw=Rotation.from_matrix(m[:3, :3]).as_quat()) for m in mats],
-                labels=[o.name for o in boxes],
-                colors=[150, 120, 90],
-            ),
-            static=True,
-        )
+    log_obstacles(rec, cell.obstacles)
     rec.log("info", rr.TextDocument(f"{len(roadmap.milestones)} milestones, {len(roadmap.edges)} edges, {len(roadmap.boxes_lo)} boxes of cell {cell.name}; colour: clearance (red near, blue far)"), static=True)
     rec.flush()
     rec.disconnect()

@@ -49,6 +49,28 @@ def _quat_xyzw(R: Array) -> Array:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def log_obstacles(rec: rr.RecordingStream, obstacles: list, path: str = "world/obstacles") -> None:
+    """A cell's obstacles as static 3-D shapes (boxes, spheres, cylinders, capsules)."""
+    colour = [150, 120, 90]
+    by_kind: dict[str, list] = {}
+    for o in obstacles:
+        by_kind.setdefault(o.shape, []).append(o)
+    for kind, obs in by_kind.items():
+        mats = np.array([o.pose.matrix() for o in obs])
+        quats = _quat_xyzw(mats[:, :3, :3])
+        labels = [o.name for o in obs]
+        if kind == "box":
+            arch = rr.Boxes3D(centers=mats[:, :3, 3], half_sizes=[np.asarray(o.size) / 2 for o in obs], quaternions=quats, labels=labels, colors=colour)
+        elif kind == "sphere":
+            arch = rr.Ellipsoids3D(centers=mats[:, :3, 3], half_sizes=[[o.size[0]] * 3 for o in obs], labels=labels, colors=colour)
+        elif kind == "cylinder":
+            arch = rr.Cylinders3D(lengths=[o.size[1] for o in obs], radii=[o.size[0] for o in obs], centers=mats[:, :3, 3], quaternions=quats, labels=labels, colors=colour)
+        else:
+            starts = mats[:, :3, 3] - mats[:, :3, 2] * np.array([o.size[1] / 2 for o in obs])[:, None]
+            arch = rr.Capsules3D(lengths=[o.size[1] for o in obs], radii=[o.size[0] for o in obs], translations=starts, quaternions=quats, labels=labels, colors=colour)
+        rec.log(f"{path}/{kind}", arch, static=True)
+
+
 def blueprint(dof: int) -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
@@ -93,22 +115,7 @@ class SessionRecorder:
         umin, umax, vmin, vmax = task.camera.bounds
         rec.log("image/bounds", rr.Boxes2D(mins=[umin, vmin], sizes=[umax - umin, vmax - vmin], colors=[128, 128, 128]), static=True)
         rec.log("image/desired", rr.Points2D(task.desired, colors=[220, 40, 40], radii=4.0, labels=[f"p*{j + 1}" for j in range(task.n_points)]), static=True)
-        obs = cell.obstacles
-        if obs:
-            boxes = [o for o in obs if o.shape == "box"]
-            if boxes:
-                mats = [o.pose.matrix() for o in boxes]
-                rec.log(
-                    "world/obstacles",
-                    rr.Boxes3D(
-                        centers=[m[:3, 3] for m in mats],
-                        half_sizes=[np.asarray(o.size) / 2 for o in boxes],
-                        quaternions=_quat_xyzw(np.array([m[:3, :3] for m in mats])),
-                        labels=[o.name for o in boxes],
-                        colors=[150, 120, 90],
-                    ),
-                    static=True,
-                )
+        log_obstacles(rec, cell.obstacles)
         rec.log("world/target", rr.Points3D(task.model.points_b, colors=[40, 180, 40], radii=0.004), static=True)
         dof = task.robot.dof
         joints = [f"q{j + 1}" for j in range(dof)]

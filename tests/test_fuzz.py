@@ -85,6 +85,7 @@ class Live:
         self.token = token
         self.headers = {"Authorization": f"Bearer {token}"} if token else {}
         self.sid = self.create()
+        self.t_last = 0.0  # t of the live session's last answered step
         self.requests = 0
         self.statuses: dict[int, int] = {}
         self.auth: dict[str, int] = {}
@@ -101,6 +102,7 @@ class Live:
         r = httpx.get(f"{self.url}/v1/sessions/{self.sid}", headers=self.headers, timeout=10)
         if r.status_code != 200 or r.json()["state"] != "active":
             self.sid = self.create()
+            self.t_last = 0.0
 
 
 _cell = load_cell("paper-experiment")
@@ -212,11 +214,13 @@ CHECKS = [schemathesis.checks.not_a_server_error, schemathesis.checks.status_cod
 @settings(max_examples=MAX_EXAMPLES, derandomize=True, deadline=None, database=None,
           suppress_health_check=list(HealthCheck))
 def test_api_fuzz(case: Any, live: Live) -> None:
+    m = case.meta
+    print("META", m.phase.name.value if m else None, m.generation.mode.value if m else None, case.path_parameters, "Authorization" in (case.headers or {}))
     if case.path_parameters and case.path_parameters.get("session_id") == LIVE:
         live.ensure()
         case.path_parameters["session_id"] = live.sid
     if isinstance(case.body, dict) and "t" in case.body and case.body["t"] is None:
-        case.body = {**case.body, "t": time.monotonic()}
+        case.body = {**case.body, "t": live.t_last + 0.1}
     headers = dict(case.headers or {})
     sent = headers.pop("Authorization", AUTH["right"])  # cases the hooks did not see: the right token
     auth = next((k for k, v in AUTH.items() if v == sent), "right")
@@ -231,6 +235,8 @@ def test_api_fuzz(case: Any, live: Live) -> None:
     live.statuses[response.status_code] = live.statuses.get(response.status_code, 0) + 1
     if response.status_code == 200 and case.path.endswith("/step"):
         ans = response.json()
+        if case.path_parameters["session_id"] == live.sid:
+            live.t_last = max(live.t_last, float(case.body["t"]))
         key = f"{ans['status']}:{ans['reason']}"
         live.outcomes[key] = live.outcomes.get(key, 0) + 1
         assert ans["reason"] != "internal_error", ans  # the controller raised on this input
@@ -241,6 +247,8 @@ def test_api_fuzz(case: Any, live: Live) -> None:
             assert all(v == 0 for v in ans["qdot"]) and ans["reason"], ans
     if response.status_code >= 400:
         body = response.json()
+        if case.path.endswith("/step") and case.path_parameters["session_id"] == live.sid:
+            print("REJ", body["message"][:150])
         assert isinstance(body, dict) and set(body) >= {"error", "message"}, response.text
     if live.token and case.path.startswith("/v1") and auth != "right":
         assert response.status_code == 401, (auth, response.status_code, response.text)

@@ -72,7 +72,7 @@ def test_recording_contents(task: ServoTask, tmp_path: Path) -> None:
     verify(path)
     rows, ids = rows_per_entity(path)
     assert ids == {"session-a"}
-    expected = ["/image/bounds", "/image/desired", "/image/features", "/image/prediction", "/world/obstacles", "/world/target",
+    expected = ["/image/bounds", "/image/desired", "/image/features", "/image/prediction", "/world/obstacles/box", "/world/target",
                 "/world/robot", "/world/camera", "/world/camera/image", "/world/prediction", "/series/servo/error_px",
                 "/series/servo/cost", "/series/servo/solve_ms", "/series/servo/clearance_m", "/series/servo/iterations", "/log"]
     expected += ["/series/joints/q", "/series/joints/limits", "/series/joints/box_lo", "/series/joints/box_hi", "/series/velocity/qd", "/series/velocity/limits"]
@@ -150,3 +150,30 @@ def test_web_replay_serves_on_loopback(task: ServoTask, tmp_path: Path) -> None:
         assert listening and all("127.0.0.1" in line for line in listening)
     finally:
         stop_viewer(proc)
+
+
+def test_every_obstacle_kind_is_drawn(tmp_path: Path) -> None:
+    import tomllib
+    from importlib import resources
+
+    import rerun as rr
+
+    from planner.cell import parse_cell
+    from service.recording import log_obstacles
+
+    data = tomllib.loads(resources.files("planner.cells").joinpath("paper_experiment.toml").read_text())
+    data["obstacles"] += [
+        {"name": "ball", "shape": "sphere", "size": [0.05], "pose": {"xyz": [0.3, 0.3, 0.3], "rot": ""}},
+        {"name": "post", "shape": "cylinder", "size": [0.03, 0.2], "pose": {"xyz": [0.3, -0.3, 0.3], "rot": "Rx(30)"}},
+        {"name": "bar", "shape": "capsule", "size": [0.02, 0.3], "pose": {"xyz": [-0.3, 0.3, 0.3], "rot": "Ry(90)"}},
+    ]
+    cell = parse_cell(data, "kinds")
+    path = tmp_path / "kinds.rrd"
+    rec = rr.RecordingStream("servoplan", recording_id="kinds")
+    rec.save(str(path))
+    log_obstacles(rec, cell.obstacles)
+    rec.flush()
+    rec.disconnect()
+    verify(path)
+    rows, _ = rows_per_entity(path)
+    assert {"/world/obstacles/box", "/world/obstacles/sphere", "/world/obstacles/cylinder", "/world/obstacles/capsule"} <= set(rows)
