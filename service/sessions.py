@@ -165,7 +165,7 @@ class SessionManager:
         if s is None:
             if ended:
                 raise not_found(f"session {sid!r} has ended (it was deleted or the service forgot it); create a new session")
-            raise not_found(f"no session {sid!r}: create one with POST /v1/sessions")
+            raise not_found(f"no session {sid!r}: create one with POST /v1/sessions (sessions do not survive a restart of the service)")
         return s
 
     def _bundled(self, name: str) -> Cell:
