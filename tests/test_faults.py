@@ -53,6 +53,8 @@ from clients.sim import episode_ok, run_episode
 from controller.task import ServoTask
 from planner.cell import load_cell
 from planner.dcc import Dcc
+from clients.demo import free_port
+from serving import running
 from service.app import create_app
 from service.settings import Settings
 
@@ -66,27 +68,12 @@ MIN_FEATURES = 3  # the controller's minimum of tracked points
 
 # ------------------------------------------------------------------------- servers
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_port()
 
 
-@contextlib.contextmanager
-def serve(settings: Settings | None = None, recorder_factory: Any = None) -> Iterator[str]:
+def serve(settings: Settings | None = None, recorder_factory: Any = None) -> contextlib.AbstractContextManager[str]:
     """A real uvicorn serving ``create_app(settings)`` on 127.0.0.1 in a thread; yields its URL."""
-    settings = (settings or Settings()).with_(port=_free_port())
-    app = create_app(settings, recorder_factory=recorder_factory)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    url = f"http://127.0.0.1:{settings.port}"
-    _wait_up(url)
-    try:
-        yield url
-    finally:
-        server.should_exit = True
-        th.join(20)
-        assert not th.is_alive(), "server did not shut down"
+    return running(settings, recorder_factory)
 
 
 def _wait_up(url: str, proc: subprocess.Popen[bytes] | None = None, timeout: float = 60.0) -> None:

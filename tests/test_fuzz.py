@@ -52,6 +52,7 @@ from schemathesis.core.parameters import ParameterLocation  # noqa: E402
 from controller.task import ServoTask  # noqa: E402
 from planner.cell import load_cell  # noqa: E402
 from planner.dcc import Dcc  # noqa: E402
+from serving import running  # noqa: E402
 from service.app import create_app  # noqa: E402
 from service.settings import Settings  # noqa: E402
 
@@ -70,36 +71,9 @@ DCC = Dcc(WORLD)
 
 
 # ----------------------------------------------------------------------- the server
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@contextlib.contextmanager
-def serve(settings: Settings, recorder_factory: Any = "default") -> Iterator[str]:
+def serve(settings: Settings, recorder_factory: Any = "default") -> contextlib.AbstractContextManager[str]:
     """A real uvicorn serving ``create_app(settings)`` on 127.0.0.1 in a thread; yields its URL."""
-    settings = settings.with_(port=_free_port())
-    app = create_app(settings, recorder_factory=recorder_factory)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    url = f"http://127.0.0.1:{settings.port}"
-    deadline = time.monotonic() + 20
-    while True:
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, "server did not come up"
-        time.sleep(0.02)
-    try:
-        yield url
-    finally:
-        server.should_exit = True
-        th.join(20)
-        assert not th.is_alive(), "server did not shut down"
+    return running(settings, recorder_factory)
 
 
 class _Events(logging.Handler):

@@ -25,6 +25,7 @@ from clients.sim import episode_ok, run_episode
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import Cell, load_cell
+from clients.demo import free_port
 from service.app import create_app
 from service.schemas import StepResponse
 from service.settings import Settings
@@ -33,37 +34,9 @@ TOKEN = "test-token-0123456789abcdef"
 
 
 # --------------------------------------------------------------------------- servers
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from serving import running  # noqa: E402
 
-
-@contextlib.contextmanager
-def running(settings: Settings | None = None, recorder_factory: Any = None, **kw: Any) -> Iterator[str]:
-    """A real uvicorn serving ``create_app(settings)`` on 127.0.0.1 in a thread; yields its URL.
-    ``recorder_factory=None`` (the default here) records nothing unless the test asks."""
-    settings = (settings or Settings()).with_(port=_free_port(), **kw)
-    app = create_app(settings, recorder_factory=recorder_factory)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on"))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    url = f"http://127.0.0.1:{settings.port}"
-    deadline = time.monotonic() + 20
-    while True:
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, "server did not come up"
-        time.sleep(0.02)
-    try:
-        yield url
-    finally:
-        server.should_exit = True
-        th.join(20)
-        assert not th.is_alive(), "server did not shut down"
+_free_port = free_port
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,43 @@
+"""A real uvicorn on 127.0.0.1 in a thread, for the service's integration tests."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import httpx
+import uvicorn
+
+from clients.demo import free_port
+from service.app import create_app
+from service.settings import Settings
+
+
+@contextlib.contextmanager
+def running(settings: Settings | None = None, recorder_factory: Any = None, **kw: Any) -> Iterator[str]:
+    """``create_app(settings)`` served on a free port; yields its URL. ``recorder_factory``
+    None records nothing, "default" records with ``service.recording``."""
+    settings = (settings or Settings()).with_(port=free_port(), **kw)
+    app = create_app(settings, recorder_factory=recorder_factory)
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on"))
+    th = threading.Thread(target=server.run, daemon=True)
+    th.start()
+    url = f"http://127.0.0.1:{settings.port}"
+    deadline = time.monotonic() + 20
+    while True:
+        try:
+            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
+                break
+        except httpx.HTTPError:
+            pass
+        assert time.monotonic() < deadline, "server did not come up"
+        time.sleep(0.02)
+    try:
+        yield url
+    finally:
+        server.should_exit = True
+        th.join(20)
+        assert not th.is_alive(), "server did not shut down"
