@@ -160,13 +160,11 @@ def serve(
     max_sessions: Annotated[Optional[int], typer.Option(min=1, help="live sessions at once (default $SERVOPLAN_MAX_SESSIONS or 16)")] = None,
     watchdog: Annotated[Optional[float], typer.Option(min=0.01, help="halt a session not stepped for this many seconds (default $SERVOPLAN_WATCHDOG_S or 5)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn and event log level")] = "info",
-    workers: Annotated[Optional[int], typer.Option(min=1, max=64, help="processes that hold the sessions (default $SERVOPLAN_WORKERS or one per core)")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, max=64, help="processes that hold the sessions (default $SERVOPLAN_WORKERS or 1: in the HTTP process)")] = None,
 ) -> None:
     """The servo service (uvicorn). Without a token it binds loopback only."""
     from service.settings import Settings, SettingsError, check_bind
 
-    if workers is None and not os.environ.get("SERVOPLAN_WORKERS"):
-        workers = os.cpu_count() or 1
     try:
         settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog, workers=workers)
         check_bind(settings.host, settings.token)
