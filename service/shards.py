@@ -1,4 +1,4 @@
-"""Sessions spread over worker processes, one per core by default.
+"""Sessions spread over worker processes (`servoplan serve --workers N`).
 
 A servo step is CPU-bound Python (the MPC, DCC, the recorder), so one interpreter holds
 the sessions of at most one core. With ``workers > 1`` the HTTP process keeps only the
