@@ -273,6 +273,13 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
     s1, s2 = space.allocState(), space.allocState()
     d1, d2 = space_d.allocState(), space_d.allocState()
 
+    def ompl_check(si, checker, x1, x2) -> tuple[int, int, bool]:  # noqa: ANN001
+        """(time, validity checks, free) of OMPL's validity of x1 plus its motion check x1 → x2."""
+        c0 = checker.calls
+        t0 = clock()
+        ok = si.isValid(x1) and si.checkMotion(x1, x2)
+        return clock() - t0, checker.calls - c0, ok
+
     def set_states(x1, x2, a: np.ndarray, b: np.ndarray) -> None:
         for i in range(dof):
             x1[i] = float(a[i])
@@ -305,21 +312,11 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
             # knows its milestones are valid); s1 is checked here too, so that endpoint
             # queries count for both methods.
             set_states(s1, s2, a, b)
-            c0 = fixed_checker.calls
-            t0 = clock()
-            ok = si_fixed.isValid(s1) and si_fixed.checkMotion(s1, s2)
-            t_fix[e] = clock() - t0
-            q_fix[e] = fixed_checker.calls - c0
-            free_fix[e] = ok
+            t_fix[e], q_fix[e], free_fix[e] = ompl_check(si_fixed, fixed_checker, s1, s2)
             # OMPL's default: 1 % of the extent, validity = clearance > margin.
             dcc_default._cache.clear()
             set_states(d1, d2, a, b)
-            c0 = default_checker.calls
-            t0 = clock()
-            ok = si_default.isValid(d1) and si_default.checkMotion(d1, d2)
-            t_def[e] = clock() - t0
-            q_def[e] = default_checker.calls - c0
-            free_def[e] = ok
+            t_def[e], q_def[e], free_def[e] = ompl_check(si_default, default_checker, d1, d2)
     t_dcc *= 1e-6  # ns -> ms
     t_fix *= 1e-6
     t_def *= 1e-6

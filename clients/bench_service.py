@@ -13,7 +13,7 @@ from clients.bench import BenchContext, Figure, _pct, _ratio, section
 
 
 def _service(tmp: Path, record: bool = False):  # noqa: ANN202
-    from clients.demo import free_port, start_service, wait_healthy
+    from clients.local_service import free_port, start_service, wait_healthy
 
     port = free_port()
     proc = start_service(port, tmp / "roadmaps", tmp / "recordings" if record else None, tmp / "service.log")
@@ -28,7 +28,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     """The same episode stepped over HTTP (a real uvicorn on 127.0.0.1, recording off) and
     in-process; latency measured at the client, per step."""
     from clients.client import RemoteServo, ServoClient
-    from clients.demo import stop_service
+    from clients.local_service import stop_service
     from clients.plant import Plant
     from clients.sim import run_episode
     from controller.mpc_servo import MpcServo
@@ -126,7 +126,7 @@ def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
     On this machine the controllers share the cores with the service."""
     import multiprocessing as mp
 
-    from clients.demo import stop_service
+    from clients.local_service import stop_service
 
     cell = ctx.cell()
     n_sessions, rate, duration = 8, 30.0, (4.0 if quick else 15.0)

@@ -248,7 +248,7 @@ def campaign(
         _fail(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
     roadmap_path = None
     if "mpc-roadmap" in names:
-        from clients.demo import cached_roadmap
+        from clients.roadmap_cache import cached_roadmap
 
         _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err)
         err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")

@@ -12,85 +12,16 @@ Exit 0 only when the task converged with no violation of any kind.
 
 from __future__ import annotations
 
-import os
-import signal
-import socket
-import subprocess
-import sys
 import time
 from pathlib import Path
-from typing import Any
 
 from rich.console import Console
 from rich.table import Table
 
+from clients.local_service import free_port, start_service, stop_service, wait_healthy
+from clients.roadmap_cache import cached_roadmap
+
 CELL = "paper-experiment"
-
-
-def cache_dir() -> Path:
-    return Path(os.environ.get("SERVOPLAN_CACHE", Path.home() / ".cache" / "servoplan"))
-
-
-def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None):  # noqa: ANN201
-    """The cell's roadmap from the cache (keyed by its content hash), built if missing:
-    (roadmap, path, reused)."""
-    from planner.roadmap import Roadmap, RoadmapError, build_roadmap
-
-    directory = directory or cache_dir() / "roadmaps"
-    path = directory / f"{cell.name}-{cell.content_hash()[:16]}-{milestones}-{seed}.npz"
-    if path.is_file():
-        try:
-            return Roadmap.load(path, cell), path, True
-        except RoadmapError as exc:
-            if console:
-                console.print(f"[yellow]cached roadmap unusable, rebuilding:[/] {exc}")
-    if console:
-        console.print(f"building the roadmap of {cell.name} ({milestones} milestones, once; cached in {directory}) ...")
-    rm = build_roadmap(cell, milestones=milestones, seed=seed)
-    rm.save(path)
-    return rm, path, False
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path) -> subprocess.Popen:
-    exe = Path(sys.executable).parent / "servoplan"
-    cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps)]
-    if recordings is not None:
-        cmd += ["--recordings", str(recordings)]
-    env = {k: v for k, v in os.environ.items() if k not in ("SERVOPLAN_TOKEN", "SERVOPLAN_RECORDINGS")}
-    return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
-
-
-def stop_service(proc: subprocess.Popen) -> None:
-    if proc.poll() is not None:
-        return
-    os.killpg(proc.pid, signal.SIGINT)
-    try:
-        proc.wait(timeout=15)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait()
-
-
-def wait_healthy(url: str, proc: subprocess.Popen, timeout: float = 90.0) -> bool:
-    import httpx
-
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            return False
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1.0).status_code == 200:
-                return True
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.25)
-    return False
 
 
 def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 2500) -> int:

@@ -68,6 +68,7 @@ class MpcResult:
     active: list[str] = field(default_factory=list)
     fov_excess_px: float = 0.0
     solve_ms: float = 0.0
+    disturbance: Array | None = None  # d = measured − P(q_0), (n, 2), 0 for untracked features
 
 
 class Mpc:
@@ -125,8 +126,9 @@ class Mpc:
         measured = np.asarray(measured, dtype=float)
         desired = task.desired if desired is None else desired
         tracked = np.all(np.isfinite(measured), axis=1)
-        uv0 = task.model.features(q0)
-        d = np.where(tracked[:, None], measured - uv0, 0.0)
+        ev0 = task.model.evaluate_batch(q0[None])
+        d = np.where(tracked[:, None], measured - ev0.uv[0], 0.0)
+        first = (ev0.uv[0] + d, ev0.depths[0])  # the corrected prediction at i = 0: the measurement
         pieces: list[Constraint] = [self.joint, self.velocity, FieldOfView(task.camera.bounds, self.s.fov_margin_px, np.where(tracked[:, None], measured, np.nan))]
         if region is not None:
             pieces.append(Region(region[0], region[1], self.s.Nc))
@@ -134,15 +136,20 @@ class Mpc:
         u = np.zeros(self.nu) if warm is None else np.array(warm, dtype=float)
         if not tracked.any():
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
-            return self._result(it, desired, d, "no_features", 0, t0)
-        lb, ub = self._bounds(pieces, self.iterate(np.zeros(self.nu), q0, d, tracked))
+            return self._result(it, desired, first, d, "no_features", 0, t0)
+        lb, ub = self._bounds(pieces, self._linear_iterate(q0, tracked))
         if np.any(lb > ub + 1e-12):
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
-            return self._result(it, desired, d, "infeasible", 0, t0, active=[p.name for p in pieces])
+            return self._result(it, desired, first, d, "infeasible", 0, t0, active=[p.name for p in pieces])
         u = np.clip(u, lb, ub)
-        if self.s.solver == "slsqp":
-            return self._solve_slsqp(u, q0, d, tracked, desired, pieces, lb, ub, t0)
-        return self._solve_sqp(u, q0, d, tracked, desired, pieces, lb, ub, t0)
+        solve = self._solve_slsqp if self.s.solver == "slsqp" else self._solve_sqp
+        it, status, n_iter = solve(u, q0, d, tracked, desired, pieces, lb, ub)
+        return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces)
+
+    def _linear_iterate(self, q0: Array, tracked: Array) -> Iterate:
+        """The prediction at u = 0 without the image model: enough for the linear pieces' bounds."""
+        empty = np.zeros((self.H, 0, 2))
+        return Iterate(np.zeros(self.nu), q0, np.broadcast_to(q0, (self.H, self.dof)), self.B, empty, np.zeros((self.H, 0, self.nu)), np.zeros((self.H, 0)), tracked)
 
     def _bounds(self, pieces: list[Constraint], it: Iterate) -> tuple[Array, Array]:
         lb, ub = np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
@@ -170,7 +177,7 @@ class Mpc:
         excess = float(np.sum(np.maximum(lo, 0.0)) + np.sum(np.maximum(-hi, 0.0))) if len(lo) else 0.0
         return self.cost(it, desired) + self.s.merit_weight * excess
 
-    def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub, t0) -> MpcResult:  # noqa: ANN001
+    def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
         keep = np.repeat(tracked, 2)
         it = self.iterate(u, q0, d, tracked)
         merit = self._merit(it, desired, pieces)
@@ -188,7 +195,7 @@ class Mpc:
             delta, _, flag, _ = daqp.solve(Hm, g, A if len(A) else np.zeros((0, self.nu)), bhi, blo, sense)
             if flag < 0 or not np.all(np.isfinite(delta)):
                 if n_iter == 1:
-                    return self._result(it, desired, d, "infeasible", n_iter, t0, pieces=pieces)
+                    return it, "infeasible", n_iter
                 status = "ok"
                 break
             alpha = 1.0
@@ -204,9 +211,9 @@ class Mpc:
             if step < self.s.tol or gain <= self.s.rel_tol * abs(merit):
                 status = "ok"
                 break
-        return self._result(it, desired, d, status, n_iter, t0, pieces=pieces)
+        return it, status, n_iter
 
-    def _solve_slsqp(self, u, q0, d, tracked, desired, pieces, lb, ub, t0) -> MpcResult:  # noqa: ANN001
+    def _solve_slsqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
         cache: dict[bytes, Iterate] = {}
 
         def at(x: Array) -> Iterate:
@@ -237,13 +244,13 @@ class Mpc:
         )
         it = self.iterate(np.clip(res.x, lb, ub), q0, d, tracked)
         status = "ok" if res.success else ("infeasible" if res.status in (4, 5, 6) else "max_iter")
-        return self._result(it, desired, d, status, int(res.nit), t0, pieces=pieces)
+        return it, status, int(res.nit)
 
-    def _result(self, it: Iterate, desired: Array, d: Array, status: str, n_iter: int, t0: float, pieces: list[Constraint] | None = None, active: list[str] | None = None) -> MpcResult:
-        ev0 = self.task.model.evaluate_batch(it.q0[None])
+    def _result(self, it: Iterate, desired: Array, first: tuple[Array, Array], d: Array, status: str, n_iter: int, t0: float,
+                pieces: list[Constraint] | None = None, active: list[str] | None = None) -> MpcResult:
         q_pred = np.vstack([it.q0[None], it.q])
-        uv_pred = np.concatenate([ev0.uv + d, it.uv])
-        depth_pred = np.vstack([ev0.depths, it.depth])
+        uv_pred = np.concatenate([first[0][None], it.uv])
+        depth_pred = np.vstack([first[1][None], it.depth])
         excess = 0.0
         act = list(active or [])
         if pieces is not None:
@@ -265,5 +272,5 @@ class Mpc:
                 start += n
         return MpcResult(
             it.u.copy(), it.u[: self.dof].copy(), status, n_iter, self.cost(it, desired), q_pred, uv_pred, depth_pred,
-            sorted(set(act)), excess, (time.perf_counter() - t0) * 1e3,
+            sorted(set(act)), excess, (time.perf_counter() - t0) * 1e3, d,
         )

@@ -161,8 +161,8 @@ class MpcServo:
             qdot = qdot * fraction
             q1 = q + task.dt * qdot
             reason = "shortened_to_certified"
-        uv1 = task.model.features(q1) + np.where(tracked[:, None], features - res.uv_pred[0] + res.uv_pred[0] - task.model.features(q), 0.0)
-        z1 = task.model.depths(q1)
+        at_q1 = task.model.evaluate_batch(q1[None])
+        uv1, z1 = at_q1.uv[0] + res.disturbance, at_q1.depths[0]
         umin, umax, vmin, vmax = task.camera.bounds
         inside = (uv1[:, 0] >= umin) & (uv1[:, 0] <= umax) & (uv1[:, 1] >= vmin) & (uv1[:, 1] <= vmax) & (z1 > 0)
         if not np.all(inside[tracked]):

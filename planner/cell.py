@@ -203,13 +203,18 @@ class Cell(_Strict):
 
     def content_hash(self) -> str:
         """SHA-256 of what determines collision geometry and limits: robot file, limits, obstacles, margin."""
-        h = hashlib.sha256()
-        payload = {
+        return self._hash({
             "robot": self.robot.model_dump(mode="json"),
             "obstacles": [o.model_dump(mode="json") for o in self.obstacles],
             "collision": self.collision.model_dump(mode="json"),
-        }
-        h.update(json.dumps(payload, sort_keys=True).encode())
+        })
+
+    def robot_hash(self) -> str:
+        """SHA-256 of the robot alone: its URDF file and the cell's robot settings (limits, velocity scale)."""
+        return self._hash(self.robot.model_dump(mode="json"))
+
+    def _hash(self, payload: object) -> str:
+        h = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
         try:
             h.update(self.urdf_path().read_bytes())
         except OSError:

@@ -191,15 +191,11 @@ class Regions:
         path.reverse()
         first = path[0]
         start_lo, start_hi = next((lo, hi) for m, lo, hi in starts if m == first)
-        edge_of = {}
-        for e, (i, j) in enumerate(rm.edges):
-            edge_of[(int(i), int(j))] = e
         los, his = [start_lo], [start_hi]
         for a, b in zip(path[:-1], path[1:]):
-            if (a, b) in edge_of:
-                lo, hi = rm.edge_boxes(edge_of[(a, b)])
-            else:
-                lo, hi = rm.edge_boxes(edge_of[(b, a)])
+            e, forward = rm.edge_between(a, b)
+            lo, hi = rm.edge_boxes(e)
+            if not forward:
                 lo, hi = lo[::-1], hi[::-1]
             los.append(lo)
             his.append(hi)

@@ -44,15 +44,6 @@ def code_version() -> str:
         return "0+unknown"
 
 
-def robot_hash(cell: Cell) -> str:
-    h = hashlib.sha256(json.dumps(cell.robot.model_dump(mode="json"), sort_keys=True).encode())
-    try:
-        h.update(cell.urdf_path().read_bytes())
-    except OSError:
-        pass
-    return h.hexdigest()
-
-
 @dataclass
 class Roadmap:
     milestones: Array
@@ -71,6 +62,20 @@ class Roadmap:
         """The boxes of edge e, in order from edges[e, 0] to edges[e, 1]."""
         lo, hi = self._edge_slices()
         return self.boxes_lo[lo[e] : hi[e]], self.boxes_hi[lo[e] : hi[e]]
+
+    def edge_between(self, a: int, b: int) -> tuple[int, bool]:
+        """(edge index, True if it runs from a to b) of the edge joining milestones a and b."""
+        if not hasattr(self, "_edge_keys"):
+            V = len(self.milestones)
+            keys = np.minimum(self.edges[:, 0], self.edges[:, 1]) * V + np.maximum(self.edges[:, 0], self.edges[:, 1])
+            self._edge_order = np.argsort(keys, kind="stable")
+            self._edge_keys = keys[self._edge_order]
+        key = min(a, b) * len(self.milestones) + max(a, b)
+        pos = int(np.searchsorted(self._edge_keys, key))
+        if pos >= len(self._edge_keys) or self._edge_keys[pos] != key:
+            raise KeyError(f"no roadmap edge between milestones {a} and {b}")
+        e = int(self._edge_order[pos])
+        return e, int(self.edges[e, 0]) == a
 
     def _edge_slices(self) -> tuple[Array, Array]:
         if not hasattr(self, "_slices"):
@@ -148,7 +153,7 @@ class Roadmap:
 
     def check_cell(self, cell: Cell, path: Path | str = "<roadmap>") -> None:
         """Raise RoadmapError unless this roadmap was built for ``cell``'s robot and scene."""
-        if self.meta.get("robot_hash") != robot_hash(cell):
+        if self.meta.get("robot_hash") != cell.robot_hash():
             raise RoadmapError(
                 f"{path}: built for another robot or other joint limits (cell {self.meta.get('cell')!r}), not for cell {cell.name!r}"
             )
@@ -280,7 +285,7 @@ def build_roadmap(
     meta = {
         "cell": cell.name,
         "cell_hash": cell.content_hash(),
-        "robot_hash": robot_hash(cell),
+        "robot_hash": cell.robot_hash(),
         "robot": robot.name,
         "dof": dof,
         "lower": robot.lower.tolist(),

@@ -26,5 +26,15 @@ class Metrics:
         self.rejected = Counter("servoplan_rejected_requests", "requests answered with a 4xx, by status", ["status"], registry=r)
         self.roadmaps = Gauge("servoplan_roadmaps", "roadmaps loaded", registry=r)
 
+    def observe_step(self, status: str, reason: str, latency_s: float, timings_ms: dict[str, float]) -> None:
+        """Count one answered step: by status, its latency, its solve time, and the stop reason."""
+        self.steps.labels(status).inc()
+        self.step_latency.observe(latency_s)
+        solve = sum(v for k, v in timings_ms.items() if k.startswith("solve") and isinstance(v, (int, float)))
+        if solve > 0:
+            self.solve_time.observe(solve / 1e3)
+        if status != "moving":
+            self.stops.labels(reason or status).inc()
+
     def render(self) -> bytes:
         return generate_latest(self.registry)

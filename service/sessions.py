@@ -357,18 +357,8 @@ class SessionManager:
         finally:
             s.lock.release()
         service_ms = (time.perf_counter() - t_in) * 1e3
-        self._count(result, service_ms)
+        self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
         return self.step_body(result, index, service_ms, lock_wait)
-
-    def _count(self, r: StepResult, service_ms: float) -> None:
-        m = self.metrics
-        m.steps.labels(r.status).inc()
-        m.step_latency.observe(service_ms / 1e3)
-        solve = sum(v for k, v in r.timings.items() if k.startswith("solve"))
-        if solve > 0:
-            m.solve_time.observe(solve / 1e3)
-        if r.status != "moving":
-            m.stops.labels(r.reason or r.status).inc()
 
     @staticmethod
     def step_body(r: StepResult, index: int, service_ms: float, lock_wait_ms: float = 0.0) -> dict[str, Any]:

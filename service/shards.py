@@ -147,15 +147,7 @@ class ShardedSessions:
     def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
         out = self._call(self._worker_of(sid), "step", sid, req)
-        m = self.metrics
-        m.steps.labels(out.get("status", "")).inc()
-        m.step_latency.observe(time.perf_counter() - t0)
-        timings = out.get("timings_ms") or {}
-        solve = sum(v for k, v in timings.items() if k.startswith("solve") and isinstance(v, (int, float)))
-        if solve > 0:
-            m.solve_time.observe(solve / 1e3)
-        if out.get("status") != "moving":
-            m.stops.labels(out.get("reason") or out.get("status", "")).inc()
+        self.metrics.observe_step(out.get("status", ""), out.get("reason", ""), time.perf_counter() - t0, out.get("timings_ms") or {})
         return out
 
     def state(self, sid: str) -> dict[str, Any]:

@@ -11,7 +11,7 @@ from typing import Any
 import httpx
 import uvicorn
 
-from clients.demo import free_port
+from clients.local_service import free_port
 from service.app import create_app
 from service.settings import Settings
 

@@ -53,7 +53,7 @@ from clients.sim import episode_ok, run_episode
 from controller.task import ServoTask
 from planner.cell import load_cell
 from planner.dcc import Dcc
-from clients.demo import free_port
+from clients.local_service import free_port
 from serving import running
 from service.app import create_app
 from service.settings import Settings

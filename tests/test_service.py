@@ -25,7 +25,7 @@ from clients.sim import episode_ok, run_episode
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import Cell, load_cell
-from clients.demo import free_port
+from clients.local_service import free_port
 from service.app import create_app
 from service.schemas import StepResponse
 from service.settings import Settings

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from clients.client import RemoteServo, ServiceError, ServoClient
-from clients.demo import free_port, stop_service, wait_healthy
+from clients.local_service import free_port, stop_service, wait_healthy
 from clients.plant import Plant
 from clients.sim import episode_ok, run_episode
 from planner.cell import load_cell

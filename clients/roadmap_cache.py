@@ -1,0 +1,33 @@
+"""The roadmap cache: a cell's roadmap built once and reused, keyed by its content hash."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+from rich.console import Console
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("SERVOPLAN_CACHE", Path.home() / ".cache" / "servoplan"))
+
+
+def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None):  # noqa: ANN201
+    """The cell's roadmap from the cache (keyed by its content hash), built if missing:
+    (roadmap, path, reused)."""
+    from planner.roadmap import Roadmap, RoadmapError, build_roadmap
+
+    directory = directory or cache_dir() / "roadmaps"
+    path = directory / f"{cell.name}-{cell.content_hash()[:16]}-{milestones}-{seed}.npz"
+    if path.is_file():
+        try:
+            return Roadmap.load(path, cell), path, True
+        except RoadmapError as exc:
+            if console:
+                console.print(f"[yellow]cached roadmap unusable, rebuilding:[/] {exc}")
+    if console:
+        console.print(f"building the roadmap of {cell.name} ({milestones} milestones, once; cached in {directory}) ...")
+    rm = build_roadmap(cell, milestones=milestones, seed=seed)
+    rm.save(path)
+    return rm, path, False
