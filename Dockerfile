@@ -25,6 +25,8 @@ COPY planner ./planner
 COPY controller ./controller
 COPY service ./service
 COPY clients ./clients
+COPY sim ./sim
+COPY bench ./bench
 RUN pip install . && python -c "from planner.cell import load_cell; load_cell('paper-experiment'); load_cell('paper-simulation')"
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin servoplan && mkdir -p /data/roadmaps /data/recordings && chown -R servoplan /data

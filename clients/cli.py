@@ -42,7 +42,13 @@ def roadmap_build(
     neighbors: Annotated[int, typer.Option(min=1, max=100, help="PRM nearest neighbours tried per milestone")] = 10,
 ) -> None:
     """Build an OMPL PRM over the joint limits with FCL validity and DCC-certified edges."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
 
     from planner.roadmap import build_roadmap
 
@@ -128,7 +134,7 @@ def sim(
         token = os.environ.get("SERVOPLAN_TOKEN") or None
     if tracking not in ("ideal", "pid"):
         _fail(f"--tracking must be ideal or pid, got {tracking!r}")
-    from clients.sim import sim_command
+    from sim.episode import sim_command
 
     raise typer.Exit(
         sim_command(
@@ -189,7 +195,7 @@ def bench(
     only: Annotated[Optional[str], typer.Option(help="comma-separated sections to run")] = None,
 ) -> None:
     """The performance table: every figure with its budget and whether it is met."""
-    from clients.bench import run_bench
+    from bench.runner import run_bench
 
     raise typer.Exit(run_bench(console, quick=quick, json_out=json_out, only=only.split(",") if only else None))
 
@@ -202,7 +208,13 @@ def replay(
     grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port the web viewer reads from")] = 9876,
 ) -> None:
     """Open a recording in the rerun viewer (native, or --web on 127.0.0.1)."""
-    from clients.replay import check_recording, start_viewer, stop_viewer, wait_for_port, web_url
+    from clients.replay import (
+        check_recording,
+        start_viewer,
+        stop_viewer,
+        wait_for_port,
+        web_url,
+    )
 
     if not file.is_file():
         _fail(f"{file}: no such recording")
@@ -236,10 +248,16 @@ def campaign(
     milestones: Annotated[int, typer.Option(min=50, help="roadmap size for mpc-roadmap (built once, cached)")] = 1000,
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+    )
 
-    from clients.campaign import CONTROLLERS, run_campaign
-    from clients.sim import json_safe
+    from sim.campaign import CONTROLLERS, run_campaign
+    from sim.episode import json_safe
 
     c = _load_cell(cell)
     names = [x.strip() for x in controllers.split(",") if x.strip()]

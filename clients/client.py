@@ -16,7 +16,7 @@ with the server's message; ``status`` is 0 when there was no HTTP answer at all.
 
 ``RemoteServo`` makes a service session look like an in-process controller
 (``.step(q, features, t) -> StepResult``, ``.reset()``, ``.name``), so
-``clients.sim.run_episode`` drives a real session unchanged.
+``sim.episode.run_episode`` drives a real session unchanged.
 """
 
 from __future__ import annotations

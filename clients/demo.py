@@ -26,9 +26,9 @@ CELL = "paper-experiment"
 
 def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 2500) -> int:
     from clients.client import RemoteServo, ServiceError, ServoClient
-    from clients.plant import Plant
-    from clients.sim import episode_ok, run_episode
     from planner.cell import load_cell
+    from sim.episode import episode_ok, run_episode
+    from sim.plant import Plant
 
     out_dir = out_dir or Path("out") / "demo"
     out_dir.mkdir(parents=True, exist_ok=True)

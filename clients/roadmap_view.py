@@ -9,8 +9,8 @@ import numpy as np
 import rerun as rr
 
 from planner.cell import Cell
-from planner.robot import Robot
 from planner.roadmap import Roadmap
+from planner.robot import Robot
 from service.recording import log_obstacles
 
 

@@ -2,7 +2,7 @@
 
 Everything here is the controller's *model* of the cell: the nominal (uncalibrated)
 camera, the hand-measured mounting and the estimated target pose. The real camera and
-the actual target live in the simulated plant (``clients.plant``).
+the actual target live in the simulated plant (``sim.plant``).
 """
 
 from __future__ import annotations

@@ -10,7 +10,10 @@ from pathlib import Path
 
 import pytest
 
-from clients.bench import SECTIONS, Figure
+from bench.runner import load_sections
+from bench.section import SECTIONS, Figure
+
+load_sections()
 
 ROOT = Path(__file__).resolve().parents[1]
 

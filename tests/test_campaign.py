@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from clients.campaign import draw_episodes
+from sim.campaign import draw_episodes
 from planner.cell import load_cell
 from planner.collision import CollisionWorld
 

@@ -33,10 +33,8 @@ import contextlib
 import os
 import re
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -45,17 +43,15 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from clients.client import RemoteServo, ServiceError, ServoClient
-from clients.plant import Plant
-from clients.sim import episode_ok, run_episode
+from sim.plant import Plant
+from sim.episode import episode_ok, run_episode
 from controller.task import ServoTask
 from planner.cell import load_cell
 from planner.dcc import Dcc
 from clients.local_service import free_port
 from serving import running
-from service.app import create_app
 from service.settings import Settings
 
 CELL = load_cell("paper-experiment")

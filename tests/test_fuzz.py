@@ -32,16 +32,12 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import socket
-import threading
-import time
 from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 from hypothesis import HealthCheck, settings
 from hypothesis import strategies as st
 

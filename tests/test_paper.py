@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from clients.plant import Plant
-from clients.plots import plot_episode
-from clients.sim import episode_ok, run_episode
+from sim.plant import Plant
+from sim.plots import plot_episode
+from sim.episode import episode_ok, run_episode
 from controller.ibvs import IbvsController
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from clients.plant import Plant, default_accel_limits
-from clients.sim import ControllerUnavailable, episode_ok, make_controller, run_episode
+from sim.plant import Plant, default_accel_limits
+from sim.episode import ControllerUnavailable, episode_ok, make_controller, run_episode
 from controller.camera import Camera
 from controller.ibvs import IbvsController
 from controller.image_model import ImageModel

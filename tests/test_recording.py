@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clients.plant import Plant
+from sim.plant import Plant
 from clients.replay import rerun_executable, start_viewer, stop_viewer, wait_for_port
-from clients.sim import run_episode
+from sim.episode import run_episode
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import load_cell

@@ -4,10 +4,8 @@ every answer, re-checked independently of the controller."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import logging
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -17,16 +15,14 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from clients.client import RemoteServo, ServiceError, ServoClient, step_result_from_json
-from clients.plant import Plant
-from clients.sim import episode_ok, run_episode
+from sim.plant import Plant
+from sim.episode import episode_ok, run_episode
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import Cell, load_cell
 from clients.local_service import free_port
-from service.app import create_app
 from service.schemas import StepResponse
 from service.settings import Settings
 

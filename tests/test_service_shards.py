@@ -12,8 +12,8 @@ import pytest
 
 from clients.client import RemoteServo, ServiceError, ServoClient
 from clients.local_service import free_port, stop_service, wait_healthy
-from clients.plant import Plant
-from clients.sim import episode_ok, run_episode
+from sim.plant import Plant
+from sim.episode import episode_ok, run_episode
 from planner.cell import load_cell
 
 

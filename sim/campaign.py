@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from planner.cell import Cell, CameraSpec, Pose
+from planner.cell import CameraSpec, Cell, Pose
 
 CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
 
@@ -101,14 +101,14 @@ def _init(cell_source: str, roadmap_path: str | None) -> None:
 
 
 def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float) -> dict[str, Any]:
-    from clients.plant import Plant
-    from clients.sim import run_episode
     from controller.ibvs import IbvsController
     from controller.mpc_servo import MpcServo
     from controller.task import ServoTask
     from planner.dcc import Dcc
     from planner.ik import goal_configuration
     from planner.regions import Regions
+    from sim.episode import run_episode
+    from sim.plant import Plant
 
     cell: Cell = _W["cell"]
     world = _W["world"]
@@ -203,7 +203,7 @@ def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from clients.sim import json_safe
+    from sim.episode import json_safe
 
     out_dir.mkdir(parents=True, exist_ok=True)
     fields = ["episode", "controller", "success", "converged", "reason", "steps", "time_s", "final_error_px", "min_clearance_m",

@@ -29,8 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from clients.plant import Plant
 from controller.step import StepResult
+from sim.plant import Plant
 
 CONTROLLERS = ("mpc", "ibvs")
 DEFAULT_MAX_TIME_S = 180.0  # simulated time when max_steps is not given
@@ -264,8 +264,8 @@ def sim_command(
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n", encoding="utf-8")
     if plot_dir is not None:
-        from clients.plots import plot_episode
         from controller.task import ServoTask
+        from sim.plots import plot_episode
 
         files = plot_episode(res["history"], ServoTask.from_cell(cell), Path(plot_dir), cell.name)
         console.print("figures: " + ", ".join(str(f) for f in files))

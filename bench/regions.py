@@ -1,0 +1,101 @@
+"""Bench section ``regions``: region lookup among the roadmap's boxes, against a brute-force scan."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from bench.section import BenchContext, Figure, NoGc, pct, ratio, section
+
+# -------------------------------------------------------------- section: regions
+
+
+@section("regions", "Region lookup among the roadmap's boxes")
+def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
+    """BoxIndex.containing among the boxes of the largest roadmap of this run (or one built
+    here), against a numpy scan of every box, on the same queries."""
+    from planner.regions import BoxIndex
+
+    roadmaps = ctx.cache.get("roadmaps") or {}
+    if roadmaps:
+        n_ms = max(roadmaps)
+        rm = roadmaps[n_ms]
+        origin = f"boxes of the {n_ms}-milestone roadmap built by the roadmap section"
+    else:
+        from planner.roadmap import build_roadmap
+
+        n_ms = 1000 if quick else 5000
+        last = [-1]
+
+        def progress(k: int) -> None:
+            if k != last[0]:
+                last[0] = k
+                ctx.status(f"building a PRM for its boxes, {k}/{n_ms} milestones")
+
+        rm = build_roadmap(ctx.cell(), milestones=n_ms, seed=0, progress=progress, world=ctx.world())
+        ctx.cache.setdefault("roadmaps", {})[n_ms] = rm
+        origin = f"boxes of a {n_ms}-milestone roadmap built for this section"
+    lo = np.ascontiguousarray(rm.boxes_lo)
+    hi = np.ascontiguousarray(rm.boxes_hi)
+    B, dof = lo.shape
+    ctx.status(f"indexing {B} boxes")
+    t0 = time.perf_counter()
+    idx = BoxIndex(lo, hi)
+    build_ms = (time.perf_counter() - t0) * 1e3
+
+    rng = np.random.default_rng(7)
+    n_q = 5000
+    half = n_q // 2
+    ms = rm.milestones[rng.integers(len(rm.milestones), size=half)]
+    near = ms + rng.normal(0.0, 0.05, size=ms.shape)
+    span_lo, span_hi = lo.min(axis=0), hi.max(axis=0)
+    uniform = rng.uniform(span_lo, span_hi, size=(n_q - half, dof))
+    Q = np.vstack([near, uniform])[rng.permutation(n_q)]
+    Q = [np.ascontiguousarray(q) for q in Q]
+
+    ctx.status(f"{n_q} lookups among {B} boxes")
+    idx.containing(Q[0])  # warm up
+    clock = time.perf_counter_ns
+    t_idx = np.zeros(n_q)
+    found = []
+    with NoGc():
+        for i, q in enumerate(Q):
+            t0 = clock()
+            r = idx.containing(q)
+            t_idx[i] = clock() - t0
+            found.append(r)
+    t_idx *= 1e-3  # ns -> µs
+
+    n_bf = 300 if quick else 1000
+    ctx.status(f"brute force on {n_bf} of the same queries")
+    t_bf = np.zeros(n_bf)
+    mismatches = 0
+    with NoGc():
+        for i in range(n_bf):
+            q = Q[i]
+            t0 = clock()
+            r = np.nonzero(np.all((lo <= q) & (q <= hi), axis=1))[0]
+            t_bf[i] = clock() - t0
+            if not np.array_equal(np.sort(found[i]), r):
+                mismatches += 1
+    t_bf *= 1e-3
+    hits = np.array([len(r) for r in found])
+    return [
+        Figure("boxes indexed", B, "boxes", detail=origin),
+        Figure("index build", build_ms, "ms", detail=f"BoxIndex over {B} boxes"),
+        Figure("index memory", idx.nbytes / 1e6, "MB"),
+        Figure(
+            "lookup p50",
+            np.median(t_idx),
+            "µs",
+            20.0,
+            detail=f"{n_q} queries: half milestone + N(0, 0.05 rad), half uniform in the boxes' span; {np.mean(hits > 0):.0%} inside a box, mean {hits[hits > 0].mean() if np.any(hits) else 0:.1f} boxes per hit",
+        ),
+        Figure("lookup p99", pct(t_idx, 99), "µs"),
+        Figure("brute force p50", np.median(t_bf), "µs", detail=f"numpy scan of all {B} boxes, first {n_bf} of the same queries"),
+        Figure("speed-up brute/index", ratio(np.median(t_bf), np.median(t_idx[:n_bf])), "×", detail="ratio of medians on the same queries"),
+        Figure("mismatches vs brute force", mismatches, "queries", 0.0, detail=f"of {n_bf} queries compared"),
+    ]
+
+

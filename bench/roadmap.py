@@ -1,0 +1,136 @@
+"""Bench section ``roadmap``: the PRM build with DCC edges, and its repeatability."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench.section import BenchContext, Figure, section
+
+# -------------------------------------------------------------- section: roadmap
+
+
+def _roadmap_checksum(rm) -> str:  # noqa: ANN001
+    from planner.roadmap import ARRAYS, _checksum
+
+    return _checksum({name: getattr(rm, name) for name in ARRAYS})
+
+
+_FRESH_BUILD = """
+import sys
+from planner.cell import load_cell
+from planner.roadmap import ARRAYS, _checksum, build_roadmap
+rm = build_roadmap(load_cell(sys.argv[1]), milestones=int(sys.argv[2]), seed=int(sys.argv[3]))
+print("CHECKSUM", _checksum({n: getattr(rm, n) for n in ARRAYS}))
+"""
+
+
+def _start_fresh_build(cell_name: str, milestones: int, seed: int) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-c", _FRESH_BUILD, cell_name, str(milestones), str(seed)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+
+
+def _fresh_checksum(proc: subprocess.Popen) -> str | None:
+    try:
+        out, _ = proc.communicate(timeout=600)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        return None
+    for line in out.splitlines():
+        if line.startswith("CHECKSUM "):
+            return line.split()[1]
+    return None
+
+
+@section("roadmap", "PRM roadmap build with DCC edges")
+def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
+    """PRM build on paper-experiment at several sizes: time, edges, boxes, certified share,
+    mean box volume, load time of the saved file; and same seed, same roadmap."""
+    from planner.roadmap import Roadmap, build_roadmap
+
+    cell = ctx.cell()
+    world = ctx.world()
+    sizes = (300, 1000) if quick else (1000, 2000, 5000)
+    seed = 0
+    figures: list[Figure] = []
+    roadmaps: dict[int, Any] = ctx.cache.setdefault("roadmaps", {})
+    checksums: dict[int, str] = {}
+    with tempfile.TemporaryDirectory(prefix="servoplan-bench-") as tmp:
+        for n in sizes:
+            last = [-1]
+
+            def progress(k: int, n: int = n) -> None:
+                if k != last[0]:
+                    last[0] = k
+                    ctx.status(f"building PRM, {k}/{n} milestones")
+
+            t0 = time.perf_counter()
+            rm = build_roadmap(cell, milestones=n, seed=seed, progress=progress, world=world)
+            build_s = time.perf_counter() - t0
+            roadmaps[n] = rm
+            checksums[n] = _roadmap_checksum(rm)
+            s = rm.summary()
+            path = rm.save(Path(tmp) / f"roadmap-{n}.npz")
+            ctx.status(f"loading the {n}-milestone roadmap")
+            loads = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                Roadmap.load(path, cell)
+                loads.append((time.perf_counter() - t0) * 1e3)
+            size_mb = path.stat().st_size / 1e6
+            figures += [
+                Figure(f"build, {n} milestones", build_s, "s", 60.0 if n == 5000 else None, detail=f"seed {seed} requested; {s['distance_queries']} distance queries, {s['motions_checked']} motions checked"),
+                Figure(f"edges, {n} milestones", s["edges"], "edges"),
+                Figure(f"boxes, {n} milestones", s["boxes"], "boxes", detail=f"{s['boxes_per_edge']} per edge"),
+                Figure(f"certified share, {n} milestones", 100.0 * float(s["certified_share"]), "%", detail="motions OMPL asked about that DCC certified"),
+                Figure(f"mean box volume, {n} milestones", s["mean_box_volume_rad6"], "rad⁶", detail=f"median {s['median_box_volume_rad6']:.3g} rad⁶"),
+                Figure(f"load time, {n} milestones", float(np.median(loads)), "ms", detail=f"median of 5 Roadmap.load(path, cell), {size_mb:.1f} MB file"),
+            ]
+    # Same seed, same roadmap: two fresh processes against each other, and this process's
+    # builds (its first at this size and a rebuild) against them. Started after the timed
+    # builds, so they do not disturb those.
+    n0 = sizes[0]
+    ctx.status(f"determinism: {n0} milestones, seed {seed}, in two fresh processes and again here")
+    procs = [_start_fresh_build(ctx.cell_name, n0, seed) for _ in range(2)]
+    again = _roadmap_checksum(build_roadmap(cell, milestones=n0, seed=seed, world=world))
+    fresh = [_fresh_checksum(p) for p in procs]
+    fresh_ok = fresh[0] is not None and fresh[0] == fresh[1]
+    here = [checksums[n0] == fresh[0], again == fresh[0]]
+    figures.append(
+        Figure(
+            f"same seed, same roadmap: fresh processes ({n0})",
+            float(fresh_ok),
+            "bool",
+            1.0,
+            compare=">=",
+            detail="two `build_roadmap(seed=0)` in new processes, checksums of all arrays" + ("" if all(fresh) else "; a fresh process failed"),
+        )
+    )
+    figures.append(
+        Figure(
+            f"same seed, same roadmap: in this process ({n0})",
+            float(fresh_ok and all(here)),
+            "bool",
+            1.0,
+            compare=">=",
+            detail=(
+                f"this run's first {n0}-milestone build {'equals' if here[0] else 'differs from'} the fresh processes', "
+                f"a rebuild here {'equals' if here[1] else 'differs'}"
+                + ("" if all(here) else " (OMPL's RNG takes a seed only before first use: any earlier SpaceInformation.setup() in the process starts it)")
+            ),
+        )
+    )
+    return figures
+
+
