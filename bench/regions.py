@@ -13,9 +13,10 @@ from bench.section import BenchContext, Figure, NoGc, pct, ratio, section
 
 @section("regions", "Region lookup among the roadmap's boxes")
 def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
-    """BoxIndex.containing among the boxes of the largest roadmap of this run (or one built
-    here), against a numpy scan of every box, on the same queries."""
-    from planner.regions import BoxIndex
+    """BoxIndex.containing (compiled, planner/box_index.py) among the boxes of the largest
+    roadmap of this run (or one built here), against a numpy scan of every box, on the same
+    queries; the index is compiled before timing (numba caches it on disk)."""
+    from planner.box_index import BoxIndex
 
     roadmaps = ctx.cache.get("roadmaps") or {}
     if roadmaps:
@@ -89,10 +90,10 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
             "lookup p50",
             np.median(t_idx),
             "µs",
-            20.0,
+            5.0,
             detail=f"{n_q} queries: half milestone + N(0, 0.05 rad), half uniform in the boxes' span; {np.mean(hits > 0):.0%} inside a box, mean {hits[hits > 0].mean() if np.any(hits) else 0:.1f} boxes per hit",
         ),
-        Figure("lookup p99", pct(t_idx, 99), "µs"),
+        Figure("lookup p99", pct(t_idx, 99), "µs", 20.0),
         Figure("brute force p50", np.median(t_bf), "µs", detail=f"numpy scan of all {B} boxes, first {n_bf} of the same queries"),
         Figure("speed-up brute/index", ratio(np.median(t_bf), np.median(t_idx[:n_bf])), "×", detail="ratio of medians on the same queries"),
         Figure("mismatches vs brute force", mismatches, "queries", 0.0, detail=f"of {n_bf} queries compared"),

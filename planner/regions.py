@@ -11,70 +11,10 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial import cKDTree
 
+from planner.box_index import BoxIndex
 from planner.dcc import Dcc
 from planner.roadmap import Roadmap
 from planner.transforms import Array
-
-
-class BoxIndex:
-    """Containment queries over many axis-aligned boxes: per-joint slab bitsets.
-
-    Each joint's range is cut into ``slabs`` equal slabs; for every (joint, slab) a bitset
-    marks the boxes whose interval in that joint meets the slab. A query ANDs one bitset
-    per joint, which leaves the boxes that meet q's grid cell in all joints (typically one
-    or two), and tests those exactly.
-
-    Why bitsets: roadmap boxes range from slivers near obstacles to whole joint ranges,
-    and in six dimensions any grid that files a box by cells (uniform or multi-level)
-    either replicates big boxes into thousands of cells or hands each query hundreds of
-    candidates. Bitsets cost n/8 bytes per (joint, slab), 5 MB for 100k boxes at 64 slabs.
-    """
-
-    def __init__(self, lo: Array, hi: Array, slabs: int = 64) -> None:
-        lo = np.asarray(lo, dtype=float)
-        hi = np.asarray(hi, dtype=float)
-        self.n = len(lo)
-        self._empty = np.zeros(0, dtype=np.int64)
-        if self.n == 0:
-            return
-        # [lo, -hi] <= [q, -q] is lo <= q <= hi in one exact comparison
-        self._lo_neg_hi = np.ascontiguousarray(np.hstack([lo, -hi]))
-        self.origin = lo.min(axis=0)
-        self.scale = slabs / np.maximum(hi.max(axis=0) - self.origin, 1e-12)
-        self._top = slabs - 1
-        a = np.clip(((lo - self.origin) * self.scale).astype(np.int64), 0, self._top)
-        b = np.clip(((hi - self.origin) * self.scale).astype(np.int64), 0, self._top)
-        words = (self.n + 63) // 64
-        s = np.arange(slabs)[:, None]
-        self._bits = np.zeros((lo.shape[1], slabs, words), dtype=np.uint64)
-        for d in range(lo.shape[1]):
-            meets = (a[:, d] <= s) & (s <= b[:, d])
-            packed = np.packbits(np.pad(meets, ((0, 0), (0, words * 64 - self.n))), axis=1, bitorder="little")
-            self._bits[d] = packed.view(np.uint64)
-        self._joints = np.arange(lo.shape[1])
-
-    @property
-    def nbytes(self) -> int:
-        return 0 if self.n == 0 else int(self._bits.nbytes + self._lo_neg_hi.nbytes)
-
-    def containing(self, q: Array) -> Array:
-        """Indices of the boxes with lo <= q <= hi."""
-        if self.n == 0:
-            return self._empty
-        c = ((q - self.origin) * self.scale).astype(np.int64)
-        np.clip(c, 0, self._top, out=c)
-        bits = self._bits
-        idx = c.tolist()
-        acc = bits[0, idx[0]] & bits[1, idx[1]]
-        for d in range(2, len(idx)):
-            np.bitwise_and(acc, bits[d, idx[d]], out=acc)
-        nz = np.flatnonzero(acc)
-        if len(nz) == 0:
-            return self._empty
-        word_bits = np.unpackbits(acc[nz].view(np.uint8).reshape(-1, 8), axis=1, bitorder="little")
-        w, bit = np.nonzero(word_bits)
-        cand = nz[w] * 64 + bit
-        return cand[(self._lo_neg_hi[cand] <= np.concatenate((q, -q))).all(axis=1)]
 
 
 def _shared_structures(roadmap: Roadmap) -> tuple[BoxIndex | None, cKDTree | None, csr_matrix | None]:

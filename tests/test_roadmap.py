@@ -14,7 +14,8 @@ import pytest
 from planner.cell import load_cell
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
-from planner.regions import BoxIndex, Regions
+from planner.box_index import BoxIndex
+from planner.regions import Regions
 from planner.roadmap import Roadmap, RoadmapError, build_roadmap
 
 BUILD = """
