@@ -10,7 +10,7 @@ from bench.section import BenchContext, Figure, pct, ratio, section
 from bench.serving import start_local_service
 
 
-@section("rest", "REST step end to end, one session, against the in-process step")
+@section("rest", "REST and WebSocket step end to end, one session, against the in-process step")
 def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     """The same episode stepped over HTTP (a real uvicorn on 127.0.0.1, recording off) and
     in-process; latency measured at the client, per step."""
@@ -23,7 +23,10 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
 
     cell = ctx.cell()
     steps = 150 if quick else 600
-    times: dict[str, list[float]] = {"rest": [], "local": [], "rest-rec": []}
+    times: dict[str, list[float]] = {"local": [], "rest": [], "stream": [], "rest-rec": []}
+    # per remote step: client-side latency minus the controller's own step time inside the
+    # service (timings_ms.total_ms), i.e. everything that is not the algorithm
+    overhead: dict[str, list[float]] = {"rest": [], "stream": [], "rest-rec": []}
 
     class Timed:
         def __init__(self, inner, key: str) -> None:  # noqa: ANN001
@@ -35,7 +38,11 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
             t0 = time.perf_counter()
             r = self.inner.step(q, features, t)
-            times[self.key].append((time.perf_counter() - t0) * 1e3)
+            ms = (time.perf_counter() - t0) * 1e3
+            times[self.key].append(ms)
+            inner_ms = r.timings.get("total_ms")
+            if self.key in overhead and inner_ms is not None:
+                overhead[self.key].append(ms - float(inner_ms))
             return r
 
     task = ServoTask.from_cell(cell, ctx.world())
@@ -44,28 +51,37 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
         (tmp / "roadmaps").mkdir()
-        for key, record in (("rest", False), ("rest-rec", True)):
+        for record, runs in ((False, (("rest", False), ("stream", True))), (True, (("rest-rec", False),))):
             ctx.status(f"rest: starting the service ({'recording' if record else 'no recording'})")
             proc, url = start_local_service(tmp, record)
             try:
                 client = ServoClient(url)
-                ctx.status("rest: episode over HTTP")
-                remote = RemoteServo(client, cell.name)
-                run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps)
-                remote.close()
+                for key, stream in runs:
+                    ctx.status(f"rest: episode over {'the WebSocket stream' if stream else 'HTTP'}")
+                    remote = RemoteServo(client, cell.name, stream=stream)
+                    run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps)
+                    remote.close()
                 client.close()
             finally:
                 stop_service(proc)
-    rest, local, rec = times["rest"], times["local"], times["rest-rec"]
+    rest, local, stream_t, rec = times["rest"], times["local"], times["stream"], times["rest-rec"]
+    o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
+    paired = "client latency minus the controller's step time inside the service (timings_ms.total_ms), per step"
     return [
-        Figure("REST step p50", pct(rest, 50), "ms", 5.0, detail=f"{len(rest)} steps of paper-experiment, client-side, one session, keep-alive"),
-        Figure("REST step p99", pct(rest, 99), "ms", 15.0),
-        Figure("in-process step p50", pct(local, 50), "ms", detail="same episode, MpcServo.step called directly"),
+        Figure("in-process step p50", pct(local, 50), "ms", detail=f"{len(local)} steps of paper-experiment, MpcServo.step called directly (the baseline)"),
         Figure("in-process step p99", pct(local, 99), "ms"),
-        Figure("HTTP overhead p50", pct(rest, 50) - pct(local, 50), "ms"),
+        Figure("REST step p50", pct(rest, 50), "ms", 5.0, detail=f"{len(rest)} steps, client-side, one session, keep-alive"),
+        Figure("REST step p99", pct(rest, 99), "ms", 15.0),
+        Figure("REST overhead p50", pct(o_rest, 50), "ms", 1.0, detail=paired),
+        Figure("REST overhead p99", pct(o_rest, 99), "ms"),
         Figure("REST / in-process p50", ratio(pct(rest, 50), pct(local, 50)), "×"),
+        Figure("stream step p50", pct(stream_t, 50), "ms", detail=f"{len(stream_t)} steps over WS /v1/sessions/{{id}}/stream, same service"),
+        Figure("stream step p99", pct(stream_t, 99), "ms"),
+        Figure("stream overhead p50", pct(o_stream, 50), "ms", 0.3, detail=paired),
+        Figure("stream / in-process p50", ratio(pct(stream_t, 50), pct(local, 50)), "×"),
         Figure("REST step p50, recording on", pct(rec, 50), "ms", detail="same, with the session recorded to .rrd"),
         Figure("REST step p99, recording on", pct(rec, 99), "ms"),
+        Figure("recording adds p50", pct(o_rec, 50) - pct(o_rest, 50), "ms", 0.3, detail="REST overhead p50 with recording minus without"),
     ]
 
 

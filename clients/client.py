@@ -67,6 +67,8 @@ class ServoClient:
         if token:
             headers["Authorization"] = f"Bearer {token}"
         self.base_url = base_url.rstrip("/")
+        self.token = token
+        self.timeout = timeout
         self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
 
     # --------------------------------------------------------------- plumbing
@@ -126,6 +128,11 @@ class ServoClient:
         body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
         return self._request("POST", f"/v1/sessions/{session_id}/step", body=body).json()
 
+    def stream(self, session_id: str) -> StepStream:
+        """Open the session's WebSocket stream (``WS /v1/sessions/{id}/stream``): the same
+        steps as ``step`` over one connection, for controllers stepping at a fixed rate."""
+        return StepStream(self.base_url, session_id, self.token, self.timeout)
+
     def state(self, session_id: str) -> dict[str, Any]:
         return self._request("GET", f"/v1/sessions/{session_id}").json()
 
@@ -153,6 +160,56 @@ class ServoClient:
         except httpx.HTTPError as exc:
             raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {exc}") from None
         return path
+
+
+class StepStream:
+    """One session's step stream. ``step(q, features, t)`` sends a step frame and returns
+    the answer (the REST step body); an error frame raises ``ServiceError(status, ...)``
+    and leaves the stream open; a close by the service raises ``ServiceError`` with
+    ``status`` = the close code (1008 token, 1007 bad frame, 4404 unknown session, 4408
+    watchdog, 4410 session ended) and its reason."""
+
+    def __init__(self, base_url: str, session_id: str, token: str | None = None, timeout: float = 10.0) -> None:
+        from websockets.sync.client import connect
+
+        url = base_url.replace("https://", "wss://", 1).replace("http://", "ws://", 1) + f"/v1/sessions/{session_id}/stream"
+        headers = {"Authorization": f"Bearer {token}"} if token else None
+        try:
+            self._ws = connect(url, additional_headers=headers, open_timeout=timeout, close_timeout=timeout, max_size=2**24)
+        except OSError as exc:
+            raise ServiceError(0, f"cannot open the step stream at {url}: {exc}") from None
+        self.session_id = session_id
+        self.timeout = timeout
+
+    def step(self, q: Any, features: Any, t: float) -> dict[str, Any]:
+        body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
+        return self.send_raw(json.dumps(body, allow_nan=False))
+
+    def send_raw(self, frame: str | bytes) -> dict[str, Any]:
+        """Send one frame as is and return the answer (for tests and tools)."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            self._ws.send(frame)
+            answer = json.loads(self._ws.recv(timeout=self.timeout))
+        except ConnectionClosed as exc:
+            rcvd = exc.rcvd
+            code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (1006, "connection lost")
+            raise ServiceError(int(code), f"the service closed the step stream ({code}): {reason}", "stream_closed") from None
+        except TimeoutError:
+            raise ServiceError(0, f"no answer on the step stream within {self.timeout:g} s") from None
+        if "error" in answer:
+            raise ServiceError(int(answer.get("status", 0)), str(answer.get("message", "")), answer.get("error"), answer)
+        return answer
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> StepStream:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def step_result_from_json(d: dict[str, Any]) -> StepResult:
@@ -187,8 +244,10 @@ class RemoteServo:
     and creates a fresh one; ``close()`` deletes it. ``session_id`` is the live (or last)
     session's id."""
 
-    def __init__(self, client: ServoClient, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None, name: str = "mpc") -> None:
+    def __init__(self, client: ServoClient, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None, name: str = "mpc", stream: bool = False) -> None:
         self.client = client
+        self.use_stream = stream
+        self._stream: StepStream | None = None
         self.cell = cell
         self.roadmap = roadmap
         self.q0 = q0
@@ -203,14 +262,21 @@ class RemoteServo:
         self.created = self.client.create_session_full(self.cell, self.roadmap, self.q0, self.mpc)
         self.session_id = self.created["id"]
         self._live = True
+        if self.use_stream:
+            self._stream = self.client.stream(self.session_id)
 
     def step(self, q: Any, features: Any, t: float = 0.0) -> StepResult:
         if not self._live:
             self.reset()
         assert self.session_id is not None
+        if self._stream is not None:
+            return step_result_from_json(self._stream.step(q, features, t))
         return step_result_from_json(self.client.step(self.session_id, q, features, t))
 
     def close(self) -> dict[str, Any] | None:
+        if self._stream is not None:
+            self._stream.close()
+            self._stream = None
         if self._live and self.session_id is not None:
             self._live = False
             try:

@@ -34,6 +34,7 @@ from service.roadmaps import RoadmapRegistry
 from service.schemas import ErrorBody, Health, RoadmapList, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings
+from service.stream import router as stream_router
 
 
 def _version() -> str:
@@ -272,5 +273,6 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
         return FileResponse(path, media_type="application/octet-stream", filename=f"{session_id}.rrd", background=cleanup)
 
     app.include_router(v1)
+    app.include_router(stream_router)
     app.state.started = time.time()
     return app

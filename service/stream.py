@@ -1,0 +1,132 @@
+"""The streaming session: ``WS /v1/sessions/{id}/stream``, one WebSocket per cell controller.
+
+For cell controllers that step at a fixed rate: the same step request and answer as
+``POST /v1/sessions/{id}/step``, one JSON text frame each way, over one connection, with
+none of HTTP's per-request work. The REST route stays; both may be used on one session
+(steps are admitted one at a time either way).
+
+Protocol
+--------
+- Handshake: ``Authorization: Bearer <token>`` when the service has a token (as for every
+  ``/v1`` route). A missing or wrong token is accepted and at once closed with code
+  **1008** (policy violation) and the reason; an unknown session with **4404**.
+- Each text frame the client sends is a ``StepRequest`` object; the answer frame is the
+  ``StepResponse`` the REST route would give (with ``timings_ms.service_ms``).
+- A frame that REST would answer with a 4xx (a field out of range, a decreasing ``t``, a
+  busy session) is answered with ``{"error", "message", "status"[, "detail"]}`` and the
+  stream stays open: the session is unchanged, as after a REST 4xx.
+- A frame that is not a JSON object (binary, not UTF-8, not JSON, not an object) closes
+  the stream with **1007** (invalid payload) and the reason; one larger than the service's
+  body limit with **1009**.
+- The session ended (deleted, or forgotten after a halt): close **4410**.
+- Watchdog: no frame for ``watchdog_s`` closes the stream with **4408**; the session is
+  halted by the service's watchdog as for REST (later steps answer ``halted``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections.abc import Callable
+from functools import partial
+from typing import Any
+
+import anyio
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from pydantic import ValidationError
+
+from service.auth import check_token
+from service.errors import ApiError
+from service.schemas import StepRequest
+
+router = APIRouter()
+
+CLOSE_POLICY = 1008
+CLOSE_INVALID = 1007
+CLOSE_TOO_BIG = 1009
+CLOSE_UNKNOWN = 4404
+CLOSE_IDLE = 4408
+CLOSE_ENDED = 4410
+
+
+def _reason(text: str) -> str:
+    """A close reason fits in 123 bytes of UTF-8."""
+    raw = text.encode("utf-8")
+    return text if len(raw) <= 123 else raw[:120].decode("utf-8", "ignore") + "..."
+
+
+def _validation_frame(err: ValidationError) -> dict[str, Any]:
+    detail = [{"loc": ".".join(str(x) for x in e["loc"]) or "(message)", "msg": e["msg"], "type": e["type"]} for e in err.errors()[:20]]
+    message = "; ".join(f"{d['loc']}: {d['msg']}" for d in detail[:5])
+    return {"error": "validation", "status": 422, "message": message, "detail": detail}
+
+
+def _run_all(calls: list[Callable[[], None]]) -> None:
+    for call in calls:
+        call()
+
+
+@router.websocket("/v1/sessions/{session_id}/stream")
+async def stream(ws: WebSocket, session_id: str) -> None:
+    """Step a session over one WebSocket (see the module docstring for the protocol)."""
+    app = ws.app
+    settings = app.state.settings
+    manager = app.state.sessions
+    await ws.accept()
+    try:
+        check_token(settings.token, ws.headers.get("authorization"))
+    except ApiError as exc:
+        app.state.metrics.rejected.labels(str(exc.status)).inc()
+        await ws.close(CLOSE_POLICY, _reason(exc.message))
+        return
+    try:
+        await anyio.to_thread.run_sync(manager.state, session_id)
+    except ApiError as exc:
+        await ws.close(CLOSE_UNKNOWN if exc.status == 404 else CLOSE_POLICY, _reason(exc.message))
+        return
+    limit = settings.body_limit
+    while True:
+        try:
+            msg = await asyncio.wait_for(ws.receive(), timeout=settings.watchdog_s)
+        except TimeoutError:
+            await ws.close(CLOSE_IDLE, _reason(f"no step for {settings.watchdog_s:g} s (the service's watchdog): the session is halted"))
+            return
+        if msg["type"] == "websocket.disconnect":
+            return
+        text = msg.get("text")
+        if text is None:
+            await ws.close(CLOSE_INVALID, "send each step as a JSON text frame, not binary")
+            return
+        if len(text) > limit:
+            await ws.close(CLOSE_TOO_BIG, _reason(f"frame larger than the service's limit of {limit} bytes"))
+            return
+        try:
+            data = json.loads(text)
+        except ValueError as exc:
+            await ws.close(CLOSE_INVALID, _reason(f"frame is not JSON ({exc})"))
+            return
+        if not isinstance(data, dict):
+            await ws.close(CLOSE_INVALID, _reason(f"a step frame is a JSON object with q, features and t, not a {type(data).__name__}"))
+            return
+        try:
+            req = StepRequest.model_validate(data)
+        except ValidationError as err:
+            app.state.metrics.rejected.labels("422").inc()
+            await ws.send_text(json.dumps(_validation_frame(err)))
+            continue
+        later: list[Callable[[], None]] = []
+        try:
+            out = await anyio.to_thread.run_sync(partial(manager.step, session_id, req, defer=later))
+        except ApiError as exc:
+            app.state.metrics.rejected.labels(str(exc.status)).inc()
+            if exc.status == 404:
+                await ws.close(CLOSE_ENDED, _reason(exc.message))
+                return
+            await ws.send_text(json.dumps({**exc.body(), "status": exc.status}))
+            continue
+        try:
+            await ws.send_text(json.dumps(out, allow_nan=False))
+        except WebSocketDisconnect:
+            return
+        if later:
+            await anyio.to_thread.run_sync(_run_all, later)
