@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import subprocess
 from pathlib import Path
 
 
-def start_local_service(tmp: Path, record: bool = False):  # noqa: ANN202
+def start_local_service(tmp: Path, record: bool = False, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
+    """``servoplan serve`` on a free loopback port with ``tmp/roadmaps`` (and, with
+    ``record``, ``tmp/recordings``); returns the process and its URL once healthy."""
     from clients.local_service import free_port, start_service, wait_healthy
 
     port = free_port()
-    proc = start_service(port, tmp / "roadmaps", tmp / "recordings" if record else None, tmp / "service.log")
+    log = tmp / f"service-{port}.log"
+    proc = start_service(port, tmp / "roadmaps", tmp / "recordings" if record else None, log, env=env)
     url = f"http://127.0.0.1:{port}"
     if not wait_healthy(url, proc):
-        raise RuntimeError(f"service did not start: {(tmp / 'service.log').read_text()[-2000:]}")
+        raise RuntimeError(f"service did not start: {log.read_text()[-2000:]}")
     return proc, url
-
-
