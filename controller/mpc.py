@@ -2,7 +2,7 @@
 
 Decision variables: joint velocities over the control horizon, u = (q̇_0, …, q̇_{Nc−1}),
 held after Nc. Prediction (eq. 9): q_i = q_0 + dt·Σ_{k<i} q̇_k, i = 1..H, H = Np − 1.
-Error (eq. 10-11, REFERENCE sign): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
+Error (eq. 10-11, sign as in docs/paper.md): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
 so the corrected prediction equals the measurement at i = 0. Cost (eq. 12):
 
     C(u) = ½ Σ_{i=1..H} ( ε_iᵀ Q ε_i + q̇_iᵀ W q̇_i )

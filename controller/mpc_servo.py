@@ -1,4 +1,4 @@
-"""One MPC servo step that obeys the safety invariant (DESIGN.md).
+"""One MPC servo step that obeys the safety invariant (docs/certificate.md).
 
 Given the measured q and features:
 

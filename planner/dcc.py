@@ -17,8 +17,11 @@ wrongly. The certified pieces are the boxes handed to the MPC. Each box can grow
 side by e_j while 2·Σ_j R[j, k]·e_j <= η_a + η_b − ℓ_k holds for every body (the slack of
 eq. 20); e_j is taken proportional to 1 / r_j and clipped to the joint limits.
 
-Per-body bounds are strictly less conservative than the paper's single inequality with
-r_j = max_k R[j, k] and d = min_k d_k, which they imply.
+The per-body test is weaker than the paper's single inequality with r_j = max_k R[j, k]
+and d = min_k d_k: that one implies it (Σ_j R[j, k]·|Δq_j| <= Σ_j r_j·|Δq_j| and
+d <= d_k), not the other way round, so it certifies every segment the paper's does and
+more. It is sound on its own: each body's bound and distances alone keep that body clear,
+and a collision is always some body's (docs/certificate.md).
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """The FastAPI application: ``create_app(settings)``.
 
-Routes (DESIGN.md): ``GET /healthz``, ``GET /metrics``, ``GET /v1/roadmaps``,
+Routes (docs/architecture.md): ``GET /healthz``, ``GET /metrics``, ``GET /v1/roadmaps``,
 ``POST /v1/sessions`` (201), ``POST /v1/sessions/{id}/step``, ``GET``/``DELETE
 /v1/sessions/{id}``, ``GET /v1/sessions/{id}/recording``. Every error is JSON
 ``{"error": kind, "message": text[, "detail": [...]]}``.

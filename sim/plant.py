@@ -74,7 +74,7 @@ from planner.transforms import Array, inv_transform
 
 TRACKING_MODES = ("ideal", "pid")
 VIOLATION_KINDS = ("joint", "velocity", "fov", "collision")
-A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², REFERENCE.md
+A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², docs/paper.md (the robot)
 JOINT_TOL = 1e-9  # rad
 VELOCITY_RTOL = 1e-6
 

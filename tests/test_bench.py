@@ -1,4 +1,4 @@
-"""``servoplan bench``: the JSON that DESIGN.md specifies, DCC never wrong, clear errors."""
+"""``servoplan bench``: the JSON record docs/budgets.md describes, DCC never wrong, clear errors."""
 
 from __future__ import annotations
 

@@ -13,7 +13,7 @@ TABLE_I = dict(f=0.0048, ku=1 / 4.65e-6, kv=1 / 4.65e-6, u0=512, v0=384, width=1
 
 
 def check_camera(skew: float = math.pi / 2) -> Camera:
-    """REFERENCE.md check value camera: f = 8 mm, 10 µm pixels, principal point (500, 500)."""
+    """docs/paper.md check value camera: f = 8 mm, 10 µm pixels, principal point (500, 500)."""
     return Camera(0.008, 1e5, 1e5, 500, 500, 1000, 1000, skew=skew)
 
 

@@ -20,7 +20,7 @@ from planner.cell import Cell
 from planner.collision import CollisionWorld
 from planner.transforms import inv_transform, make_transform
 
-DESIGN_KEYS = {"converged", "steps", "final_error_px", "min_clearance_m", "violations"}
+SUMMARY_KEYS = {"converged", "steps", "final_error_px", "min_clearance_m", "violations"}
 VIOLATION_KEYS = {"joint", "velocity", "fov", "collision"}
 
 
@@ -209,7 +209,7 @@ def test_ibvs_episode_on_paper_simulation(simulation_cell: Cell, sim_world: Coll
     task = ServoTask.from_cell(simulation_cell, world=sim_world)
     plant = Plant.from_cell(simulation_cell, world=sim_world)
     res = run_episode(make_controller("ibvs", task), plant, max_steps=3000)
-    assert DESIGN_KEYS <= set(res)
+    assert SUMMARY_KEYS <= set(res)
     assert isinstance(res["converged"], bool) and isinstance(res["steps"], int)
     assert isinstance(res["final_error_px"], float) and isinstance(res["min_clearance_m"], float)
     assert set(res["violations"]) == VIOLATION_KEYS and all(isinstance(v, int) for v in res["violations"].values())
@@ -272,7 +272,7 @@ def test_cli_sim_in_process(tmp_path) -> None:  # noqa: ANN001
     out = tmp_path / "s.json"
     r = CliRunner().invoke(app, ["sim", "paper-experiment", "--controller", "ibvs", "--json", str(out)])
     data = json.loads(out.read_text())
-    assert DESIGN_KEYS <= set(data) and set(data["violations"]) == VIOLATION_KEYS
+    assert SUMMARY_KEYS <= set(data) and set(data["violations"]) == VIOLATION_KEYS
     assert r.exit_code == (0 if episode_ok(data) else 1), r.output
     r = CliRunner().invoke(app, ["sim", "paper-experiment", "--url", "http://127.0.0.1:1"])
     assert r.exit_code == 2 and "cannot reach" in r.output, r.output

@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from planner.robot import Robot
 from planner.urdf import UrdfError
 
-# REFERENCE.md: standard DH (a [m], alpha [deg], d [m], theta offset [deg]), A = Rz Tz Tx Rx
+# docs/paper.md (the robot): standard DH (a [m], alpha [deg], d [m], theta offset [deg]), A = Rz Tz Tx Rx
 A465_DH = [(0, -90, 0.330, 0), (0.305, 0, 0, -90), (0, -90, 0, -90), (0, 90, 0.330, 0), (0, -90, 0, 0), (0, 0, 0.076, 180)]
 
 

@@ -68,7 +68,7 @@ def _features(task: ServoTask, q: np.ndarray) -> list[list[float]]:
 
 # ------------------------------------------------------------------ the invariant
 def check_invariant(task: ServoTask, q: np.ndarray, features: np.ndarray, ans: dict[str, Any]) -> None:
-    """Independent re-check of one answer (DESIGN.md, the safety invariant)."""
+    """Independent re-check of one answer (docs/certificate.md, the invariant)."""
     robot, world = task.robot, task.world
     qdot = np.asarray(ans["qdot"], dtype=float)
     if ans["status"] != "moving":

@@ -2,7 +2,7 @@
 <!--
   CRS A465, 6-DoF, with a flange-mounted Sony XC-HR70 camera and a two-finger gripper.
 
-  Sources (see REFERENCE.md, "CRS A465"):
+  Sources (docs/paper.md, "The robot: CRS A465"):
   - Kinematics: standard DH table (a [m], alpha, d [m], theta offset) of the public
     MATLAB script, the robotkinematicscatalogue CRS_A465 class and ReaK's
     build_P3R3R_model.cc, which agree:
