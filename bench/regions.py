@@ -11,7 +11,7 @@ from bench.section import BenchContext, Figure, NoGc, pct, ratio, section
 # -------------------------------------------------------------- section: regions
 
 
-@section("regions", "Region lookup among the roadmap's boxes")
+@section("regions", "Region lookup among the roadmap's boxes", shares=("roadmaps",))
 def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
     """BoxIndex.containing among the boxes of the largest roadmap of this run (or one built
     here), against a numpy scan of every box, on the same queries."""

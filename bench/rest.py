@@ -1,4 +1,4 @@
-"""Bench sections for the service: one REST step end to end, and eight sessions at 30 Hz."""
+"""Bench section ``rest``: one REST step end to end, against the in-process step."""
 
 from __future__ import annotations
 

@@ -53,7 +53,7 @@ def _fresh_checksum(proc: subprocess.Popen) -> str | None:
     return None
 
 
-@section("roadmap", "PRM roadmap build with DCC edges")
+@section("roadmap", "PRM roadmap build with DCC edges", shares=("roadmaps",))
 def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
     """PRM build on paper-experiment at several sizes: time, edges, boxes, certified share,
     mean box volume, load time of the saved file; and same seed, same roadmap."""

@@ -3,6 +3,14 @@
 The sections are the modules listed in ``SECTION_MODULES``, imported (and so registered)
 in that order. Adding a figure means adding a section module (or a figure to one), never
 touching the runner.
+
+Every section runs isolated (``bench.isolation``): before it, the garbage collector is
+reset and cache entries no later section needs are dropped; after it, the runner waits for
+its threads and child processes to end and kills the processes that do not. A section that
+leaves any behind, or starts with any of an earlier one's, gets an isolation figure with
+``met=False`` and the run exits 1. The record (``--json``) holds the figures, the machine,
+the date, the git commit and whether the work tree was dirty, and per section what it
+found at its start and left behind.
 """
 
 from __future__ import annotations
@@ -20,9 +28,12 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
-from bench.section import SECTIONS, BenchContext, Figure
+from bench.isolation import GcState, Leftovers, Snapshot, settle
+from bench.record import git_state, load_record, readme_block, readme_with_block
+from bench.section import BASE_CACHE_KEYS, SECTIONS, SHARES, BenchContext, Figure
 
 SECTION_MODULES = ("bench.dcc", "bench.roadmap", "bench.regions", "bench.mpc", "bench.converge", "bench.rest", "bench.load")
+SETTLE_S = 10.0  # how long a section's threads and processes may take to end after it returns
 
 
 def load_sections() -> None:
@@ -103,11 +114,23 @@ def figures_table(figures: list[Figure], title: str = "servoplan bench") -> tupl
     return table, notes
 
 
-def run_bench(console: Console, quick: bool = False, json_out: Path | None = None, only: list[str] | None = None) -> int:
-    """Run the bench sections (all, or those named in ``only``), print the table, write JSON.
+def _isolation_figures(at_start: tuple[list[str], list[str]], left: Leftovers) -> list[Figure]:
+    threads, children = at_start
+    out = [Figure("isolation: leftovers at start", float(len(threads) + len(children)), "threads+procs", 0.0,
+                  detail="threads and processes of earlier sections alive at its start: " + ("none" if not (threads or children) else "; ".join(threads + children)))]
+    n_left = len(left.threads) + len(left.children)
+    out.append(Figure("isolation: leftovers at end", float(n_left), "threads+procs", 0.0,
+                      detail=f"threads and processes it started still alive {SETTLE_S:g} s after it returned: " + ("none" if not left else "; ".join(left.threads + left.children) + (f"; killed {left.killed}" if left.killed else ""))))
+    return out
 
-    Returns the exit code: 0 when every section ran (missed budgets are part of the report),
-    1 when a section failed, 2 for unknown section names."""
+
+def run_bench(console: Console, quick: bool = False, json_out: Path | None = None, only: list[str] | None = None, readme: Path | None = None) -> int:
+    """Run the bench sections (all, or those named in ``only``), print the table, write JSON
+    (and, with ``readme``, regenerate that file's performance block from the record).
+
+    Returns the exit code: 0 when every section ran isolated (missed budgets are part of
+    the report), 1 when a section failed or leaked threads or processes, 2 for unknown
+    section names."""
     load_sections()
     names = list(SECTIONS)
     if only is not None:
@@ -122,6 +145,7 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
 
     date = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     machine = machine_info()
+    git = git_state()
     console.print(
         f"[bold]servoplan bench[/] {date} · {machine['platform']} · {machine['cpu']} · {machine['cores']} cores"
         f" · Python {machine['python']} · quick={quick} · sections: {', '.join(names)}"
@@ -130,7 +154,11 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
     timings: dict[str, float] = {}
     failed: list[str] = []
     cache: dict[str, Any] = {}  # one per run: the cell, its world, the roadmaps built
+    isolation: dict[str, dict[str, Any]] = {}
+    leaked: list[str] = []
+    gc_state = GcState.take()
     with console.status("starting") as status:
+        base = Snapshot.take()  # after the status line's own refresh thread started
         for k, name in enumerate(names, 1):
             fn, title = SECTIONS[name]
             prefix = f"[bold]{name}[/] ({k}/{len(names)})"
@@ -138,18 +166,34 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
             def say(msg: str, prefix: str = prefix) -> None:
                 status.update(f"{prefix} {msg}")
 
+            needed = set(BASE_CACHE_KEYS).union(*(SHARES.get(n, ()) for n in names[k - 1:]))
+            dropped = sorted(key for key in cache if key not in needed)
+            for key in dropped:
+                del cache[key]
+            gc_changed = gc_state.restore()
+            threads, children = Snapshot.take().extra_over(base)
+            at_start = ([f"{t.name} (daemon={t.daemon})" for t in threads], [f"pid {p}" for p in children])
             ctx = BenchContext(quick=quick, status=say, cache=cache)
             say(title)
             t0 = time.perf_counter()
             try:
                 got = fn(ctx, quick)
             except Exception:  # noqa: BLE001 - report and go on with the other sections
-                timings[name] = time.perf_counter() - t0
+                got = None
                 failed.append(name)
-                console.print(f"[bold red]section {name} failed[/] after {timings[name]:.1f} s:")
+                console.print(f"[bold red]section {name} failed[/] after {time.perf_counter() - t0:.1f} s:")
                 console.print(traceback.format_exc(), markup=False, highlight=False)
-                continue
             timings[name] = time.perf_counter() - t0
+            say("waiting for its threads and processes to end")
+            left = settle(base, SETTLE_S)
+            isolation[name] = {"at_start": at_start[0] + at_start[1], "left": left.threads + left.children, "killed": left.killed,
+                               "cache_dropped": dropped, "gc_reset": gc_changed}
+            if left or at_start[0] or at_start[1]:
+                leaked.append(name)
+                console.print(f"[bold red]section {name} is not isolated:[/] at its start {at_start[0] + at_start[1] or 'nothing'}; left behind {left.threads + left.children or 'nothing'}")
+            if got is None:
+                continue
+            got = list(got) + _isolation_figures(at_start, left)
             for f in got:
                 f.section = name
             figures += got
@@ -163,17 +207,53 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
     met = sum(1 for f in figures if f.met is True)
     missed = [f for f in figures if f.met is False]
     console.print(f"{len(figures)} figures in {total:.1f} s; budgets met {met}/{met + len(missed)}" + (f"; missed: {', '.join(f'{f.section}: {f.name}' for f in missed)}" if missed else ""))
+    doc = {
+        "date": date,
+        "machine": machine,
+        "git": git,
+        "quick": bool(quick),
+        "sections": {n: round(t, 3) for n, t in timings.items()},
+        "failed": failed,
+        "leaked": leaked,
+        "isolation": isolation,
+        "figures": [f.as_json() for f in figures],
+    }
     if json_out is not None:
-        doc = {
-            "date": date,
-            "machine": machine,
-            "quick": bool(quick),
-            "sections": {n: round(t, 3) for n, t in timings.items()},
-            "failed": failed,
-            "figures": [f.as_json() for f in figures],
-        }
         json_out = Path(json_out)
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(doc, indent=2, ensure_ascii=False, allow_nan=False) + "\n", encoding="utf-8")
         console.print(f"wrote {json_out}")
-    return 1 if failed else 0
+    if readme is not None:
+        write_readme(Path(readme), doc, _display(json_out) if json_out is not None else "an unsaved run")
+        console.print(f"updated the performance block of {readme}")
+    return 1 if failed or leaked else 0
+
+
+def _display(path: Path | str) -> str:
+    """A record's path as the README names it: relative to the checkout when inside it."""
+    p = Path(path)
+    try:
+        return str(p.resolve().relative_to(Path(__file__).resolve().parents[1]))
+    except ValueError:
+        return p.name
+
+
+def write_readme(readme: Path, record: dict[str, Any], source: str) -> None:
+    """Replace the marked performance block of ``readme`` by the one made from ``record``."""
+    text = readme.read_text(encoding="utf-8")
+    readme.write_text(readme_with_block(text, readme_block(record, source), str(readme)), encoding="utf-8")
+
+
+def bench_table(record_path: Path, readme: Path | None = None, check: bool = False) -> tuple[int, str]:
+    """``servoplan bench-table``: the README block made from a committed record. Returns
+    (exit code, text): with ``readme`` and ``check``, 1 when the file's block differs."""
+    record = load_record(record_path)
+    block = readme_block(record, _display(record_path))
+    if readme is None:
+        return 0, block
+    text = readme.read_text(encoding="utf-8")
+    new = readme_with_block(text, block, str(readme))
+    if check:
+        return (0, f"{readme}: the performance block matches {record_path}") if new == text else (1, f"{readme}: the performance block differs from {record_path}; run `servoplan bench-table {record_path} --readme {readme}`")
+    readme.write_text(new, encoding="utf-8")
+    return 0, f"{readme}: performance block regenerated from {record_path}"

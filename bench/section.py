@@ -84,15 +84,21 @@ class BenchContext:
 
 Section = Callable[[BenchContext, bool], list[Figure]]
 SECTIONS: dict[str, tuple[Section, str]] = {}
+# cache keys a section reads or fills besides "cell" and "world"; the runner drops a key
+# once no later section of the run names it, so no section inherits another's heap
+SHARES: dict[str, tuple[str, ...]] = {}
+BASE_CACHE_KEYS = ("cell", "world")
 
 
-def section(name: str, title: str = "") -> Callable[[Section], Section]:
-    """Register a bench section under ``name`` (run in registration order)."""
+def section(name: str, title: str = "", shares: tuple[str, ...] = ()) -> Callable[[Section], Section]:
+    """Register a bench section under ``name`` (run in registration order). ``shares``
+    names the ``ctx.cache`` keys it reads or fills for other sections."""
 
     def register(fn: Section) -> Section:
         if name in SECTIONS:
             raise ValueError(f"bench section {name!r} registered twice")
         SECTIONS[name] = (fn, title or (fn.__doc__ or name).strip().splitlines()[0])
+        SHARES[name] = tuple(shares)
         return fn
 
     return register

@@ -193,11 +193,33 @@ def bench(
     quick: Annotated[bool, typer.Option(help="small sizes: finishes in about a minute")] = False,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the figures as JSON")] = None,
     only: Annotated[Optional[str], typer.Option(help="comma-separated sections to run")] = None,
+    readme: Annotated[Optional[Path], typer.Option("--readme", help="after the run, regenerate this file's <!-- bench:begin --> block from the record")] = None,
 ) -> None:
-    """The performance table: every figure with its budget and whether it is met."""
+    """The performance table: every figure with its budget and whether it is met.
+
+    The committed record is `servoplan bench --json docs/bench/latest.json --readme README.md`."""
     from bench.runner import run_bench
 
-    raise typer.Exit(run_bench(console, quick=quick, json_out=json_out, only=only.split(",") if only else None))
+    raise typer.Exit(run_bench(console, quick=quick, json_out=json_out, only=only.split(",") if only else None, readme=readme))
+
+
+@app.command("bench-table")
+def bench_table(
+    record: Annotated[Path, typer.Argument(help="a bench record written by `servoplan bench --json`")] = Path("docs/bench/latest.json"),
+    readme: Annotated[Optional[Path], typer.Option("--readme", help="rewrite this file's <!-- bench:begin --> ... <!-- bench:end --> block")] = None,
+    check: Annotated[bool, typer.Option("--check", help="with --readme: only compare, exit 1 when the block differs")] = False,
+) -> None:
+    """The README's performance table from a bench record (printed, or written into the README)."""
+    from bench.record import RecordError
+    from bench.runner import bench_table as make_table
+
+    try:
+        code, text = make_table(record, readme, check)
+    except RecordError as exc:
+        err.print(f"[bold red]error:[/] {exc}", highlight=False)
+        raise typer.Exit(2) from None
+    print(text)
+    raise typer.Exit(code)
 
 
 @app.command()

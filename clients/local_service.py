@@ -18,11 +18,14 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path) -> subprocess.Popen:
+def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path, workers: int | None = None) -> subprocess.Popen:
+    """``servoplan serve`` on 127.0.0.1:``port``; ``workers`` None: the service's default."""
     exe = Path(sys.executable).parent / "servoplan"
     cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps)]
     if recordings is not None:
         cmd += ["--recordings", str(recordings)]
+    if workers is not None:
+        cmd += ["--workers", str(workers)]
     env = {k: v for k, v in os.environ.items() if k not in ("SERVOPLAN_TOKEN", "SERVOPLAN_RECORDINGS")}
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
 
