@@ -171,7 +171,8 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
             for key in dropped:
                 del cache[key]
             gc_changed = gc_state.restore()
-            threads, children = Snapshot.take().extra_over(base)
+            at_section_start = Snapshot.take()
+            threads, children = at_section_start.extra_over(base)
             at_start = ([f"{t.name} (daemon={t.daemon})" for t in threads], [f"pid {p}" for p in children])
             ctx = BenchContext(quick=quick, status=say, cache=cache)
             say(title)
@@ -185,7 +186,7 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
                 console.print(traceback.format_exc(), markup=False, highlight=False)
             timings[name] = time.perf_counter() - t0
             say("waiting for its threads and processes to end")
-            left = settle(base, SETTLE_S)
+            left = settle(at_section_start, SETTLE_S)  # what this section itself left
             isolation[name] = {"at_start": at_start[0] + at_start[1], "left": left.threads + left.children, "killed": left.killed,
                                "cache_dropped": dropped, "gc_reset": gc_changed}
             if left or at_start[0] or at_start[1]:

@@ -55,6 +55,8 @@ def test_quick_bench_json(tmp_path: Path) -> None:
     assert doc["quick"] is True
     assert isinstance(doc["date"], str) and doc["date"]
     assert {"platform", "cpu", "cores", "python"} <= set(doc["machine"])
+    assert isinstance(doc["git"]["commit"], str) and isinstance(doc["git"]["dirty"], bool)
+    assert doc["leaked"] == [] and set(doc["isolation"]) == {"dcc", "regions"}
     figures = doc["figures"]
     assert isinstance(figures, list) and figures
     for f in figures:
@@ -66,6 +68,7 @@ def test_quick_bench_json(tmp_path: Path) -> None:
         assert f["met"] is None or isinstance(f["met"], bool)
         assert (f["met"] is None) == (f["budget"] is None), f
     assert {f["section"] for f in figures} == {"dcc", "regions"}
+    assert all(f["met"] for f in figures if f["name"].startswith("isolation: "))
     by_name = {(f["section"], f["name"]): f for f in figures}
     wrong = by_name[("dcc", "DCC wrong (free, but collides)")]
     assert wrong["value"] == 0 and wrong["met"] is True, wrong
@@ -75,3 +78,167 @@ def test_quick_bench_json(tmp_path: Path) -> None:
     assert by_name[("regions", "mismatches vs brute force")]["value"] == 0
     # the table went to stdout
     assert "DCC wrong" in out.stdout and "lookup p50" in out.stdout
+
+
+# ------------------------------------------------------------------ section isolation
+
+
+@pytest.fixture
+def toy_sections(monkeypatch: pytest.MonkeyPatch):
+    """Three toy sections registered for one test: one leaks a thread, one leaks a child
+    process, one is clean (it starts and joins its own thread and waits for its own process)."""
+    import threading
+
+    import bench.runner as runner
+    from bench.section import SHARES, section
+
+    monkeypatch.setattr(runner, "SETTLE_S", 0.5)
+    release = threading.Event()
+    leaked: dict[str, subprocess.Popen] = {}
+
+    def leak_thread(ctx, quick):  # noqa: ANN001, ANN202
+        threading.Thread(target=release.wait, name="toy-leaked-thread", daemon=True).start()
+        return [Figure("toy", 1.0, "x")]
+
+    def leak_process(ctx, quick):  # noqa: ANN001, ANN202
+        leaked["proc"] = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(120)"])
+        return [Figure("toy", 1.0, "x")]
+
+    def clean(ctx, quick):  # noqa: ANN001, ANN202
+        t = threading.Thread(target=lambda: None, name="toy-joined-thread")
+        t.start()
+        t.join()
+        subprocess.run([sys.executable, "-c", "pass"], check=True)
+        return [Figure("toy", 1.0, "x")]
+
+    names = ["toy-clean", "toy-leak-process", "toy-leak-thread", "toy-after"]
+    for name, fn in zip(names, (clean, leak_process, leak_thread, clean)):
+        section(name)(fn)
+    yield leaked
+    release.set()
+    for name in names:
+        SECTIONS.pop(name, None)
+        SHARES.pop(name, None)
+    if "proc" in leaked and leaked["proc"].poll() is None:
+        leaked["proc"].kill()
+        leaked["proc"].wait()
+
+
+def _isolation(doc: dict, section: str) -> tuple[dict, dict]:
+    by = {f["name"]: f for f in doc["figures"] if f["section"] == section}
+    return by["isolation: leftovers at start"], by["isolation: leftovers at end"]
+
+
+def test_runner_detects_a_section_that_leaks(toy_sections, tmp_path: Path) -> None:
+    """A section that leaves a thread or a child process behind fails its isolation figure,
+    its leftover process is killed, every later section sees the thread at its start, and
+    the run exits 1; a clean section passes."""
+    import io
+
+    from rich.console import Console
+
+    from bench.runner import run_bench
+
+    path = tmp_path / "bench.json"
+    code = run_bench(Console(file=io.StringIO(), width=200), quick=True, json_out=path, only=["toy-clean", "toy-leak-process", "toy-leak-thread", "toy-after"])
+    doc = json.loads(path.read_text())
+    assert code == 1
+    assert doc["leaked"] == ["toy-leak-process", "toy-leak-thread", "toy-after"], doc["leaked"]
+
+    start, end = _isolation(doc, "toy-clean")
+    assert start["value"] == 0 and start["met"] is True and end["value"] == 0 and end["met"] is True
+
+    start, end = _isolation(doc, "toy-leak-process")
+    assert start["met"] is True and end["value"] == 1 and end["met"] is False, end
+    proc = toy_sections["proc"]
+    assert proc.poll() is not None, "the leaked process was not killed"
+    assert doc["isolation"]["toy-leak-process"]["killed"] == [proc.pid]
+
+    start, end = _isolation(doc, "toy-leak-thread")
+    assert start["met"] is True and end["value"] == 1 and end["met"] is False
+    assert "toy-leaked-thread" in end["detail"]
+
+    start, end = _isolation(doc, "toy-after")  # clean itself, but the thread is still there
+    assert start["value"] == 1 and start["met"] is False and "toy-leaked-thread" in start["detail"]
+    assert end["met"] is True
+
+
+def test_runner_resets_gc_and_drops_unshared_cache(toy_sections, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """A section that disables and freezes the collector, or leaves a big object in the
+    cache, does not hand that to the next section."""
+    import gc
+    import io
+
+    from rich.console import Console
+
+    from bench.runner import run_bench
+    from bench.section import section
+
+    seen: dict[str, object] = {}
+
+    def messy(ctx, quick):  # noqa: ANN001, ANN202
+        ctx.cache["big"] = bytearray(10_000_000)
+        gc.disable()
+        gc.freeze()
+        return [Figure("toy", 1.0, "x")]
+
+    def after(ctx, quick):  # noqa: ANN001, ANN202
+        seen.update(enabled=gc.isenabled(), frozen=gc.get_freeze_count(), keys=sorted(ctx.cache))
+        return [Figure("toy", 1.0, "x")]
+
+    section("toy-messy")(messy)
+    section("toy-look")(after)
+    try:
+        code = run_bench(Console(file=io.StringIO(), width=200), quick=True, json_out=tmp_path / "b.json", only=["toy-messy", "toy-look"])
+    finally:
+        gc.enable()
+        gc.unfreeze()
+        from bench.section import SHARES
+
+        for n in ("toy-messy", "toy-look"):
+            SECTIONS.pop(n, None)
+            SHARES.pop(n, None)
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert code == 0
+    assert seen == {"enabled": True, "frozen": 0, "keys": []}, seen
+    assert doc["isolation"]["toy-look"]["cache_dropped"] == ["big"]
+    assert doc["isolation"]["toy-look"]["gc_reset"]["enabled"] is False and doc["isolation"]["toy-look"]["gc_reset"]["frozen"] > 0
+
+
+# ------------------------------------------------------------------ record and README
+
+
+def test_record_names_its_commit(tmp_path: Path) -> None:
+    from bench.record import git_state
+
+    state = git_state(ROOT)
+    head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
+    assert state["commit"] == head and isinstance(state["dirty"], bool)
+    assert git_state(tmp_path) == {"commit": None, "dirty": None}  # not a checkout
+
+
+def test_readme_performance_table_matches_the_committed_record() -> None:
+    """Every row of the README's performance block is what the committed record gives."""
+    from bench.record import RECORD, load_record, readme_block, readme_block_of
+
+    record = load_record(ROOT / RECORD)
+    assert {"date", "machine", "git", "figures"} <= set(record)
+    assert record["git"]["commit"], "the record names no commit"
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    assert readme_block_of(readme) == readme_block(record, str(RECORD)), "README.md's performance block is stale: run `servoplan bench-table --readme README.md`"
+
+
+def test_bench_table_check_fails_on_a_stale_readme(tmp_path: Path) -> None:
+    from bench.record import RECORD
+
+    readme = tmp_path / "README.md"
+    readme.write_text("# x\n\n<!-- bench:begin -->\n| what | measured | budget | |\n| a | 1 ms | | |\n<!-- bench:end -->\n", encoding="utf-8")
+    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), "--check", timeout=60)
+    assert out.returncode == 1 and "differs" in out.stdout, out.stdout + out.stderr
+    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60)
+    assert out.returncode == 0, out.stdout + out.stderr
+    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), "--check", timeout=60)
+    assert out.returncode == 0 and "matches" in out.stdout, out.stdout + out.stderr
+    readme.write_text("# no block\n", encoding="utf-8")
+    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60)
+    assert out.returncode == 2 and "README.md" in out.stderr and "bench:begin" in out.stderr, out.stderr

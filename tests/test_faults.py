@@ -373,18 +373,21 @@ def test_measurements_jump_or_go_stale(url: str) -> None:
 
 # ====================================================== (d) restart mid-session
 RESTARTS = {
-    # a crash of the service as `servoplan serve` runs it (its default workers: one process per core)
-    "crash": (signal.SIGKILL, {}),
-    # the same crash of a single-process service (sessions in the HTTP process)
-    "crash-single": (signal.SIGKILL, {"SERVOPLAN_WORKERS": "1"}),
-    # a graceful restart (SIGTERM: every recording is closed, so the file verifies as it is)
-    "graceful": (signal.SIGTERM, {}),
+    # a crash of a service with two worker processes (`--workers 2`): the HTTP process is
+    # killed, its workers must not outlive it
+    "crash": (signal.SIGKILL, {"SERVOPLAN_WORKERS": "2"}, 2),
+    # the same crash of the service as `servoplan serve` starts it by default (one process:
+    # sessions in the HTTP process)
+    "crash-single": (signal.SIGKILL, {"SERVOPLAN_WORKERS": "1"}, 0),
+    # a graceful restart of the default service (SIGTERM: every recording is closed, so the
+    # file verifies as it is)
+    "graceful": (signal.SIGTERM, {}, 0),
 }
 
 
 @pytest.mark.parametrize("how", list(RESTARTS))
 def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
-    sig, env_extra = RESTARTS[how]
+    sig, env_extra, n_workers = RESTARTS[how]
     from planner.roadmap import build_roadmap
     from service.recording import snapshot
 
@@ -419,6 +422,8 @@ def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
 
             # the service goes down: killed (no shutdown, no recording closed) or stopped gracefully
             workers = _children(first.pid)
+            # the worker processes are there to outlive (or not): at least n_workers children
+            assert len(workers) >= n_workers, f"expected {n_workers} worker processes of the service, found {workers}"
             first.send_signal(sig)
             first.wait(30)
             deadline = time.monotonic() + 15
