@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 import daqp
 import numpy as np
-from scipy.optimize import minimize
 
 from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, Region, VelocityLimits
 from controller.task import ServoTask
@@ -230,6 +229,8 @@ class Mpc:
         def cons_jac(x: Array) -> Array:
             A, _, _, _ = self._rows(pieces, at(x))
             return np.vstack([A, -A])
+
+        from scipy.optimize import minimize  # the baseline only: importing it costs the service ~1 s of start-up
 
         analytic = self.s.gradients == "analytic"
         scale = 1.0 / max(self.cost(at(u), desired), 1.0)  # SLSQP's tolerances are absolute
