@@ -73,6 +73,10 @@ def _num(v: float | None, digits: int = 3) -> str:
     return f"{v:.{digits}g}"
 
 
+def _unit(unit: str) -> str:
+    return unit if unit in ("×", "%") else f" {unit}"
+
+
 @dataclass(frozen=True)
 class Row:
     """One README row: ``label``, the figures (section, name) it shows, and how.
@@ -84,6 +88,7 @@ class Row:
     label: str
     figures: tuple[tuple[str, str], ...]
     measured: Callable[[list[dict[str, Any]]], str] | None = None
+    judged: bool = True  # False: a context row (its budgets are shown on other rows)
 
     def render(self, by_key: dict[tuple[str, str], dict[str, Any]]) -> str | None:
         figs = [by_key.get(k) for k in self.figures]
@@ -99,8 +104,8 @@ class Row:
             units = {f["unit"] for f in present}
             vals = " / ".join(_num(f["value"]) for f in present)
             measured = f"{vals} {present[0]['unit']}" if len(units) == 1 else " / ".join(f"{_num(f['value'])} {f['unit']}" for f in present)
-        budgets = [f for f in present if f.get("budget") is not None]
-        budget = ", ".join(f"{'≤' if f.get('compare', '<=') == '<=' else '≥'} {_num(f['budget'])} {f['unit']}" for f in budgets)
+        budgets = [f for f in present if f.get("budget") is not None] if self.judged else []
+        budget = ", ".join(f"{'≤' if f.get('compare', '<=') == '<=' else '≥'} {_num(f['budget'])}{_unit(f['unit'])}" for f in budgets)
         mets = [f.get("met") for f in budgets]
         verdict = "" if not budgets else ("met" if all(m is True for m in mets) else "**missed**")
         return f"| {self.label} | {measured} | {budget} | {verdict} |"
@@ -153,7 +158,7 @@ def _rows(sizes: tuple[int, ...]) -> list[Row]:
             (("mpc", "solve p50 (SQP, analytic gradients)"), ("mpc", "solve p99 (SQP, analytic gradients)"))),
         Row("  same problems, SLSQP analytic / SLSQP finite differences (p50)",
             (("mpc", "solve p50 (SQP, analytic gradients)"), ("mpc", "solve p50 (SLSQP, analytic gradients)"), ("mpc", "solve p50 (SLSQP, finite differences)"), ("mpc", "speed-up: finite differences / SQP")),
-            _speedups),
+            _speedups, judged=False),
         Row("REST step, one session, end to end: p50 / p99",
             (("rest", "REST step p50"), ("rest", "REST step p99"), ("rest", "in-process step p50"), ("rest", "in-process step p99"),
              ("rest", "REST step p50, recording on"), ("rest", "REST step p99, recording on")), _rest),
