@@ -4,7 +4,7 @@ PYTHON ?= python3.11
 VENV := .venv
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench venv clean
+.PHONY: demo test bench bench-record venv clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "need $(PYTHON) on PATH"; exit 1; }
@@ -23,6 +23,10 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(VENV)/bin/servoplan bench
+
+# the committed record and the README table made from it: run on a quiet machine at a clean commit
+bench-record: $(STAMP)
+	$(VENV)/bin/servoplan bench --json docs/bench/latest.json --readme README.md
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
