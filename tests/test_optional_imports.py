@@ -34,10 +34,14 @@ from service.settings import Settings
 from fastapi.testclient import TestClient
 
 after_import = sorted({m.split(".")[0] for m in sys.modules} & set(OPTIONAL))
-tmp = Path(tempfile.mkdtemp())
-app = create_app(Settings().with_(roadmaps_dir=tmp, recordings_dir=None), recorder_factory=None)
+import os
+roadmaps = Path(os.environ.get("ROADMAPS") or tempfile.mkdtemp())
+app = create_app(Settings().with_(roadmaps_dir=roadmaps, recordings_dir=None), recorder_factory=None)
 with TestClient(app) as c:
-    r = c.post("/v1/sessions", json={"cell": "paper-experiment"})
+    body = {"cell": "paper-experiment"}
+    if os.environ.get("ROADMAPS"):
+        body["roadmap"] = "exp30"
+    r = c.post("/v1/sessions", json=body)
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
     q = c.get(f"/v1/sessions/{sid}").json()["q0"]
@@ -89,8 +93,8 @@ with TestClient(app) as c:
 """
 
 
-def _run(code: str) -> dict:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("SERVOPLAN_")}
+def _run(code: str, **extra_env: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SERVOPLAN_")} | extra_env
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     out = subprocess.run([sys.executable, "-c", f"OPTIONAL = {OPTIONAL!r}\n" + code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=180)
     assert out.returncode == 0, out.stderr[-3000:]
@@ -112,6 +116,18 @@ def test_service_session_without_optional_packages() -> None:
     got = _run(_SESSION)
     assert got["after_import"] == [] and got["after_steps"] == [], got
     assert got["statuses"][0] == "moving", got  # a real step was served
+
+
+def test_service_session_with_a_roadmap_without_optional_packages(tmp_path: Path) -> None:
+    """A roadmap built here (with OMPL, in this process) is loaded and used by a service
+    in a fresh process that never imports OMPL: loading and querying need only numpy."""
+    from planner.cell import load_cell
+    from planner.roadmap import build_roadmap
+
+    build_roadmap(load_cell("paper-experiment"), milestones=30, seed=1).save(tmp_path / "exp30.npz")
+    got = _run(_SESSION, ROADMAPS=str(tmp_path))
+    assert got["after_import"] == [] and got["after_steps"] == [], got
+    assert got["statuses"][0] == "moving", got
 
 
 def test_service_runs_without_rerun() -> None:
