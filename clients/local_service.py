@@ -18,11 +18,15 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path, env: dict[str, str] | None = None) -> subprocess.Popen:
+def start_service(port: int, roadmaps: Path, recordings: Path | None, log: Path, workers: int | None = None, env: dict[str, str] | None = None) -> subprocess.Popen:
+    """``servoplan serve`` on 127.0.0.1:``port``; ``workers`` None: the service's default;
+    ``env`` adds to (or overrides) the inherited environment."""
     exe = Path(sys.executable).parent / "servoplan"
     cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps)]
     if recordings is not None:
         cmd += ["--recordings", str(recordings)]
+    if workers is not None:
+        cmd += ["--workers", str(workers)]
     full = {k: v for k, v in os.environ.items() if k not in ("SERVOPLAN_TOKEN", "SERVOPLAN_RECORDINGS")} | (env or {})
     return subprocess.Popen(cmd, stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True, env=full)
 

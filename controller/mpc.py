@@ -2,7 +2,7 @@
 
 Decision variables: joint velocities over the control horizon, u = (q̇_0, …, q̇_{Nc−1}),
 held after Nc. Prediction (eq. 9): q_i = q_0 + dt·Σ_{k<i} q̇_k, i = 1..H, H = Np − 1.
-Error (eq. 10-11, REFERENCE sign): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
+Error (eq. 10-11, sign as in docs/paper.md): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
 so the corrected prediction equals the measurement at i = 0. Cost (eq. 12):
 
     C(u) = ½ Σ_{i=1..H} ( ε_iᵀ Q ε_i + q̇_iᵀ W q̇_i )
@@ -27,7 +27,6 @@ from dataclasses import dataclass, field, replace
 
 import daqp
 import numpy as np
-from scipy.optimize import minimize
 
 from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, Region, VelocityLimits
 from controller.task import ServoTask
@@ -230,6 +229,8 @@ class Mpc:
         def cons_jac(x: Array) -> Array:
             A, _, _, _ = self._rows(pieces, at(x))
             return np.vstack([A, -A])
+
+        from scipy.optimize import minimize  # the baseline only: importing it costs the service ~1 s of start-up
 
         analytic = self.s.gradients == "analytic"
         scale = 1.0 / max(self.cost(at(u), desired), 1.0)  # SLSQP's tolerances are absolute
