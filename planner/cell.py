@@ -21,7 +21,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from planner.transforms import Array, make_transform, parse_rotation
 
@@ -61,8 +61,15 @@ class RobotSpec(_Strict):
     base_link: str | None = None
     tip_link: str | None = None
     velocity_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the URDF velocity limits to use")
-    lower_deg: list[FiniteFloat] | None = Field(None, description="tighter lower joint limits [deg]")
-    upper_deg: list[FiniteFloat] | None = Field(None, description="tighter upper joint limits [deg]")
+    lower_deg: list[FiniteFloat] | None = Field(None, description="tighter lower joint limits [deg; mm for prismatic joints]")
+    upper_deg: list[FiniteFloat] | None = Field(None, description="tighter upper joint limits [deg; mm for prismatic joints]")
+    held: dict[str, FiniteFloat] = Field(
+        default_factory=dict,
+        description="joints off the base->tip chain held at these values [rad, m]; unlisted ones at 0 clipped into their limits",
+    )
+    package_path: list[str] = Field(
+        default_factory=list, description="directories searched for package:// meshes, relative to the cell file (before ROS_PACKAGE_PATH)"
+    )
 
 
 class CameraSpec(_Strict):
@@ -139,7 +146,7 @@ class DesiredSpec(_Strict):
 
 
 class StartSpec(_Strict):
-    q_deg: list[FiniteFloat] = Field(description="start configuration [deg]")
+    q_deg: list[FiniteFloat] = Field(description="start configuration [deg; mm for prismatic joints]")
 
 
 class MpcSpec(_Strict):
@@ -179,6 +186,7 @@ class Cell(_Strict):
     mpc: MpcSpec = MpcSpec()
     collision: CollisionSpec = CollisionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
+    _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
 
     @model_validator(mode="after")
     def _features_match(self) -> Cell:
@@ -200,6 +208,21 @@ class Cell(_Strict):
             return Path(self.source).parent / p
         bundled = Path(str(resources.files("planner.robots").joinpath(self.robot.urdf)))
         return bundled
+
+    def package_path(self) -> list[Path]:
+        """``robot.package_path`` resolved against the cell file's directory."""
+        base = Path(self.source).parent if self.source and Path(self.source).is_file() else Path.cwd()
+        return [p if (p := Path(d)).is_absolute() else base / p for d in self.robot.package_path]
+
+    def held_values(self) -> dict[str, float]:
+        return dict(self.robot.held)
+
+    @property
+    def joint_scale(self) -> Array:
+        """Per joint, the factor from the file's units to the robot's: π/180 (deg -> rad) or 1e-3 (mm -> m)."""
+        if self._joint_scale is None:
+            return np.full(len(self.start.q_deg), math.pi / 180.0)
+        return self._joint_scale
 
     def content_hash(self) -> str:
         """SHA-256 of what determines collision geometry and limits: robot file, limits, obstacles, margin."""
@@ -223,7 +246,7 @@ class Cell(_Strict):
 
     @property
     def q0(self) -> Array:
-        return np.radians(np.asarray(self.start.q_deg, dtype=float))
+        return np.asarray(self.start.q_deg, dtype=float) * self.joint_scale
 
 
 def _format_validation(err: ValidationError) -> str:
@@ -259,9 +282,10 @@ def _check_robot(cell: Cell, source: str) -> None:
     if not path.is_file():
         raise CellError(f"{source}: robot.urdf: file {cell.robot.urdf!r} not found (looked at {path})")
     try:
-        robot = Robot.from_urdf(path, cell.robot.base_link, cell.robot.tip_link)
+        robot = Robot.from_urdf(path, cell.robot.base_link, cell.robot.tip_link, cell.held_values(), cell.package_path())
     except UrdfError as err:
         raise CellError(f"{source}: robot.urdf: {err}") from None
+    cell._joint_scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
@@ -277,10 +301,11 @@ def _check_robot(cell: Cell, source: str) -> None:
 def joint_limits(cell: Cell, robot: Any) -> tuple[Array, Array]:
     """The cell's joint limits: the URDF's, tightened by robot.lower_deg / upper_deg."""
     lo, hi = robot.lower.copy(), robot.upper.copy()
+    scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
     if cell.robot.lower_deg is not None:
-        lo = np.maximum(lo, np.radians(cell.robot.lower_deg))
+        lo = np.maximum(lo, np.asarray(cell.robot.lower_deg) * scale)
     if cell.robot.upper_deg is not None:
-        hi = np.minimum(hi, np.radians(cell.robot.upper_deg))
+        hi = np.minimum(hi, np.asarray(cell.robot.upper_deg) * scale)
     return lo, hi
 
 

@@ -91,7 +91,7 @@ class CollisionWorld:
 
     @property
     def n_bodies(self) -> int:
-        return self.robot.dof
+        return self.robot.n_bodies
 
     @property
     def shape_body(self) -> Array:

@@ -39,7 +39,7 @@ class DccResult:
     boxes_lo: Array  # (B, dof)
     boxes_hi: Array  # (B, dof)
     queries: int  # distance queries made (configurations evaluated)
-    reason: str = ""  # why not free: "endpoint", "collision", "resolution"
+    reason: str = ""  # why not free: "endpoint", "collision", "resolution", "limits" (prismatic arms only)
     t_fail: float | None = None  # where the failure was found, in [0, 1]
     certified_to: float = 0.0  # [0, certified_to] is certified (prefix mode: exact; else a lower bound)
     pieces: list[tuple[float, float]] = field(default_factory=list)
@@ -56,6 +56,7 @@ class Dcc:
         self.inflate = inflate
         self.R = motion_bounds(self.robot, world.shapes)
         self.r = paper_radii(self.R)
+        self._needs_limits = bool(self.robot.prismatic.any())  # R then holds within the joint limits only
         self.queries = 0
         self._cache: dict[bytes, Array] = {}
         self.cache_limit = 200_000
@@ -94,6 +95,8 @@ class Dcc:
         qb = np.asarray(qb, dtype=float)
         q0 = self.queries
         dq = qb - qa
+        if self._needs_limits and not (self.robot.within_limits(qa, 1e-12) and self.robot.within_limits(qb, 1e-12)):
+            return self._result(False, [], q0, "limits", 0.0, 0.0)
         ea, eb = self.eta(qa), self.eta(qb)
         if np.any(ea <= 0):
             return self._result(False, [], q0, "endpoint", 0.0, 0.0)

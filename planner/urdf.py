@@ -1,19 +1,34 @@
-"""A URDF reader for serial arms: joints, limits and collision geometry.
+"""URDF files read through yourdfpy, checked strictly, with ``package://`` resolved.
 
-Only what the planner needs is read (no visuals, inertias or transmissions). Every
-problem is reported as a ``UrdfError`` that names the file and the element.
+yourdfpy (pure Python, maintained, the URDF reader of the trimesh ecosystem) builds the
+model: links, collision elements, joints with origins, axes, limits and ``<mimic>``. It
+is lenient by design (it recovers from malformed XML and accepts missing numbers), so
+the file is first parsed strictly here and every number the planner uses is checked
+(finite, the right count, positive sizes, ordered limits). Every problem is a
+``UrdfError`` naming the file, the joint or link, and why. Only what the planner needs
+is read: no visuals, inertias or transmissions.
+
+Mesh files are found by :func:`resolve_mesh`: ``package://pkg/rest`` through a search
+path (``package_path`` arguments, then ``ROS_PACKAGE_PATH``, then the directories above
+the URDF), ``file://`` and plain paths relative to the URDF's directory.
 """
 
 from __future__ import annotations
 
+import io
+import os
+import re
 import xml.etree.ElementTree as ET
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from planner.shapes import Shape, load_mesh
-from planner.transforms import Array, make_transform, rpy_matrix
+from planner.transforms import Array
+
+JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
 
 
 class UrdfError(ValueError):
@@ -23,7 +38,7 @@ class UrdfError(ValueError):
 @dataclass
 class UrdfJoint:
     name: str
-    type: str  # revolute, continuous, fixed
+    type: str  # revolute, continuous, prismatic, fixed
     parent: str
     child: str
     origin: Array
@@ -31,6 +46,7 @@ class UrdfJoint:
     lower: float = -np.inf
     upper: float = np.inf
     velocity: float = np.inf
+    mimic: tuple[str, float, float] | None = None  # (master joint, multiplier, offset): q = m·q_master + o
 
 
 @dataclass
@@ -49,66 +65,185 @@ class UrdfModel:
                 return j
         return None
 
+    def joint(self, name: str) -> UrdfJoint:
+        for j in self.joints:
+            if j.name == name:
+                return j
+        raise KeyError(name)
 
-def _floats(path: Path, el: ET.Element, attr: str, n: int, default: str | None = None) -> Array:
+
+# ------------------------------------------------------------------ search path
+def package_search_path(extra: Sequence[str | Path] = ()) -> list[Path]:
+    """Directories searched for ``package://`` packages: ``extra``, then ``ROS_PACKAGE_PATH``."""
+    dirs = [Path(p) for p in extra]
+    dirs += [Path(p) for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+    return dirs
+
+
+_PKG_NAME = re.compile(r"<name>\s*([^<\s]+)\s*</name>")
+
+
+def _declares(directory: Path, package: str) -> bool:
+    xml = directory / "package.xml"
+    if not xml.is_file():
+        return directory.name == package
+    try:
+        m = _PKG_NAME.search(xml.read_text(encoding="utf-8", errors="replace"))
+    except OSError:
+        return False
+    return bool(m and m.group(1) == package) or (m is None and directory.name == package)
+
+
+def find_package(package: str, search: Sequence[Path], urdf_path: Path, depth: int = 3) -> Path | None:
+    """The directory of ROS package ``package``: a search-path entry that is the package, or
+    holds it up to ``depth`` levels down; failing that a directory above the URDF that is it."""
+    for root in search:
+        if not root.is_dir():
+            continue
+        level = [root]
+        for _ in range(depth + 1):
+            nxt = []
+            for d in level:
+                if _declares(d, package):
+                    return d
+                try:
+                    nxt += sorted(c for c in d.iterdir() if c.is_dir() and not c.name.startswith("."))
+                except OSError:
+                    continue
+            level = nxt
+    for d in urdf_path.resolve().parents:
+        if _declares(d, package):
+            return d
+    return None
+
+
+def resolve_mesh(uri: str, urdf_path: Path, search: Sequence[Path]) -> Path:
+    """The file a URDF mesh ``filename`` names; raises ``FileNotFoundError`` saying where it looked."""
+    if uri.startswith("package://"):
+        rest = uri.removeprefix("package://")
+        package, _, sub = rest.partition("/")
+        pkg_dir = find_package(package, search, urdf_path)
+        if pkg_dir is None:
+            where = ", ".join(str(s) for s in search) or "nothing (no --package-path, ROS_PACKAGE_PATH unset)"
+            raise FileNotFoundError(f"package {package!r} of {uri!r} not found in the package path ({where}) nor above the URDF")
+        p = pkg_dir / sub
+    else:
+        p = Path(uri.removeprefix("file://"))
+        if not p.is_absolute():
+            p = urdf_path.parent / p
+    if not p.is_file():
+        raise FileNotFoundError(f"{uri!r}: file {p} not found")
+    return p
+
+
+# ---------------------------------------------------------------- strict checks
+def _floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None) -> Array:
     raw = el.get(attr, default)
-    where = f"<{el.tag}{' name=' + repr(el.get('name')) if el.get('name') else ''}>"
     if raw is None:
-        raise UrdfError(f"{path}: {where} is missing the attribute {attr!r}")
+        raise UrdfError(f"{path}: {where}: <{el.tag}> is missing the attribute {attr!r}")
     try:
         vals = np.array([float(x) for x in raw.split()], dtype=float)
     except ValueError:
-        raise UrdfError(f"{path}: {where} attribute {attr}={raw!r} is not {n} number(s)") from None
+        raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} is not {n} number(s)") from None
     if vals.size != n or not np.all(np.isfinite(vals)):
-        raise UrdfError(f"{path}: {where} attribute {attr}={raw!r} must be {n} finite number(s)")
+        raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} must be {n} finite number(s)")
     return vals
 
 
-def _origin(path: Path, parent: ET.Element) -> Array:
+def _check_origin(path: Path, parent: ET.Element, where: str) -> None:
     o = parent.find("origin")
-    if o is None:
-        return np.eye(4)
-    return make_transform(rpy_matrix(_floats(path, o, "rpy", 3, "0 0 0")), _floats(path, o, "xyz", 3, "0 0 0"))
+    if o is not None:
+        _floats(path, o, "xyz", 3, where, "0 0 0")
+        _floats(path, o, "rpy", 3, where, "0 0 0")
 
 
-def _shape(path: Path, link: str, col: ET.Element, index: int) -> Shape:
-    name = col.get("name") or f"{link}_{index}"
-    geom = col.find("geometry")
-    if geom is None or len(geom) == 0:
-        raise UrdfError(f"{path}: link {link!r} collision {name!r} has no <geometry>")
-    g = geom[0]
-    origin = _origin(path, col)
-    if g.tag == "box":
-        size = tuple(_floats(path, g, "size", 3))
-    elif g.tag in ("cylinder", "capsule"):
-        size = (float(_floats(path, g, "radius", 1)[0]), float(_floats(path, g, "length", 1)[0]))
-    elif g.tag == "sphere":
-        size = (float(_floats(path, g, "radius", 1)[0]),)
-    elif g.tag == "mesh":
-        fn = g.get("filename")
-        if not fn:
-            raise UrdfError(f"{path}: link {link!r} mesh {name!r} has no filename")
-        mesh_path = Path(fn.removeprefix("file://"))
-        if fn.startswith("package://"):
-            mesh_path = Path(*Path(fn.removeprefix("package://")).parts[1:])
-        if not mesh_path.is_absolute():
-            mesh_path = path.parent / mesh_path
-        if not mesh_path.is_file():
-            raise UrdfError(f"{path}: link {link!r} mesh {name!r}: file {mesh_path} not found")
-        scale = tuple(_floats(path, g, "scale", 3, "1 1 1"))
-        try:
-            mesh = load_mesh(mesh_path, scale)  # type: ignore[arg-type]
-        except ValueError as exc:
-            raise UrdfError(f"{path}: link {link!r}: {exc}") from None
-        return Shape("mesh", scale, origin, name, mesh_path, mesh)
-    else:
-        raise UrdfError(f"{path}: link {link!r} collision {name!r}: unsupported geometry <{g.tag}>")
-    if any(v <= 0 for v in size):
-        raise UrdfError(f"{path}: link {link!r} collision {name!r}: <{g.tag}> dimensions must be positive, got {size}")
-    return Shape(g.tag, size, origin, name)
+def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
+    """Everything yourdfpy would accept silently: missing names, bad numbers, unknown links.
+
+    Returns the (link, index) of each ``<capsule>`` (a drake/pybullet extension yourdfpy does
+    not know); they are renamed ``<cylinder>`` in ``root`` and turned back into capsules later.
+    """
+    links: set[str] = set()
+    capsules: set[tuple[str, int]] = set()
+    for link in root.findall("link"):
+        name = link.get("name")
+        if not name:
+            raise UrdfError(f"{path}: a <link> has no name")
+        if name in links:
+            raise UrdfError(f"{path}: link {name!r} is defined twice")
+        links.add(name)
+        for i, col in enumerate(link.findall("collision")):
+            where = f"link {name!r} collision {col.get('name') or i}"
+            _check_origin(path, col, where)
+            geom = col.find("geometry")
+            if geom is None or len(geom) == 0:
+                raise UrdfError(f"{path}: {where} has no <geometry>")
+            g = geom[0]
+            if g.tag == "box":
+                size = _floats(path, g, "size", 3, where)
+            elif g.tag in ("cylinder", "capsule"):
+                size = np.concatenate([_floats(path, g, "radius", 1, where), _floats(path, g, "length", 1, where)])
+                if g.tag == "capsule":
+                    capsules.add((name, i))
+                    g.tag = "cylinder"
+            elif g.tag == "sphere":
+                size = _floats(path, g, "radius", 1, where)
+            elif g.tag == "mesh":
+                if not g.get("filename"):
+                    raise UrdfError(f"{path}: {where}: <mesh> has no filename")
+                raw = g.get("scale", "1 1 1").split()
+                size = _floats(path, g, "scale", 1, where) if len(raw) == 1 else _floats(path, g, "scale", 3, where, "1 1 1")
+            else:
+                raise UrdfError(f"{path}: {where}: unsupported geometry <{g.tag}> (supported: box, cylinder, sphere, capsule, mesh)")
+            if np.any(size <= 0):
+                raise UrdfError(f"{path}: {where}: <{g.tag}> dimensions must be positive, got {size.tolist()}")
+    names: set[str] = set()
+    for j in root.findall("joint"):
+        jname = j.get("name")
+        if not jname:
+            raise UrdfError(f"{path}: a <joint> has no name")
+        if jname in names:
+            raise UrdfError(f"{path}: joint {jname!r} is defined twice")
+        names.add(jname)
+        jtype = j.get("type")
+        where = f"joint {jname!r}"
+        if jtype not in JOINT_TYPES:
+            raise UrdfError(f"{path}: {where} has type {jtype!r}; supported: {', '.join(JOINT_TYPES)} (a {jtype} joint has no single-axis motion this planner can bound)")
+        p, c = j.find("parent"), j.find("child")
+        if p is None or c is None or not p.get("link") or not c.get("link"):
+            raise UrdfError(f"{path}: {where} needs <parent link=...> and <child link=...>")
+        for ln in (p.get("link"), c.get("link")):
+            if ln not in links:
+                raise UrdfError(f"{path}: {where} refers to unknown link {ln!r}")
+        _check_origin(path, j, where)
+        if (a := j.find("axis")) is not None:
+            axis = _floats(path, a, "xyz", 3, where)
+            if jtype != "fixed" and np.linalg.norm(axis) < 1e-9:
+                raise UrdfError(f"{path}: {where} has a zero axis")
+        lim = j.find("limit")
+        if jtype in ("revolute", "prismatic"):
+            if lim is None:
+                raise UrdfError(f"{path}: {jtype} {where} has no <limit>")
+            lo = float(_floats(path, lim, "lower", 1, where, "0")[0])
+            hi = float(_floats(path, lim, "upper", 1, where, "0")[0])
+            if not lo < hi:
+                raise UrdfError(f"{path}: {where} has lower limit {lo} >= upper limit {hi}")
+        if lim is not None and jtype != "fixed" and lim.get("velocity") is not None:
+            v = float(_floats(path, lim, "velocity", 1, where)[0])
+            if not v > 0:
+                raise UrdfError(f"{path}: {where} has a non-positive velocity limit {v}")
+        if (m := j.find("mimic")) is not None:
+            if not m.get("joint"):
+                raise UrdfError(f"{path}: {where}: <mimic> names no joint")
+            _floats(path, m, "multiplier", 1, where, "1")
+            _floats(path, m, "offset", 1, where, "0")
+    return capsules
 
 
-def parse_urdf(path: str | Path) -> UrdfModel:
+def parse_urdf(path: str | Path, package_path: Sequence[str | Path] = ()) -> UrdfModel:
+    """Read a URDF: strict checks, then yourdfpy's model, then mesh files resolved and loaded."""
+    import yourdfpy
+
     path = Path(path)
     try:
         root = ET.parse(path).getroot()
@@ -116,54 +251,95 @@ def parse_urdf(path: str | Path) -> UrdfModel:
         raise UrdfError(f"{path}: URDF file not found") from None
     except ET.ParseError as exc:
         raise UrdfError(f"{path}: not well-formed XML: {exc}") from None
+    except OSError as exc:
+        raise UrdfError(f"{path}: cannot read: {exc}") from None
     if root.tag != "robot":
         raise UrdfError(f"{path}: root element is <{root.tag}>, expected <robot>")
-    model = UrdfModel(name=root.get("name", path.stem), path=path)
-    for link in root.findall("link"):
-        lname = link.get("name")
-        if not lname:
-            raise UrdfError(f"{path}: a <link> has no name")
-        if lname in model.links:
-            raise UrdfError(f"{path}: link {lname!r} is defined twice")
-        model.links[lname] = [_shape(path, lname, c, i) for i, c in enumerate(link.findall("collision"))]
-    for j in root.findall("joint"):
-        jname = j.get("name") or "?"
-        jtype = j.get("type")
-        if jtype not in ("revolute", "continuous", "fixed"):
-            raise UrdfError(f"{path}: joint {jname!r} has type {jtype!r}; supported: revolute, continuous, fixed")
-        p, c = j.find("parent"), j.find("child")
-        if p is None or c is None or not p.get("link") or not c.get("link"):
-            raise UrdfError(f"{path}: joint {jname!r} needs <parent link=...> and <child link=...>")
-        for ln in (p.get("link"), c.get("link")):
-            if ln not in model.links:
-                raise UrdfError(f"{path}: joint {jname!r} refers to unknown link {ln!r}")
-        axis = np.array([1.0, 0.0, 0.0])
-        if (a := j.find("axis")) is not None:
-            axis = _floats(path, a, "xyz", 3)
-        if jtype != "fixed":
-            n = np.linalg.norm(axis)
-            if n < 1e-9:
-                raise UrdfError(f"{path}: joint {jname!r} has a zero axis")
-            axis = axis / n
-        uj = UrdfJoint(jname, jtype, str(p.get("link")), str(c.get("link")), _origin(path, j), axis)
-        lim = j.find("limit")
-        if jtype == "revolute":
-            if lim is None:
-                raise UrdfError(f"{path}: revolute joint {jname!r} has no <limit>")
-            uj.lower = float(_floats(path, lim, "lower", 1)[0])
-            uj.upper = float(_floats(path, lim, "upper", 1)[0])
-            if not uj.lower < uj.upper:
-                raise UrdfError(f"{path}: joint {jname!r} has lower limit {uj.lower} >= upper limit {uj.upper}")
-        if lim is not None and jtype != "fixed" and lim.get("velocity") is not None:
-            uj.velocity = float(_floats(path, lim, "velocity", 1)[0])
-            if not uj.velocity > 0:
-                raise UrdfError(f"{path}: joint {jname!r} has a non-positive velocity limit {uj.velocity}")
-        if jtype == "continuous":
+    capsules = _check_xml(path, root)
+    try:
+        urdf = yourdfpy.URDF.load(
+            io.BytesIO(ET.tostring(root)), build_scene_graph=False, build_collision_scene_graph=False, load_meshes=False, load_collision_meshes=False
+        )
+    except Exception as exc:  # yourdfpy raises bare KeyError/ValueError/AttributeError
+        raise UrdfError(f"{path}: yourdfpy cannot read it: {type(exc).__name__}: {exc}") from None
+
+    search = package_search_path(package_path)
+    model = UrdfModel(name=urdf.robot.name or path.stem, path=path)
+    for link in urdf.robot.links:
+        model.links[link.name] = [
+            _shape(path, link.name, c, i, search, (link.name, i) in capsules) for i, c in enumerate(link.collisions)
+        ]
+    for j in urdf.robot.joints:
+        axis = np.array([1.0, 0.0, 0.0]) if j.axis is None else np.asarray(j.axis, dtype=float)
+        if j.type != "fixed":
+            axis = axis / np.linalg.norm(axis)
+        origin = np.eye(4) if j.origin is None else np.asarray(j.origin, dtype=float)
+        uj = UrdfJoint(j.name, j.type, j.parent, j.child, origin, axis)
+        if j.type in ("revolute", "prismatic"):
+            uj.lower, uj.upper = float(j.limit.lower or 0.0), float(j.limit.upper or 0.0)
+        elif j.type == "continuous":
             uj.lower, uj.upper = -np.pi, np.pi
+        if j.limit is not None and j.limit.velocity is not None and j.type != "fixed":
+            uj.velocity = float(j.limit.velocity)
+        if j.mimic is not None:
+            mult = 1.0 if j.mimic.multiplier is None else float(j.mimic.multiplier)
+            off = 0.0 if j.mimic.offset is None else float(j.mimic.offset)
+            uj.mimic = (j.mimic.joint, mult, off)
         model.joints.append(uj)
-    children = [j.child for j in model.joints]
-    if len(set(children)) != len(children):
-        raise UrdfError(f"{path}: a link has more than one parent joint (not a tree)")
+    _check_tree(model)
+    return model
+
+
+def _check_tree(model: UrdfModel) -> None:
+    path = model.path
     if not model.links:
         raise UrdfError(f"{path}: no links")
-    return model
+    children = [j.child for j in model.joints]
+    for c in set(children):
+        if children.count(c) > 1:
+            raise UrdfError(f"{path}: link {c!r} has more than one parent joint (not a tree)")
+    names = {j.name: j for j in model.joints}
+    for j in model.joints:
+        if j.mimic is None:
+            continue
+        if j.type == "fixed":
+            raise UrdfError(f"{path}: fixed joint {j.name!r} has a <mimic>")
+        seen = {j.name}
+        m = j
+        while m.mimic is not None:
+            master = names.get(m.mimic[0])
+            if master is None:
+                raise UrdfError(f"{path}: joint {m.name!r} mimics unknown joint {m.mimic[0]!r}")
+            if master.type == "fixed":
+                raise UrdfError(f"{path}: joint {m.name!r} mimics fixed joint {master.name!r}")
+            if master.name in seen:
+                raise UrdfError(f"{path}: joint {j.name!r}: <mimic> joints form a cycle through {master.name!r}")
+            seen.add(master.name)
+            m = master
+        if (m.type == "prismatic") != (j.type == "prismatic"):
+            raise UrdfError(f"{path}: joint {j.name!r} ({j.type}) mimics {m.name!r} ({m.type}); mixed units are not supported")
+
+
+def _shape(path: Path, link: str, col, index: int, search: Sequence[Path], capsule: bool) -> Shape:
+    name = col.name or f"{link}_{index}"
+    origin = np.eye(4) if col.origin is None else np.asarray(col.origin, dtype=float)
+    g = col.geometry
+    if g.box is not None:
+        return Shape("box", tuple(float(x) for x in g.box.size), origin, name)
+    if g.cylinder is not None:
+        return Shape("capsule" if capsule else "cylinder", (float(g.cylinder.radius), float(g.cylinder.length)), origin, name)
+    if g.sphere is not None:
+        return Shape("sphere", (float(g.sphere.radius),), origin, name)
+    if g.mesh is not None:
+        try:
+            mesh_path = resolve_mesh(g.mesh.filename, path, search)
+        except FileNotFoundError as exc:
+            raise UrdfError(f"{path}: link {link!r} collision {name!r}: {exc}") from None
+        s = g.mesh.scale
+        scale = (1.0, 1.0, 1.0) if s is None else tuple(float(x) for x in np.broadcast_to(np.asarray(s, dtype=float), (3,)))
+        try:
+            mesh = load_mesh(mesh_path, scale)  # type: ignore[arg-type]
+        except ValueError as exc:
+            raise UrdfError(f"{path}: link {link!r} collision {name!r}: {exc}") from None
+        return Shape("mesh", scale, origin, name, mesh_path, mesh)
+    raise UrdfError(f"{path}: link {link!r} collision {name!r}: no geometry yourdfpy understands (capsule?)")
