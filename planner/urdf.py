@@ -84,14 +84,17 @@ _PKG_NAME = re.compile(r"<name>\s*([^<\s]+)\s*</name>")
 
 
 def _declares(directory: Path, package: str) -> bool:
+    """Whether ``directory`` is ROS package ``package``: by its name, or its package.xml's <name>."""
+    if directory.name == package:
+        return True
     xml = directory / "package.xml"
     if not xml.is_file():
-        return directory.name == package
+        return False
     try:
         m = _PKG_NAME.search(xml.read_text(encoding="utf-8", errors="replace"))
     except OSError:
         return False
-    return bool(m and m.group(1) == package) or (m is None and directory.name == package)
+    return bool(m and m.group(1) == package)
 
 
 def find_package(package: str, search: Sequence[Path], urdf_path: Path, depth: int = 3) -> Path | None:
