@@ -29,7 +29,7 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 Pixel = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 
-BUNDLED_CELLS = ("paper-experiment", "paper-simulation")
+BUNDLED_CELLS = ("paper-experiment", "paper-simulation", "ur5-shelf")
 
 
 class CellError(ValueError):

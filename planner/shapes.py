@@ -58,7 +58,10 @@ class Shape:
         conservative, never optimistic.
 
         For half extents a >= b >= c (box) the capsule runs along a with radius
-        sqrt(b² + c²) and cylindrical part 2a, which covers every corner.
+        sqrt(b² + c²) and cylindrical part 2a, which covers every corner. A mesh gets the
+        capsule along its principal axis whose radius is the largest distance of a vertex
+        from that axis, with the cylindrical part shortened as far as the hemispherical
+        caps still contain every vertex (so the convex hull, hence the mesh, is inside).
         """
         if self.kind in ("sphere", "capsule"):
             return self
@@ -73,9 +76,13 @@ class Shape:
             axis = np.linalg.svd(Pc, full_matrices=False)[2][0]
         t = Pc @ axis
         perp = Pc - np.outer(t, axis)
-        radius = float(np.linalg.norm(perp, axis=1).max())
+        rho = np.linalg.norm(perp, axis=1)
+        radius = float(rho.max())
         mid = (t.max() + t.min()) / 2.0
-        half = (t.max() - t.min()) / 2.0
+        # the shortest cylindrical part whose end caps still reach every point:
+        # a point (t, ρ) is covered when ρ² + max(0, |t − mid| − half)² <= radius²
+        cap = np.sqrt(np.maximum(radius * radius - rho * rho, 0.0))
+        half = float(max(np.max(np.abs(t - mid) - cap), 0.0))
         z = axis
         x = np.cross(z, [1.0, 0.0, 0.0] if abs(z[0]) < 0.9 else [0.0, 1.0, 0.0])
         x /= np.linalg.norm(x)
