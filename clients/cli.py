@@ -35,7 +35,7 @@ def _load_cell(cell: str):  # noqa: ANN202
 
 @roadmap_app.command("build")
 def roadmap_build(
-    cell: Annotated[str, typer.Argument(help="bundled cell name (paper-experiment, paper-simulation) or a cell TOML file")],
+    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
     out: Annotated[Path, typer.Option("--out", "-o", help="roadmap file to write (.npz)")],
     milestones: Annotated[int, typer.Option(min=2, max=200_000, help="milestones to grow the PRM to")] = 1000,
     seed: Annotated[int, typer.Option(help="OMPL random seed: same seed, same roadmap")] = 0,
@@ -107,7 +107,7 @@ def demo() -> None:
 
 @app.command()
 def sim(
-    cell: Annotated[str, typer.Argument(help="bundled cell name (paper-experiment, paper-simulation) or a cell TOML file")],
+    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
     controller: Annotated[str, typer.Option(help="mpc or ibvs")] = "mpc",
     url: Annotated[Optional[str], typer.Option(help="drive a running service over REST instead of in-process")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
@@ -167,17 +167,25 @@ def serve(
     watchdog: Annotated[Optional[float], typer.Option(min=0.01, help="halt a session not stepped for this many seconds (default $SERVOPLAN_WATCHDOG_S or 5)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn and event log level")] = "info",
     workers: Annotated[Optional[int], typer.Option(min=1, max=64, help="processes that hold the sessions (default $SERVOPLAN_WORKERS or 1: in the HTTP process)")] = None,
+    cells: Annotated[Optional[Path], typer.Option(help="directory of cell files (*.toml, with their URDFs and meshes) to serve by name beside the bundled ones (default $SERVOPLAN_CELLS)")] = None,
+    package_path: Annotated[Optional[list[Path]], typer.Option(help="directory searched for package:// meshes (repeatable; before $ROS_PACKAGE_PATH)")] = None,
 ) -> None:
     """The servo service (uvicorn). Without a token it binds loopback only."""
     from service.settings import Settings, SettingsError, check_bind
 
     try:
-        settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog, workers=workers)
+        settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog, workers=workers, cells_dir=cells)
         check_bind(settings.host, settings.token)
     except SettingsError as exc:
         _fail(str(exc))
     if settings.roadmaps_dir is not None and not settings.roadmaps_dir.is_dir():
         _fail(f"--roadmaps: {settings.roadmaps_dir} is not a directory")
+    if settings.cells_dir is not None and not settings.cells_dir.is_dir():
+        _fail(f"--cells: {settings.cells_dir} is not a directory")
+    if package_path:
+        from planner.urdf import prepend_package_path
+
+        prepend_package_path(package_path)
     import uvicorn
 
     from service import logs
@@ -238,7 +246,7 @@ def replay(
 
 @app.command()
 def campaign(
-    cell: Annotated[str, typer.Argument(help="bundled cell name or a cell TOML file")],
+    cell: Annotated[str, typer.Argument(help="a cell name (bundled, or one in $SERVOPLAN_CELLS) or a cell TOML file")],
     episodes: Annotated[int, typer.Option(min=1, max=10_000, help="randomized episodes")] = 20,
     seed: Annotated[int, typer.Option(help="campaign seed: same seed, same episodes")] = 0,
     controllers: Annotated[str, typer.Option(help="comma-separated: mpc, mpc-roadmap, ibvs")] = "mpc,mpc-roadmap,ibvs",

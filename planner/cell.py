@@ -15,7 +15,9 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -187,6 +189,7 @@ class Cell(_Strict):
     collision: CollisionSpec = CollisionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
     _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
+    _robot_file: Any = PrivateAttr(None)  # (URDF path, package path) of a robot served by name (parse_cell robots=)
 
     @model_validator(mode="after")
     def _features_match(self) -> Cell:
@@ -200,7 +203,9 @@ class Cell(_Strict):
         return self
 
     def urdf_path(self) -> Path:
-        """The robot's URDF: relative to the cell file if it is there, else a bundled robot."""
+        """The robot's URDF: a robot served by name, else relative to the cell file if it is there, else a bundled robot."""
+        if self._robot_file is not None:
+            return self._robot_file[0]
         p = Path(self.robot.urdf)
         if p.is_absolute():
             return p
@@ -212,7 +217,8 @@ class Cell(_Strict):
     def package_path(self) -> list[Path]:
         """``robot.package_path`` resolved against the cell file's directory."""
         base = Path(self.source).parent if self.source and Path(self.source).is_file() else Path.cwd()
-        return [p if (p := Path(d)).is_absolute() else base / p for d in self.robot.package_path]
+        own = [p if (p := Path(d)).is_absolute() else base / p for d in self.robot.package_path]
+        return own + (list(self._robot_file[1]) if self._robot_file is not None else [])
 
     def held_values(self) -> dict[str, float]:
         return dict(self.robot.held)
@@ -260,8 +266,13 @@ def _format_validation(err: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
-    """Validate a cell given as a mapping; errors name ``source``, the field and the problem."""
+def parse_cell(
+    data: dict[str, Any], source: str = "<inline cell>", robots: Mapping[str, tuple[Path, Sequence[Path]]] | None = None
+) -> Cell:
+    """Validate a cell given as a mapping; errors name ``source``, the field and the problem.
+
+    ``robots`` maps robot file names to (URDF path, package path) of robots served beside
+    the bundled ones: a cell whose ``robot.urdf`` is such a name uses that file."""
     if not isinstance(data, dict):
         raise CellError(f"{source}: a cell must be a table/object, got {type(data).__name__}")
     try:
@@ -270,6 +281,9 @@ def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
         raise CellError(f"{source}: invalid cell\n{_format_validation(err)}") from None
     except ValueError as err:  # e.g. rotation strings, raised outside pydantic's wrapping
         raise CellError(f"{source}: invalid cell: {err}") from None
+    if robots and cell.robot.urdf in robots:
+        urdf, pkg = robots[cell.robot.urdf]
+        cell._robot_file = (Path(urdf), tuple(Path(p) for p in pkg))
     _check_robot(cell, source)
     return cell
 
@@ -309,16 +323,42 @@ def joint_limits(cell: Cell, robot: Any) -> tuple[Array, Array]:
     return lo, hi
 
 
-def load_cell(name_or_path: str | Path) -> Cell:
-    """A bundled cell by name (``paper-experiment``, ``paper-simulation``) or a TOML file by path."""
+CELLS_ENV = "SERVOPLAN_CELLS"
+
+
+def cell_files(directory: Path) -> list[Path]:
+    """The cell files of an operator's cell directory: ``*.toml`` in it and one level down."""
+    return sorted({*directory.glob("*.toml"), *directory.glob("*/*.toml")})
+
+
+def find_cell_file(name: str, directory: Path) -> Path | None:
+    """The file in ``directory`` (see :func:`cell_files`) whose cell is called ``name``."""
+    for path in cell_files(directory):
+        try:
+            if tomllib.loads(path.read_text(encoding="utf-8")).get("name") == name:
+                return path
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            continue
+    return None
+
+
+def load_cell(name_or_path: str | Path, cells_dir: str | Path | None = None) -> Cell:
+    """A bundled cell by name (``paper-experiment``, ``paper-simulation``, ``ur5-shelf``), a TOML
+    file by path, or a cell by name from ``cells_dir`` (default ``$SERVOPLAN_CELLS``), the
+    directory ``servoplan serve --cells`` serves."""
     s = str(name_or_path)
     if s in BUNDLED_CELLS:
         path = Path(str(resources.files("planner.cells").joinpath(f"{s.replace('-', '_')}.toml")))
     else:
         path = Path(s)
         if not path.is_file():
-            known = ", ".join(BUNDLED_CELLS)
-            raise CellError(f"{s}: no such cell file, and not a bundled cell name ({known})")
+            directory = cells_dir if cells_dir is not None else os.environ.get(CELLS_ENV) or None
+            found = find_cell_file(s, Path(directory)) if directory is not None and Path(directory).is_dir() else None
+            if found is None:
+                known = ", ".join(BUNDLED_CELLS)
+                where = f", nor a cell in {directory}" if directory is not None else f" (set {CELLS_ENV} to name cells of a directory)"
+                raise CellError(f"{s}: no such cell file, and not a bundled cell name ({known}){where}")
+            path = found
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:

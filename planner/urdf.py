@@ -80,6 +80,13 @@ def package_search_path(extra: Sequence[str | Path] = ()) -> list[Path]:
     return dirs
 
 
+def prepend_package_path(dirs: Sequence[str | Path]) -> None:
+    """Put ``dirs`` first in ``ROS_PACKAGE_PATH`` for this process and the ones it starts
+    (``--package-path`` of the CLI: service workers and campaign processes inherit it)."""
+    old = [p for p in os.environ.get("ROS_PACKAGE_PATH", "").split(os.pathsep) if p]
+    os.environ["ROS_PACKAGE_PATH"] = os.pathsep.join([str(Path(d).resolve()) for d in dirs] + old)
+
+
 _PKG_NAME = re.compile(r"<name>\s*([^<\s]+)\s*</name>")
 
 

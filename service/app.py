@@ -27,11 +27,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import TokenGate, require_token
+from service.cells import CellRegistry
 from service.errors import ApiError
 from service.logs import log_event
 from service.metrics import Metrics
 from service.roadmaps import RoadmapRegistry
-from service.schemas import ErrorBody, Health, RoadmapList, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
+from service.schemas import CellList, ErrorBody, Health, RoadmapList, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings
 
@@ -148,16 +149,17 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     metrics = Metrics()
     roadmaps = RoadmapRegistry(settings.roadmaps_dir)
     metrics.roadmaps.set(len(roadmaps))
+    cells = CellRegistry(settings.cells_dir)
     if settings.workers > 1:
         from service.shards import ShardedSessions
 
         manager: Any = ShardedSessions(settings, metrics, settings.workers)
     else:
-        manager = SessionManager(settings, roadmaps, metrics, recorder_factory)
+        manager = SessionManager(settings, roadmaps, metrics, recorder_factory, cells=cells)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        log_event("service.started", version=_version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), auth=bool(settings.token),
+        log_event("service.started", version=_version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), cells=len(cells), cells_skipped=len(cells.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 
         async def watchdog() -> None:
@@ -240,6 +242,11 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     def list_roadmaps() -> dict[str, Any]:
         """The roadmaps loaded at start-up (and the files skipped, with why)."""
         return roadmaps.listing()
+
+    @v1.get("/cells", response_model=CellList, tags=["cells"])
+    def list_cells() -> dict[str, Any]:
+        """The cells served by name: bundled, and those of the cell directory loaded at start-up (and the files skipped, with why)."""
+        return cells.listing()
 
     @v1.post("/sessions", status_code=201, response_model=SessionCreated, tags=["sessions"], responses={k: _ERRORS[k] for k in (409, 413, 422)} | {429: {"model": ErrorBody, "description": "too many live sessions"}})
     def create_session(body: SessionCreate) -> JSONResponse:

@@ -44,8 +44,8 @@ class SessionCreate(_Strict):
     """Create a servo session."""
 
     cell: str | dict[str, Any] = Field(
-        description="a bundled cell's name (paper-experiment, paper-simulation) or a whole cell object (the TOML schema as JSON; "
-        "robot.urdf must name a bundled robot)"
+        description="a served cell's name (GET /v1/cells: the bundled ones and those of serve --cells) or a whole cell object "
+        "(the TOML schema as JSON; robot.urdf must name a served robot file, e.g. 'ur5.urdf')"
     )
     roadmap: str | None = Field(None, min_length=1, max_length=200, description="id of a loaded roadmap (GET /v1/roadmaps) built for this cell")
     q0: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | None = Field(
@@ -235,6 +235,19 @@ class RoadmapInfo(BaseModel):
 class RoadmapList(BaseModel):
     roadmaps: list[RoadmapInfo]
     skipped: list[dict[str, str]] = Field(description="files in the roadmap directory that were not loaded, and why")
+
+
+class CellInfo(BaseModel):
+    name: str
+    robot: str = Field(description="the robot's URDF file name; an inline cell may name it in robot.urdf")
+    dof: int
+    content_hash: str = Field(description="SHA-256 of what determines collision geometry and limits (as roadmaps record it)")
+    source: str = Field(description="'bundled', or the cell file's name in the served cell directory")
+
+
+class CellList(BaseModel):
+    cells: list[CellInfo]
+    skipped: list[dict[str, str]] = Field(description="files in the cell directory that were not served, and why")
 
 
 class ErrorBody(BaseModel):

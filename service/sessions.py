@@ -46,10 +46,11 @@ from controller.mpc import MpcSettings
 from controller.mpc_servo import MpcServo
 from controller.step import StepResult
 from controller.task import ServoTask
-from planner.cell import BUNDLED_CELLS, Cell, CellError, load_cell, parse_cell
+from planner.cell import Cell
 from planner.dcc import Dcc
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
+from service.cells import CellRegistry
 from service.errors import ApiError, not_found, validation
 from service.logs import log_event
 from service.metrics import Metrics
@@ -129,14 +130,15 @@ class SessionManager:
         roadmaps: RoadmapRegistry,
         metrics: Metrics,
         recorder_factory: RecorderFactory | None | str = "default",
+        cells: CellRegistry | None = None,
     ) -> None:
         self.settings = settings
+        self.cells = cells if cells is not None else CellRegistry(settings.cells_dir)
         self.roadmaps = roadmaps
         self.metrics = metrics
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
         self._ended: collections.OrderedDict[str, Path | None] = collections.OrderedDict()
-        self._cells: dict[str, Cell] = {}
         self.recordings_dir = settings.recordings_dir
         self.recorder_factory: RecorderFactory | None = None
         if self.recordings_dir is not None:
@@ -168,33 +170,8 @@ class SessionManager:
             raise not_found(f"no session {sid!r}: create one with POST /v1/sessions (sessions do not survive a restart of the service)")
         return s
 
-    def _bundled(self, name: str) -> Cell:
-        cell = self._cells.get(name)
-        if cell is None:
-            cell = self._cells[name] = load_cell(name)
-        return cell
-
     def _resolve_cell(self, spec: str | dict[str, Any]) -> tuple[Cell, str]:
-        if isinstance(spec, str):
-            if spec not in BUNDLED_CELLS:
-                raise validation(f"cell: {spec!r} is not a bundled cell; use one of {', '.join(BUNDLED_CELLS)} or send the whole cell object")
-            try:
-                return self._bundled(spec), spec
-            except CellError as exc:  # pragma: no cover - bundled cells are tested
-                raise ApiError(500, "bad_bundled_cell", str(exc)) from None
-        urdf = spec.get("robot", {}).get("urdf") if isinstance(spec.get("robot"), dict) else None
-        if isinstance(urdf, str) and ("/" in urdf or "\\" in urdf or urdf.startswith(".")):
-            raise validation(f"cell.robot.urdf: an inline cell can only name a bundled robot file (e.g. 'crs_a465.urdf'), not a path ({urdf!r})")
-        try:
-            cell = parse_cell(spec, "cell")
-        except CellError as exc:
-            raise validation(str(exc)) from None
-        from importlib import resources
-
-        bundled = Path(str(resources.files("planner.robots").joinpath(cell.robot.urdf)))
-        if cell.urdf_path().resolve() != bundled.resolve():
-            raise validation(f"cell.robot.urdf: {cell.robot.urdf!r} is not a bundled robot file")
-        return cell, "inline"
+        return self.cells.resolve(spec)
 
     def _check_q(self, task: ServoTask, q: list[float], what: str) -> np.ndarray:
         robot = task.robot

@@ -6,6 +6,7 @@
 | ``SERVOPLAN_HOST`` | ``127.0.0.1`` | address to bind |
 | ``SERVOPLAN_PORT`` | ``8000`` | port |
 | ``SERVOPLAN_ROADMAPS`` | unset | directory whose ``*.npz`` roadmaps are loaded at start-up |
+| ``SERVOPLAN_CELLS`` | unset | directory whose cell files (``*.toml``, also one level down) are served by name |
 | ``SERVOPLAN_RECORDINGS`` | unset | directory for ``<session-id>.rrd`` recordings (unset: no recording) |
 | ``SERVOPLAN_MAX_SESSIONS`` | ``16`` | live sessions at once (more: 429) |
 | ``SERVOPLAN_WATCHDOG_S`` | ``5`` | a session not stepped for this long is halted |
@@ -33,6 +34,7 @@ class Settings:
     host: str = "127.0.0.1"
     port: int = 8000
     roadmaps_dir: Path | None = None
+    cells_dir: Path | None = None
     recordings_dir: Path | None = None
     max_sessions: int = 16
     watchdog_s: float = 5.0
@@ -57,7 +59,7 @@ class Settings:
             raise SettingsError(f"watchdog_s must be > 0, got {self.watchdog_s}")
         if self.body_limit < 1024:
             raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
-        for name in ("roadmaps_dir", "recordings_dir"):
+        for name in ("roadmaps_dir", "recordings_dir", "cells_dir"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, Path):
                 object.__setattr__(self, name, Path(v))
@@ -86,6 +88,7 @@ class Settings:
         vals["host"] = env.get("SERVOPLAN_HOST") or None
         vals["port"] = num("SERVOPLAN_PORT", int)
         vals["roadmaps_dir"] = Path(env["SERVOPLAN_ROADMAPS"]) if env.get("SERVOPLAN_ROADMAPS") else None
+        vals["cells_dir"] = Path(env["SERVOPLAN_CELLS"]) if env.get("SERVOPLAN_CELLS") else None
         vals["recordings_dir"] = Path(env["SERVOPLAN_RECORDINGS"]) if env.get("SERVOPLAN_RECORDINGS") else None
         vals["max_sessions"] = num("SERVOPLAN_MAX_SESSIONS", int)
         vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
