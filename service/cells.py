@@ -106,17 +106,17 @@ class CellRegistry:
         if isinstance(spec, str):
             cell = self.get(spec)
             if cell is None:
-                raise validation(f"cell: {spec!r} is not a served cell; use one of {', '.join(self.items)} (GET /v1/cells) or send the whole cell object")
+                raise validation(f"cell: {spec!r} is not a bundled cell nor one served from the cell directory; use one of {', '.join(self.items)} (GET /v1/cells) or send the whole cell object")
             return cell, spec
         robot = spec.get("robot") if isinstance(spec, dict) else None
         urdf = robot.get("urdf") if isinstance(robot, dict) else None
         names = sorted(self._bundled_robots | set(self.robots))
         if isinstance(urdf, str) and ("/" in urdf or "\\" in urdf or urdf.startswith(".")):
-            raise validation(f"cell.robot.urdf: an inline cell names a robot file, not a path ({urdf!r}); served robots: {', '.join(names)}")
+            raise validation(f"cell.robot.urdf: an inline cell names a bundled robot file or a served cell's robot file, not a path ({urdf!r}); served robots: {', '.join(names)}")
         if isinstance(robot, dict) and robot.get("package_path"):
             raise validation("cell.robot.package_path: not allowed in an inline cell (the served robot's package path is used)")
         if isinstance(urdf, str) and urdf not in names:
-            raise validation(f"cell.robot.urdf: {urdf!r} is not a served robot; use one of {', '.join(names)}")
+            raise validation(f"cell.robot.urdf: {urdf!r} is not a bundled robot file nor a served cell's; use one of {', '.join(names)}")
         try:
             cell = parse_cell(spec, "cell", robots=self.robots)
         except CellError as exc:

@@ -97,7 +97,7 @@ def test_inline_cell_may_name_a_served_robot(url: str) -> None:
     r = httpx.post(url + "/v1/sessions", json={"cell": _cell_dict()}, timeout=30)
     assert r.status_code == 201, r.text
     assert httpx.delete(url + r.headers["Location"], timeout=10).status_code in (200, 204)
-    for urdf, needle in (("nope.urdf", "not a served robot"), ("../panda.urdf", "not a path")):
+    for urdf, needle in (("nope.urdf", "not a bundled robot file nor a served cell's"), ("../panda.urdf", "not a path")):
         data = _cell_dict()
         data["robot"]["urdf"] = urdf
         r = httpx.post(url + "/v1/sessions", json={"cell": data}, timeout=30)
