@@ -189,6 +189,7 @@ class Cell(_Strict):
     collision: CollisionSpec = CollisionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
     _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
+    _mesh_files: Any = PrivateAttr(())  # the robot's collision mesh files, hashed with its URDF
     _robot_file: Any = PrivateAttr(None)  # (URDF path, package path) of a robot served by name (parse_cell robots=)
 
     @model_validator(mode="after")
@@ -231,23 +232,33 @@ class Cell(_Strict):
         return self._joint_scale
 
     def content_hash(self) -> str:
-        """SHA-256 of what determines collision geometry and limits: robot file, limits, obstacles, margin."""
+        """SHA-256 of what determines collision geometry and limits: robot file and its meshes, limits, held joints, obstacles, margin."""
         return self._hash({
-            "robot": self.robot.model_dump(mode="json"),
+            "robot": self._robot_dump(),
             "obstacles": [o.model_dump(mode="json") for o in self.obstacles],
             "collision": self.collision.model_dump(mode="json"),
         })
 
     def robot_hash(self) -> str:
         """SHA-256 of the robot alone: its URDF file and the cell's robot settings (limits, velocity scale)."""
-        return self._hash(self.robot.model_dump(mode="json"))
+        return self._hash(self._robot_dump())
+
+    def _robot_dump(self) -> dict[str, Any]:
+        """robot settings for hashing; the fields added for other arms only when set, so the
+        hashes of cells that do not use them (and their roadmaps) stay what they were."""
+        d = self.robot.model_dump(mode="json")
+        for k in ("held", "package_path"):
+            if not d[k]:
+                del d[k]
+        return d
 
     def _hash(self, payload: object) -> str:
         h = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
-        try:
-            h.update(self.urdf_path().read_bytes())
-        except OSError:
-            pass
+        for path in (self.urdf_path(), *self._mesh_files):
+            try:
+                h.update(Path(path).read_bytes())
+            except OSError:
+                pass
         return h.hexdigest()
 
     @property
@@ -300,6 +311,7 @@ def _check_robot(cell: Cell, source: str) -> None:
     except UrdfError as err:
         raise CellError(f"{source}: robot.urdf: {err}") from None
     cell._joint_scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
+    cell._mesh_files = tuple(sorted({str(bs.shape.mesh_path) for bs in robot.shapes if bs.shape.mesh_path is not None}))
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
