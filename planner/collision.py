@@ -15,7 +15,8 @@ Two measured FCL pitfalls shape this module (tests/test_collision.py checks both
 
 ``distance`` is signed (negative: penetration depth). ``distance_tolerance`` is what
 FCL's distance may exceed the truth by; DCC subtracts it. Self-collision between bodies
-that are neither adjacent nor listed as ignored is an option.
+that are neither adjacent (the same body, or parent and child in the body tree) nor listed
+as ignored is an option.
 """
 
 from __future__ import annotations
@@ -76,10 +77,15 @@ class CollisionWorld:
         if self_collision:
             ignored = {frozenset(p) for p in ignore_pairs}
             all_shapes = moving + base
+            parent = robot.body_parent
+
+            def adjacent(x: int, y: int) -> bool:  # the same body, or joined by one joint
+                return x == y or (x >= 0 and parent[x] == y) or (y >= 0 and parent[y] == x)
+
             for a in range(len(moving)):
                 for b in range(a + 1, len(all_shapes)):
                     sa, sb = all_shapes[a], all_shapes[b]
-                    if abs(sa.body - sb.body) <= 1 or frozenset((sa.link, sb.link)) in ignored:
+                    if adjacent(sa.body, sb.body) or frozenset((sa.link, sb.link)) in ignored:
                         continue
                     self._self_pairs.append((a, b))
 
