@@ -168,3 +168,23 @@ def test_unrepresentable_urdf_is_refused_with_file_element_and_reason(tmp_path: 
     with pytest.raises(UrdfError) as err:
         Robot.from_urdf(path, tip_link="tcp")
     assert str(path) in str(err.value) and needle in str(err.value), str(err.value)
+
+
+def test_cell_values_of_a_prismatic_joint_are_millimetres(tmp_path: Path) -> None:
+    """start.q_deg / lower_deg / upper_deg: degrees for revolute joints, millimetres for prismatic ones."""
+    import tomllib
+
+    from planner.cell import CellError, parse_cell
+
+    cell_file = Path(__file__).parent / "data" / "cells" / "panda_table.toml"
+    data = tomllib.loads(cell_file.read_text())
+    data["robot"].update(tip_link="panda_leftfinger", held={}, upper_deg=[166, 101, 166, -4, 166, 215, 166, 35])
+    data["start"]["q_deg"] = [*data["start"]["q_deg"], 30.0]
+    cell = parse_cell(data, str(cell_file))
+    robot = Robot.from_cell(cell)
+    np.testing.assert_allclose(cell.q0[-1], 0.030)
+    np.testing.assert_allclose(cell.q0[0], np.radians(data["start"]["q_deg"][0]))
+    np.testing.assert_allclose([robot.lower[-1], robot.upper[-1]], [0.0, 0.035])
+    data["start"]["q_deg"][-1] = 36.0  # beyond the 35 mm upper limit
+    with pytest.raises(CellError, match=r"start.q_deg: joint\(s\) \[8\] outside"):
+        parse_cell(data, str(cell_file))
