@@ -13,6 +13,14 @@ horizon), for three implementations on the same configurations:
   ``getFrameJacobian`` on the same URDF, from Python, one call per configuration.
 
 The largest difference from pinocchio is reported too: a fast wrong answer does not count.
+
+Why numpy stays on the hot path (measured on the 2-core test machine under load): one
+configuration costs pinocchio about 5 µs and numpy 70-120 µs, but a DCC distance query
+(``CollisionWorld.body_distances``) costs 760-890 µs, of which forward kinematics is 8-13 %;
+the MPC evaluates its horizon as one batch, where numpy (60-70 µs per 10) and a pinocchio
+loop (about 50 µs) are even. Making pinocchio (a large compiled dependency) a runtime
+requirement would buy at most ~10 % of a DCC query and cost the tests their independent
+reference, so it is the test oracle and this bench's yardstick instead.
 """
 
 from __future__ import annotations
