@@ -28,8 +28,10 @@ from __future__ import annotations
 import copy
 import re
 import time
+from collections.abc import Callable, Sequence
 from importlib import resources
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +41,7 @@ from planner.robot import Robot
 ROBOTS = (("crs_a465.urdf", None, None), ("ur5.urdf", "base_link", "tool0"))
 
 
-def _per_call_us(fn, inputs, repeat: int = 3) -> float:  # noqa: ANN001
+def _per_call_us(fn: Callable[[Any], Any], inputs: Sequence[Any], repeat: int = 3) -> float:
     best = float("inf")
     with NoGc():
         for _ in range(repeat):
@@ -50,13 +52,13 @@ def _per_call_us(fn, inputs, repeat: int = 3) -> float:  # noqa: ANN001
     return best * 1e6
 
 
-def _pinocchio(path: Path, robot: Robot):  # noqa: ANN202
+def _pinocchio(path: Path, robot: Robot) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None:
     try:
         import pinocchio as pin
     except ImportError:
         return None
     # urdfdom does not know <capsule>; kinematics need no geometry
-    xml = re.sub(r"<collision.*?</collision>", "", path.read_text(), flags=re.S)
+    xml = re.sub(r"<collision.*?</collision>", "", path.read_text(), flags=re.DOTALL)
     model = pin.buildModelFromXML(xml)
     data = model.createData()
     fid = model.getFrameId(robot.tip_link)

@@ -270,7 +270,7 @@ def parse_urdf(path: str | Path, package_path: Sequence[str | Path] = ()) -> Urd
         urdf = yourdfpy.URDF.load(
             io.BytesIO(ET.tostring(root)), build_scene_graph=False, build_collision_scene_graph=False, load_meshes=False, load_collision_meshes=False
         )
-    except Exception as exc:  # yourdfpy raises bare KeyError/ValueError/AttributeError
+    except Exception as exc:  # noqa: BLE001 - yourdfpy raises bare KeyError/ValueError/AttributeError
         raise UrdfError(f"{path}: yourdfpy cannot read it: {type(exc).__name__}: {exc}") from None
 
     search = package_search_path(package_path)

@@ -12,13 +12,11 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 import pytest
+from serving import running
 
 from clients.client import RemoteServo, ServoClient
-from controller.task import ServoTask
 from planner.cell import CellError, load_cell
-from serving import running
 from service.cells import CellRegistry
 from service.settings import Settings
 from sim.episode import episode_ok, run_episode
@@ -118,6 +116,6 @@ def test_cli_takes_served_names(cells_dir: Path, tmp_path: Path) -> None:
     env = {**os.environ, "SERVOPLAN_CELLS": str(cells_dir), "SERVOPLAN_CACHE": str(tmp_path)}
     out = tmp_path / "rm.npz"
     r = subprocess.run([str(exe), "roadmap", "build", "panda-table", "--milestones", "60", "--out", str(out)],
-                       capture_output=True, text=True, env=env, timeout=900)
+                       check=False, capture_output=True, text=True, env=env, timeout=900)
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.stat().st_size > 0

@@ -73,12 +73,12 @@ def test_ur5_shelf_camera_link_is_the_cells_mount() -> None:
 def test_ur5_shelf_sim_and_roadmap(tmp_path: Path) -> None:
     exe = Path(sys.executable).parent / "servoplan"
     js = tmp_path / "sim.json"
-    r = subprocess.run([str(exe), "sim", "ur5-shelf", "--json", str(js)], capture_output=True, text=True, timeout=600)
+    r = subprocess.run([str(exe), "sim", "ur5-shelf", "--json", str(js)], check=False, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     summary = json.loads(js.read_text())
     assert summary["converged"] and not any(summary["violations"].values())
     out = tmp_path / "ur5.npz"
     r = subprocess.run([str(exe), "roadmap", "build", "ur5-shelf", "--milestones", "80", "--out", str(out)],
-                       capture_output=True, text=True, timeout=900, env={**os.environ, "SERVOPLAN_CACHE": str(tmp_path)})
+                       check=False, capture_output=True, text=True, timeout=900, env={**os.environ, "SERVOPLAN_CACHE": str(tmp_path)})
     assert r.returncode == 0, r.stderr[-2000:]
     assert out.stat().st_size > 0
