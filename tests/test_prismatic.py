@@ -156,3 +156,23 @@ def test_self_collision_adjacency_follows_the_body_tree() -> None:
     bodies = [bs.body for bs in world.shapes]
     pairs = {frozenset((bodies[a], bodies[b])) for a, b in world._self_pairs if b < len(bodies)}
     assert frozenset((6, 8)) not in pairs and frozenset((6, 7)) not in pairs
+
+
+def test_telescope_kinematics_match_pinocchio(telescope: Robot, rng: np.random.Generator) -> None:
+    """Two prismatic joints in the middle of the chain: FK and geometric Jacobian against pinocchio."""
+    import re
+
+    pin = pytest.importorskip("pinocchio")
+    xml = re.sub(r"<collision.*?</collision>", "", TELESCOPE, flags=re.DOTALL).replace("velocity=", 'effort="10" velocity=')
+    model = pin.buildModelFromXML(xml)  # urdfdom: no <capsule>, and <limit> needs an effort
+    data = model.createData()
+    fid = model.getFrameId("tool")
+    idx = [model.joints[model.getJointId(n)].idx_q for n in telescope.joint_names]
+    for q in rng.uniform(telescope.lower, telescope.upper, size=(200, telescope.dof)):
+        x = pin.neutral(model)
+        x[idx] = q
+        pin.framesForwardKinematics(model, data, x)
+        J_ref = pin.computeFrameJacobian(model, data, x, fid, pin.LOCAL_WORLD_ALIGNED)[:, idx]
+        T, J = telescope.pose_and_jacobian(q, "tool")
+        np.testing.assert_allclose(T, data.oMf[fid].homogeneous, atol=1e-12)
+        np.testing.assert_allclose(J, J_ref, atol=1e-12)
