@@ -15,13 +15,15 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import tomllib
+from collections.abc import Mapping, Sequence
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
 from planner.transforms import Array, make_transform, parse_rotation
 
@@ -29,7 +31,7 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
 Pixel = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
 
-BUNDLED_CELLS = ("paper-experiment", "paper-simulation")
+BUNDLED_CELLS = ("paper-experiment", "paper-simulation", "ur5-shelf")
 
 
 class CellError(ValueError):
@@ -61,8 +63,15 @@ class RobotSpec(_Strict):
     base_link: str | None = None
     tip_link: str | None = None
     velocity_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the URDF velocity limits to use")
-    lower_deg: list[FiniteFloat] | None = Field(None, description="tighter lower joint limits [deg]")
-    upper_deg: list[FiniteFloat] | None = Field(None, description="tighter upper joint limits [deg]")
+    lower_deg: list[FiniteFloat] | None = Field(None, description="tighter lower joint limits [deg; mm for prismatic joints]")
+    upper_deg: list[FiniteFloat] | None = Field(None, description="tighter upper joint limits [deg; mm for prismatic joints]")
+    held: dict[str, FiniteFloat] = Field(
+        default_factory=dict,
+        description="joints off the base->tip chain held at these values [rad, m]; unlisted ones at 0 clipped into their limits",
+    )
+    package_path: list[str] = Field(
+        default_factory=list, description="directories searched for package:// meshes, relative to the cell file (before ROS_PACKAGE_PATH)"
+    )
 
 
 class CameraSpec(_Strict):
@@ -139,7 +148,7 @@ class DesiredSpec(_Strict):
 
 
 class StartSpec(_Strict):
-    q_deg: list[FiniteFloat] = Field(description="start configuration [deg]")
+    q_deg: list[FiniteFloat] = Field(description="start configuration [deg; mm for prismatic joints]")
 
 
 class MpcSpec(_Strict):
@@ -179,6 +188,9 @@ class Cell(_Strict):
     mpc: MpcSpec = MpcSpec()
     collision: CollisionSpec = CollisionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
+    _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
+    _mesh_files: Any = PrivateAttr(())  # the robot's collision mesh files, hashed with its URDF
+    _robot_file: Any = PrivateAttr(None)  # (URDF path, package path) of a robot served by name (parse_cell robots=)
 
     @model_validator(mode="after")
     def _features_match(self) -> Cell:
@@ -192,7 +204,9 @@ class Cell(_Strict):
         return self
 
     def urdf_path(self) -> Path:
-        """The robot's URDF: relative to the cell file if it is there, else a bundled robot."""
+        """The robot's URDF: a robot served by name, else relative to the cell file if it is there, else a bundled robot."""
+        if self._robot_file is not None:
+            return self._robot_file[0]
         p = Path(self.robot.urdf)
         if p.is_absolute():
             return p
@@ -201,29 +215,55 @@ class Cell(_Strict):
         bundled = Path(str(resources.files("planner.robots").joinpath(self.robot.urdf)))
         return bundled
 
+    def package_path(self) -> list[Path]:
+        """``robot.package_path`` resolved against the cell file's directory."""
+        base = Path(self.source).parent if self.source and Path(self.source).is_file() else Path.cwd()
+        own = [p if (p := Path(d)).is_absolute() else base / p for d in self.robot.package_path]
+        return own + (list(self._robot_file[1]) if self._robot_file is not None else [])
+
+    def held_values(self) -> dict[str, float]:
+        return dict(self.robot.held)
+
+    @property
+    def joint_scale(self) -> Array:
+        """Per joint, the factor from the file's units to the robot's: π/180 (deg -> rad) or 1e-3 (mm -> m)."""
+        if self._joint_scale is None:
+            return np.full(len(self.start.q_deg), math.pi / 180.0)
+        return self._joint_scale
+
     def content_hash(self) -> str:
-        """SHA-256 of what determines collision geometry and limits: robot file, limits, obstacles, margin."""
+        """SHA-256 of what determines collision geometry and limits: robot file and its meshes, limits, held joints, obstacles, margin."""
         return self._hash({
-            "robot": self.robot.model_dump(mode="json"),
+            "robot": self._robot_dump(),
             "obstacles": [o.model_dump(mode="json") for o in self.obstacles],
             "collision": self.collision.model_dump(mode="json"),
         })
 
     def robot_hash(self) -> str:
         """SHA-256 of the robot alone: its URDF file and the cell's robot settings (limits, velocity scale)."""
-        return self._hash(self.robot.model_dump(mode="json"))
+        return self._hash(self._robot_dump())
+
+    def _robot_dump(self) -> dict[str, Any]:
+        """robot settings for hashing; the fields added for other arms only when set, so the
+        hashes of cells that do not use them (and their roadmaps) stay what they were."""
+        d = self.robot.model_dump(mode="json")
+        for k in ("held", "package_path"):
+            if not d[k]:
+                del d[k]
+        return d
 
     def _hash(self, payload: object) -> str:
         h = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
-        try:
-            h.update(self.urdf_path().read_bytes())
-        except OSError:
-            pass
+        for path in (self.urdf_path(), *self._mesh_files):
+            try:
+                h.update(Path(path).read_bytes())
+            except OSError:
+                pass
         return h.hexdigest()
 
     @property
     def q0(self) -> Array:
-        return np.radians(np.asarray(self.start.q_deg, dtype=float))
+        return np.asarray(self.start.q_deg, dtype=float) * self.joint_scale
 
 
 def _format_validation(err: ValidationError) -> str:
@@ -237,8 +277,13 @@ def _format_validation(err: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
-    """Validate a cell given as a mapping; errors name ``source``, the field and the problem."""
+def parse_cell(
+    data: dict[str, Any], source: str = "<inline cell>", robots: Mapping[str, tuple[Path, Sequence[Path]]] | None = None
+) -> Cell:
+    """Validate a cell given as a mapping; errors name ``source``, the field and the problem.
+
+    ``robots`` maps robot file names to (URDF path, package path) of robots served beside
+    the bundled ones: a cell whose ``robot.urdf`` is such a name uses that file."""
     if not isinstance(data, dict):
         raise CellError(f"{source}: a cell must be a table/object, got {type(data).__name__}")
     try:
@@ -247,6 +292,9 @@ def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
         raise CellError(f"{source}: invalid cell\n{_format_validation(err)}") from None
     except ValueError as err:  # e.g. rotation strings, raised outside pydantic's wrapping
         raise CellError(f"{source}: invalid cell: {err}") from None
+    if robots and cell.robot.urdf in robots:
+        urdf, pkg = robots[cell.robot.urdf]
+        cell._robot_file = (Path(urdf), tuple(Path(p) for p in pkg))
     _check_robot(cell, source)
     return cell
 
@@ -259,9 +307,11 @@ def _check_robot(cell: Cell, source: str) -> None:
     if not path.is_file():
         raise CellError(f"{source}: robot.urdf: file {cell.robot.urdf!r} not found (looked at {path})")
     try:
-        robot = Robot.from_urdf(path, cell.robot.base_link, cell.robot.tip_link)
+        robot = Robot.from_urdf(path, cell.robot.base_link, cell.robot.tip_link, cell.held_values(), cell.package_path())
     except UrdfError as err:
         raise CellError(f"{source}: robot.urdf: {err}") from None
+    cell._joint_scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
+    cell._mesh_files = tuple(sorted({str(bs.shape.mesh_path) for bs in robot.shapes if bs.shape.mesh_path is not None}))
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
@@ -277,23 +327,50 @@ def _check_robot(cell: Cell, source: str) -> None:
 def joint_limits(cell: Cell, robot: Any) -> tuple[Array, Array]:
     """The cell's joint limits: the URDF's, tightened by robot.lower_deg / upper_deg."""
     lo, hi = robot.lower.copy(), robot.upper.copy()
+    scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
     if cell.robot.lower_deg is not None:
-        lo = np.maximum(lo, np.radians(cell.robot.lower_deg))
+        lo = np.maximum(lo, np.asarray(cell.robot.lower_deg) * scale)
     if cell.robot.upper_deg is not None:
-        hi = np.minimum(hi, np.radians(cell.robot.upper_deg))
+        hi = np.minimum(hi, np.asarray(cell.robot.upper_deg) * scale)
     return lo, hi
 
 
-def load_cell(name_or_path: str | Path) -> Cell:
-    """A bundled cell by name (``paper-experiment``, ``paper-simulation``) or a TOML file by path."""
+CELLS_ENV = "SERVOPLAN_CELLS"
+
+
+def cell_files(directory: Path) -> list[Path]:
+    """The cell files of an operator's cell directory: ``*.toml`` in it and one level down."""
+    return sorted({*directory.glob("*.toml"), *directory.glob("*/*.toml")})
+
+
+def find_cell_file(name: str, directory: Path) -> Path | None:
+    """The file in ``directory`` (see :func:`cell_files`) whose cell is called ``name``."""
+    for path in cell_files(directory):
+        try:
+            if tomllib.loads(path.read_text(encoding="utf-8")).get("name") == name:
+                return path
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+            continue
+    return None
+
+
+def load_cell(name_or_path: str | Path, cells_dir: str | Path | None = None) -> Cell:
+    """A bundled cell by name (``paper-experiment``, ``paper-simulation``, ``ur5-shelf``), a TOML
+    file by path, or a cell by name from ``cells_dir`` (default ``$SERVOPLAN_CELLS``), the
+    directory ``servoplan serve --cells`` serves."""
     s = str(name_or_path)
     if s in BUNDLED_CELLS:
         path = Path(str(resources.files("planner.cells").joinpath(f"{s.replace('-', '_')}.toml")))
     else:
         path = Path(s)
         if not path.is_file():
-            known = ", ".join(BUNDLED_CELLS)
-            raise CellError(f"{s}: no such cell file, and not a bundled cell name ({known})")
+            directory = cells_dir if cells_dir is not None else os.environ.get(CELLS_ENV) or None
+            found = find_cell_file(s, Path(directory)) if directory is not None and Path(directory).is_dir() else None
+            if found is None:
+                known = ", ".join(BUNDLED_CELLS)
+                where = f", nor a cell in {directory}" if directory is not None else f" (set {CELLS_ENV} to name cells of a directory)"
+                raise CellError(f"{s}: no such cell file, and not a bundled cell name ({known}){where}")
+            path = found
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
