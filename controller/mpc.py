@@ -31,20 +31,26 @@ from scipy.optimize import minimize
 
 from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, Region, VelocityLimits
 from controller.task import ServoTask
+from planner.cell import MpcSpec
 from planner.transforms import Array
+
+_SPEC = MpcSpec()
 
 
 @dataclass(frozen=True)
 class MpcSettings:
-    Np: int = 10
-    Nc: int = 1
-    dt: float = 0.1
-    Q: float = 1.0
-    W: float = 10000.0
-    fov_margin_px: float = 10.0
-    solver: str = "sqp"  # "sqp" or "slsqp"
+    """The solver's settings: the cell's ``[mpc]`` (``planner.cell.MpcSpec``, which holds the
+    defaults and the bounds) plus solver internals a cell does not set."""
+
+    Np: int = _SPEC.Np
+    Nc: int = _SPEC.Nc
+    dt: float = _SPEC.dt
+    Q: float = _SPEC.Q
+    W: float = _SPEC.W
+    fov_margin_px: float = _SPEC.fov_margin_px
+    solver: str = _SPEC.solver  # "sqp" or "slsqp"
     gradients: str = "analytic"  # or "fd" (slsqp only)
-    max_iter: int = 12
+    max_iter: int = _SPEC.max_iter
     tol: float = 1e-5  # rad/s: stop when the step is smaller
     rel_tol: float = 1e-7  # or when the merit improves by less than this fraction
     merit_weight: float = 1e4
@@ -52,7 +58,8 @@ class MpcSettings:
     @classmethod
     def from_task(cls, task: ServoTask, **overrides: object) -> MpcSettings:
         m = task.cell.mpc
-        return replace(cls(m.Np, m.Nc, m.dt, m.Q, m.W, m.fov_margin_px), **overrides)  # type: ignore[arg-type]
+        base = cls(m.Np, m.Nc, m.dt, m.Q, m.W, m.fov_margin_px, solver=m.solver, max_iter=m.max_iter)
+        return replace(base, **overrides)  # type: ignore[arg-type]
 
 
 @dataclass

@@ -8,6 +8,28 @@ intrinsics is in ``controller``.
 
 Cells are TOML files. Bundled ones are found by name (``load_cell("paper-experiment")``),
 any other by path. The same schema validates a ``POST /v1/sessions`` body.
+
+Every value is checked here, whichever way the cell arrives (TOML file, CLI, inline JSON
+over REST), and a refusal names the source, the field and the problem:
+
+- Types are strict: a number must be a number (``Np = "10"`` is refused; an integer is
+  accepted where a float is expected), a string a string. Every float is finite.
+- Positions (``xyz`` of every pose) lie within ``MAX_REACH_M`` = 20 m of the frame's origin
+  (|xyz| <= 20 m); rotation angles within ``MAX_ANGLE_DEG`` = ±3600 deg.
+- Obstacle sizes (box sides, radii, lengths) lie in [``MIN_SIZE_M``, ``MAX_SIZE_M``] =
+  [1 mm, 10 m]: beyond that FCL crashes or spins (issue 10); a 100 m sphere is a units typo.
+- Camera: f in [0.1 mm, 1 m], ku, kv in [1e3, 1e8] px/m, width, height in [1, 20000] px,
+  skew in [45, 135] deg, principal point and image bounds within ±1e5 px.
+- MPC (``MpcSpec``, the one set of bounds also used for per-session overrides): Np in
+  [2, 30], Nc in [1, 5] and <= Np, dt in [0.01, 1] s, Q in [1e-6, 1e9], W in [1e-6, 1e12],
+  fov_margin_px in [0, 200], converged_px in (0, 100], solver sqp, max_iter in [1, 50]:
+  one step stays cheap (SLSQP, the baseline, is for in-process benchmarks only:
+  ``controller.mpc.MpcSettings(solver="slsqp")`` measured 0.5-2.5 s per servo step).
+- Joint angles (start, tighter limits) within ±3600 deg and within the URDF limits; at
+  most ``MAX_DOF`` = 32 joints, 1000 obstacles, 64 target points.
+- ``robot.urdf`` of a cell read from a file is resolved against that file's directory (or
+  is absolute), else it must name a bundled robot (``bundled_robots()``); an inline cell
+  can only name a bundled robot, and no other file is ever opened for it.
 """
 
 from __future__ import annotations
@@ -21,13 +43,35 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
-from planner.transforms import Array, make_transform, parse_rotation
+from planner.transforms import MAX_ANGLE_DEG, Array, make_transform, parse_rotation
+
+MAX_REACH_M = 20.0  # every position lies within this distance of its frame's origin [m]
+MIN_SIZE_M = 1e-3  # smallest obstacle side, radius or length [m]
+MAX_SIZE_M = 10.0  # largest obstacle side, radius or length [m]
+MAX_DOF = 32
+MAX_PIXEL = 1e5  # |u|, |v| of any pixel coordinate [px]
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[FiniteFloat], Field(min_length=3, max_length=3)]
-Pixel = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2)]
+Metres = Annotated[float, Field(ge=-MAX_REACH_M, le=MAX_REACH_M)]
+Vec3 = Annotated[list[Metres], Field(min_length=3, max_length=3)]
+PixelCoord = Annotated[float, Field(ge=-MAX_PIXEL, le=MAX_PIXEL)]
+Pixel = Annotated[list[PixelCoord], Field(min_length=2, max_length=2)]
+Degrees = Annotated[float, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
+Joints = Annotated[list[Degrees], Field(min_length=1, max_length=MAX_DOF)]
+Size = Annotated[float, Field(ge=MIN_SIZE_M, le=MAX_SIZE_M)]
+Name = Annotated[str, Field(min_length=1, max_length=200)]
+
+# The MPC bounds, one set for the cell's [mpc] and for per-session overrides (service.schemas).
+MpcNp = Annotated[int, Field(ge=2, le=30)]
+MpcNc = Annotated[int, Field(ge=1, le=5)]
+MpcDt = Annotated[float, Field(ge=0.01, le=1.0)]
+MpcQ = Annotated[float, Field(ge=1e-6, le=1e9)]
+MpcW = Annotated[float, Field(ge=1e-6, le=1e12)]
+MpcFovMargin = Annotated[float, Field(ge=0.0, le=200.0)]
+MpcSolver = Literal["sqp"]  # scipy's SLSQP (the baseline, in process only) costs 0.5-2.5 s per servo step
+MpcMaxIter = Annotated[int, Field(ge=1, le=50)]
 
 BUNDLED_CELLS = ("paper-experiment", "paper-simulation")
 
@@ -37,14 +81,22 @@ class CellError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Pose(_Strict):
-    """A frame: its origin ``xyz`` [m] and orientation ``rot`` ("Rz(90) Ry(-12.5)", degrees, left to right)."""
+    """A frame: its origin ``xyz`` [m], |xyz| <= 20 m, and orientation ``rot`` ("Rz(90) Ry(-12.5)",
+    degrees, left to right, each |angle| <= 3600)."""
 
     xyz: Vec3 = [0.0, 0.0, 0.0]
-    rot: str = ""
+    rot: str = Field("", max_length=500)
+
+    @field_validator("xyz")
+    @classmethod
+    def _within_reach(cls, v: list[float]) -> list[float]:
+        if math.hypot(*v) > MAX_REACH_M:
+            raise ValueError(f"position {v} is {math.hypot(*v):.1f} m from the origin; at most {MAX_REACH_M:g} m")
+        return v
 
     @field_validator("rot")
     @classmethod
@@ -57,27 +109,29 @@ class Pose(_Strict):
 
 
 class RobotSpec(_Strict):
-    urdf: str = Field(description="URDF file: a bundled robot's file name, or a path relative to the cell file")
-    base_link: str | None = None
-    tip_link: str | None = None
+    urdf: Name = Field(
+        description="URDF file: a path relative to the cell file, or a bundled robot's file name (the only choice for an inline cell)"
+    )
+    base_link: Name | None = None
+    tip_link: Name | None = None
     velocity_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the URDF velocity limits to use")
-    lower_deg: list[FiniteFloat] | None = Field(None, description="tighter lower joint limits [deg]")
-    upper_deg: list[FiniteFloat] | None = Field(None, description="tighter upper joint limits [deg]")
+    lower_deg: Joints | None = Field(None, description="tighter lower joint limits [deg]")
+    upper_deg: Joints | None = Field(None, description="tighter upper joint limits [deg]")
 
 
 class CameraSpec(_Strict):
-    f: float = Field(gt=0.0, description="focal length [m]")
-    ku: float = Field(gt=0.0, description="pixels per metre along u")
-    kv: float = Field(gt=0.0, description="pixels per metre along v")
-    u0: FiniteFloat
-    v0: FiniteFloat
-    width: int = Field(gt=0)
-    height: int = Field(gt=0)
-    skew_deg: float = Field(90.0, gt=0.0, lt=180.0, description="skew angle beta between the pixel axes")
-    umin: FiniteFloat | None = None
-    umax: FiniteFloat | None = None
-    vmin: FiniteFloat | None = None
-    vmax: FiniteFloat | None = None
+    f: float = Field(ge=1e-4, le=1.0, description="focal length [m], 0.1 mm to 1 m")
+    ku: float = Field(ge=1e3, le=1e8, description="pixels per metre along u (1e3 to 1e8)")
+    kv: float = Field(ge=1e3, le=1e8, description="pixels per metre along v (1e3 to 1e8)")
+    u0: PixelCoord
+    v0: PixelCoord
+    width: int = Field(ge=1, le=20000, description="image width [px]")
+    height: int = Field(ge=1, le=20000, description="image height [px]")
+    skew_deg: float = Field(90.0, ge=45.0, le=135.0, description="skew angle beta between the pixel axes [deg], 45 to 135")
+    umin: PixelCoord | None = None
+    umax: PixelCoord | None = None
+    vmin: PixelCoord | None = None
+    vmax: PixelCoord | None = None
     mount: Pose = Field(description="cTe: the flange (end-effector) frame in camera coordinates")
 
     @model_validator(mode="after")
@@ -98,9 +152,13 @@ class CameraSpec(_Strict):
 
 
 class Obstacle(_Strict):
-    name: str
+    """A primitive in the robot's base frame; every size in [1 mm, 10 m], its pose within 20 m of the base."""
+
+    name: Name
     shape: Literal["box", "cylinder", "sphere", "capsule"]
-    size: list[float] = Field(description="box [lx, ly, lz]; cylinder/capsule [radius, length]; sphere [radius] (m)")
+    size: list[FiniteFloat] = Field(
+        max_length=3, description="box [lx, ly, lz]; cylinder/capsule [radius, length]; sphere [radius] (m, each 1 mm to 10 m)"
+    )
     pose: Pose = Pose()
 
     @model_validator(mode="after")
@@ -108,13 +166,15 @@ class Obstacle(_Strict):
         need = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}[self.shape]
         if len(self.size) != need:
             raise ValueError(f"obstacle {self.name!r}: a {self.shape} takes {need} size value(s), got {len(self.size)}")
-        if not all(math.isfinite(s) and s > 0 for s in self.size):
+        if not all(s > 0 for s in self.size):
             raise ValueError(f"obstacle {self.name!r}: sizes must be positive, got {self.size}")
+        if not all(MIN_SIZE_M <= s <= MAX_SIZE_M for s in self.size):
+            raise ValueError(f"obstacle {self.name!r}: sizes must lie in [{MIN_SIZE_M:g}, {MAX_SIZE_M:g}] m, got {self.size}")
         return self
 
 
 class TargetSpec(_Strict):
-    points: list[Vec3] = Field(min_length=4, max_length=64, description="feature points in the object frame [m]")
+    points: list[Vec3] = Field(min_length=4, max_length=64, description="feature points in the object frame [m], 4 to 64")
     estimate: Pose = Field(description="bTo as the controller believes it")
     actual: Pose | None = Field(None, description="bTo as it really is (simulation truth); defaults to the estimate")
 
@@ -139,17 +199,23 @@ class DesiredSpec(_Strict):
 
 
 class StartSpec(_Strict):
-    q_deg: list[FiniteFloat] = Field(description="start configuration [deg]")
+    q_deg: Joints = Field(description="start configuration [deg]")
 
 
 class MpcSpec(_Strict):
-    Np: int = Field(10, ge=2, le=50, description="prediction horizon")
-    Nc: int = Field(1, ge=1, le=10, description="control horizon")
-    dt: float = Field(0.1, gt=0.0, le=1.0, description="MPC time step [s]")
-    Q: float = Field(1.0, gt=0.0, description="image error weight (times identity)")
-    W: float = Field(10000.0, gt=0.0, description="joint velocity weight (times identity)")
-    fov_margin_px: float = Field(10.0, ge=0.0, description="keep features this far inside the image bounds")
-    converged_px: float = Field(2.0, gt=0.0, description="mean pixel error that counts as converged")
+    """MPC parameters. These bounds are the only ones: per-session overrides reuse them
+    (``MpcNp`` ... ``MpcMaxIter``), so no way in can make one step cost more than
+    Np = 30, Nc = 5, max_iter = 50 allow."""
+
+    Np: MpcNp = Field(10, description="prediction horizon (steps), 2 to 30")
+    Nc: MpcNc = Field(1, description="control horizon (steps), 1 to 5, <= Np")
+    dt: MpcDt = Field(0.1, description="MPC time step [s], 0.01 to 1")
+    Q: MpcQ = Field(1.0, description="image error weight (times identity), 1e-6 to 1e9")
+    W: MpcW = Field(10000.0, description="joint velocity weight (times identity), 1e-6 to 1e12")
+    fov_margin_px: MpcFovMargin = Field(10.0, description="keep features this far inside the image bounds [px], 0 to 200")
+    converged_px: float = Field(2.0, gt=0.0, le=100.0, description="mean pixel error that counts as converged [px], up to 100")
+    solver: MpcSolver = Field("sqp", description="sqp (Gauss-Newton SQP with DAQP), the only served solver")
+    max_iter: MpcMaxIter = Field(12, description="solver iterations per solve, 1 to 50")
 
     @model_validator(mode="after")
     def _horizons(self) -> MpcSpec:
@@ -159,16 +225,16 @@ class MpcSpec(_Strict):
 
 
 class CollisionSpec(_Strict):
-    margin: float = Field(0.01, ge=0.0, le=0.2, description="safety margin delta [m]")
+    margin: float = Field(0.01, ge=0.0, le=0.2, description="safety margin delta [m], 0 to 0.2")
     self_collision: bool = False
-    ignore_pairs: list[Annotated[list[str], Field(min_length=2, max_length=2)]] = Field(
-        default_factory=list, description="link pairs never checked against each other (self-collision)"
+    ignore_pairs: list[Annotated[list[Name], Field(min_length=2, max_length=2)]] = Field(
+        default_factory=list, max_length=1000, description="link pairs never checked against each other (self-collision)"
     )
 
 
 class Cell(_Strict):
     name: str = Field(min_length=1, max_length=100)
-    description: str = ""
+    description: str = Field("", max_length=10000)
     robot: RobotSpec
     camera: CameraSpec
     actual_camera: CameraSpec | None = Field(None, description="the real camera (simulation truth); defaults to camera")
@@ -179,6 +245,7 @@ class Cell(_Strict):
     mpc: MpcSpec = MpcSpec()
     collision: CollisionSpec = CollisionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
+    _base_dir: Path | None = PrivateAttr(None)  # the cell file's directory; None for an inline cell
 
     @model_validator(mode="after")
     def _features_match(self) -> Cell:
@@ -188,18 +255,27 @@ class Cell(_Strict):
             )
         names = [o.name for o in self.obstacles]
         if len(set(names)) != len(names):
-            raise ValueError("obstacle names must be unique")
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise ValueError(f"obstacles: names must be unique, {dup} repeat")
         return self
 
     def urdf_path(self) -> Path:
-        """The robot's URDF: relative to the cell file if it is there, else a bundled robot."""
-        p = Path(self.robot.urdf)
-        if p.is_absolute():
-            return p
-        if self.source and (Path(self.source).parent / p).is_file():
-            return Path(self.source).parent / p
-        bundled = Path(str(resources.files("planner.robots").joinpath(self.robot.urdf)))
-        return bundled
+        """The robot's URDF. A cell read from a file: the path relative to that file's
+        directory (or absolute) if it names a file there, else a bundled robot of that
+        name. An inline cell: a bundled robot only (``CellError`` otherwise), so a client
+        can never make the service open a file of its choosing."""
+        name = self.robot.urdf
+        bundled = bundled_robots()
+        if self._base_dir is not None:
+            local = self._base_dir / name
+            if name not in bundled or local.is_file():
+                return local
+        if name not in bundled:
+            raise CellError(
+                f"{self.source or '<inline cell>'}: robot.urdf: {name!r} is not a bundled robot file ({', '.join(bundled)}); "
+                "a cell not read from a file can only name one of those"
+            )
+        return Path(str(resources.files("planner.robots").joinpath(name)))
 
     def content_hash(self) -> str:
         """SHA-256 of what determines collision geometry and limits: robot file, limits, obstacles, margin."""
@@ -217,7 +293,7 @@ class Cell(_Strict):
         h = hashlib.sha256(json.dumps(payload, sort_keys=True).encode())
         try:
             h.update(self.urdf_path().read_bytes())
-        except OSError:
+        except (OSError, CellError):
             pass
         return h.hexdigest()
 
@@ -237,8 +313,18 @@ def _format_validation(err: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
-    """Validate a cell given as a mapping; errors name ``source``, the field and the problem."""
+def bundled_robots() -> tuple[str, ...]:
+    """File names of the bundled robots (``planner/robots/*.urdf``)."""
+    root = resources.files("planner.robots")
+    return tuple(sorted(p.name for p in root.iterdir() if p.name.endswith(".urdf")))
+
+
+def parse_cell(data: dict[str, Any], source: str = "<inline cell>", base_dir: str | Path | None = None) -> Cell:
+    """Validate a cell given as a mapping; errors name ``source``, the field and the problem.
+
+    ``base_dir`` is the directory of the cell file the data came from: ``robot.urdf`` may
+    then name a file there. Without it (an inline cell) only bundled robots are allowed,
+    checked by name before any file is opened, and no error shows a server path."""
     if not isinstance(data, dict):
         raise CellError(f"{source}: a cell must be a table/object, got {type(data).__name__}")
     try:
@@ -247,6 +333,7 @@ def parse_cell(data: dict[str, Any], source: str = "<inline cell>") -> Cell:
         raise CellError(f"{source}: invalid cell\n{_format_validation(err)}") from None
     except ValueError as err:  # e.g. rotation strings, raised outside pydantic's wrapping
         raise CellError(f"{source}: invalid cell: {err}") from None
+    cell._base_dir = None if base_dir is None else Path(base_dir)
     _check_robot(cell, source)
     return cell
 
@@ -256,12 +343,15 @@ def _check_robot(cell: Cell, source: str) -> None:
     from planner.urdf import UrdfError
 
     path = cell.urdf_path()
+    inline = cell._base_dir is None
     if not path.is_file():
-        raise CellError(f"{source}: robot.urdf: file {cell.robot.urdf!r} not found (looked at {path})")
+        where = "" if inline else f" (looked at {path})"
+        raise CellError(f"{source}: robot.urdf: file {cell.robot.urdf!r} not found{where}")
     try:
         robot = Robot.from_urdf(path, cell.robot.base_link, cell.robot.tip_link)
     except UrdfError as err:
-        raise CellError(f"{source}: robot.urdf: {err}") from None
+        msg = str(err).replace(str(path), cell.robot.urdf) if inline else str(err)
+        raise CellError(f"{source}: robot.urdf: {msg}") from None
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
@@ -300,4 +390,4 @@ def load_cell(name_or_path: str | Path) -> Cell:
         raise CellError(f"{path}: not valid TOML: {err}") from None
     except (OSError, UnicodeDecodeError) as err:
         raise CellError(f"{path}: cannot read: {err}") from None
-    return parse_cell(data, str(path))
+    return parse_cell(data, str(path), base_dir=path.parent)

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 _ROT_TOKEN = re.compile(r"\s*R([xyz])\(\s*([-+0-9.eE]+)\s*\)\s*")
+MAX_ANGLE_DEG = 3600.0  # |angle| of one elementary rotation; beyond it a typo, not a pose
 
 
 def rot_x(a: float) -> Array:
@@ -39,7 +40,9 @@ _AXIS_ROT = {"x": rot_x, "y": rot_y, "z": rot_z}
 def parse_rotation(text: str) -> Array:
     """Rotation matrix of ``"Rz(90) Ry(-12.5)"`` (degrees, composed left to right).
 
-    Raises ValueError naming the part that does not parse.
+    Each angle must be a finite number with |angle| <= ``MAX_ANGLE_DEG`` (``Rz(1e400)``
+    would give a NaN matrix, and an obstacle posed by it would silently vanish from FCL).
+    Raises ValueError naming the part that does not parse or is out of range.
     """
     R = np.eye(3)
     pos = 0
@@ -50,8 +53,16 @@ def parse_rotation(text: str) -> Array:
             raise ValueError(
                 f"cannot read rotation {text!r} at {text[pos:]!r}: expected terms like Rz(90) Ry(-12.5) (degrees)"
             )
-        R = R @ _AXIS_ROT[m.group(1)](np.radians(float(m.group(2))))
+        try:
+            angle = float(m.group(2))
+        except ValueError:
+            raise ValueError(f"cannot read rotation {text!r}: {m.group(2)!r} is not a number (degrees)") from None
+        if not abs(angle) <= MAX_ANGLE_DEG:
+            raise ValueError(f"rotation {text!r}: angle {m.group(2)} deg is not a finite number within ±{MAX_ANGLE_DEG:g} deg")
+        R = R @ _AXIS_ROT[m.group(1)](np.radians(angle))
         pos = m.end()
+    if not np.all(np.isfinite(R)):
+        raise ValueError(f"rotation {text!r} is not finite")
     return R
 
 

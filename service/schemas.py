@@ -12,6 +12,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from planner.cell import MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcW
+
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 MAX_DOF = 32
@@ -26,15 +28,18 @@ class _Strict(BaseModel):
 
 
 class MpcOverrides(_Strict):
-    """Overrides of the cell's ``[mpc]`` parameters for this session (bounded so one solve stays cheap)."""
+    """Overrides of the cell's ``[mpc]`` parameters for this session, within the same bounds
+    as a cell's (``planner.cell.MpcSpec``), so one solve stays cheap."""
 
-    Np: int | None = Field(None, ge=2, le=30, description="prediction horizon (steps)")
-    Nc: int | None = Field(None, ge=1, le=5, description="control horizon (steps), <= Np")
-    Q: Finite | None = Field(None, gt=0.0, le=1e9, description="image error weight")
-    W: Finite | None = Field(None, gt=0.0, le=1e12, description="joint velocity weight")
-    fov_margin_px: Finite | None = Field(None, ge=0.0, le=200.0, description="keep features this far inside the image [px]")
-    solver: Literal["sqp", "slsqp"] | None = Field(None, description="MPC solver")
-    max_iter: int | None = Field(None, ge=1, le=50, description="SQP iterations per solve")
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+
+    Np: MpcNp | None = Field(None, description="prediction horizon (steps), 2 to 30")
+    Nc: MpcNc | None = Field(None, description="control horizon (steps), 1 to 5, <= Np")
+    Q: MpcQ | None = Field(None, description="image error weight, 1e-6 to 1e9")
+    W: MpcW | None = Field(None, description="joint velocity weight, 1e-6 to 1e12")
+    fov_margin_px: MpcFovMargin | None = Field(None, description="keep features this far inside the image [px], 0 to 200")
+    solver: MpcSolver | None = Field(None, description="MPC solver: sqp (the only one served; SLSQP steps cost 0.5-2.5 s)")
+    max_iter: MpcMaxIter | None = Field(None, description="solver iterations per solve, 1 to 50")
 
     def overrides(self) -> dict[str, Any]:
         return {k: v for k, v in self.model_dump().items() if v is not None}

@@ -80,7 +80,7 @@ def _mutate(tmp_path: Path, old: str, new: str) -> Path:
 @pytest.mark.parametrize(
     "old, new, field, needle",
     [
-        ("f = 0.0048", "f = -0.0048", "camera.f", "greater than 0"),
+        ("f = 0.0048", "f = -0.0048", "camera.f", "greater than or equal to 0.0001"),
         ("f = 0.0048", 'f = "big"', "camera.f", "valid number"),
         ("f = 0.0048\n", "", "camera.f", "Field required"),
         ("skew_deg = 90\numin", "skew_deg = 90\nfocal = 3\numin", "camera.focal", "unknown field"),

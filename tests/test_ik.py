@@ -54,7 +54,7 @@ def _cell_with_desired(desired: dict, name: str) -> Cell:
     data["desired"] = desired
     data["name"] = name
     data["robot"]["urdf"] = str(load_cell("paper-experiment").urdf_path())
-    return parse_cell(data, f"<{name}>")
+    return parse_cell(data, f"<{name}>", base_dir=path.parent)
 
 
 # ----------------------------------------------------------------- pose error
