@@ -7,6 +7,12 @@ File format: an uncompressed ``.npz`` (so it loads in milliseconds) with the arr
 with the format version, the code version, the cell's name and hashes, the build
 parameters, counts and timings, and a SHA-256 over the arrays. ``Roadmap.load`` checks all
 of it and raises ``RoadmapError`` naming the file and the problem.
+
+Before any member is decompressed or allocated, ``Roadmap.load`` reads the zip directory and
+each member's ``.npy`` header (a few hundred bytes): members must be stored uncompressed (so
+what is loaded is at most what is on disk: no zip bomb), each member's size must equal what
+its header declares (shape × item size), the shapes must agree ((V, dof), (E, 2), (B, dof),
+(B,), dof <= 32), ``meta`` must be under 1 MiB and the whole file under ``MAX_FILE_BYTES``.
 """
 
 from __future__ import annotations
@@ -31,6 +37,9 @@ from planner.transforms import Array
 FORMAT = "servoplan-roadmap"
 FORMAT_VERSION = 1
 ARRAYS = ("milestones", "clearance", "edges", "boxes_lo", "boxes_hi", "box_edge")
+MAX_META_BYTES = 1 << 20
+MAX_FILE_BYTES = 8 << 30  # generous: a 100k-milestone roadmap is about 0.2 GiB
+MAX_DOF = 32
 
 
 class RoadmapError(ValueError):
@@ -103,6 +112,7 @@ class Roadmap:
         path = Path(path)
         if not path.is_file():
             raise RoadmapError(f"{path}: roadmap file not found")
+        _check_members(path)
         try:
             with np.load(path, allow_pickle=False) as npz:
                 names = set(npz.files)
@@ -187,6 +197,56 @@ class Roadmap:
             "build_seconds": m.get("build_seconds"),
             "created": m.get("created"),
         }
+
+
+def _check_members(path: Path) -> None:
+    """The zip-level checks of the module docstring; reads only the directory and the .npy headers."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+            if len(infos) > len(ARRAYS) + 1:
+                raise RoadmapError(f"{path}: not a servoplan roadmap ({len(infos)} members, expected {len(ARRAYS) + 1})")
+            shapes: dict[str, tuple[int, ...]] = {}
+            total = 0
+            for info in infos:
+                name = info.filename.removesuffix(".npy")
+                if name not in ("meta", *ARRAYS):
+                    raise RoadmapError(f"{path}: not a servoplan roadmap (unexpected member {info.filename!r})")
+                if info.compress_type != zipfile.ZIP_STORED:
+                    raise RoadmapError(
+                        f"{path}: member {name!r} is compressed; roadmaps are stored uncompressed (Roadmap.save) and a compressed "
+                        "member is not expanded (it could be a zip bomb): rebuild the roadmap"
+                    )
+                total += info.file_size
+                if total > MAX_FILE_BYTES:
+                    raise RoadmapError(f"{path}: members larger than {MAX_FILE_BYTES >> 30} GiB in all")
+                with zf.open(info) as fh:
+                    version = np.lib.format.read_magic(fh)
+                    if version == (1, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_1_0(fh, max_header_size=10000)
+                    elif version == (2, 0):
+                        shape, _, dtype = np.lib.format.read_array_header_2_0(fh, max_header_size=10000)
+                    else:
+                        raise RoadmapError(f"{path}: member {name!r} has .npy version {version}")
+                    header = fh.tell()
+                declared = header + int(np.prod(shape, dtype=object)) * dtype.itemsize
+                if declared != info.file_size:
+                    raise RoadmapError(f"{path}: member {name!r} declares shape {shape} ({declared} bytes) but holds {info.file_size} bytes")
+                shapes[name] = tuple(int(x) for x in shape)
+        if "meta" in shapes and shapes["meta"] and shapes["meta"][0] > MAX_META_BYTES:
+            raise RoadmapError(f"{path}: meta is {shapes['meta'][0]} bytes, at most {MAX_META_BYTES}")
+    except RoadmapError:
+        raise
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, TypeError, KeyError) as exc:
+        raise RoadmapError(f"{path}: unreadable or truncated roadmap file ({type(exc).__name__}: {exc})") from None
+    if all(n in shapes for n in ARRAYS):
+        m, c, e, lo, hi, be = (shapes[n] for n in ARRAYS)
+        ok = (
+            len(m) == 2 and m[1] <= MAX_DOF and c == m and len(e) == 2 and e[1] == 2
+            and len(lo) == 2 and lo == hi and lo[1] == m[1] and be == (lo[0],)
+        )
+        if not ok:
+            raise RoadmapError(f"{path}: inconsistent roadmap: array shapes {dict(zip(ARRAYS, (m, c, e, lo, hi, be)))}")
 
 
 def _checksum(arrays: dict[str, Array]) -> str:

@@ -1,6 +1,8 @@
 """The roadmaps the service serves: every ``*.npz`` in the roadmap directory, loaded and
 verified at start-up (``Roadmap.load`` checks format, checksum and consistency). A file
-that fails is logged and skipped, never served. The id of a roadmap is its file stem."""
+that fails is logged (with its path) and skipped, never served; the skip reasons that
+``GET /v1/roadmaps`` shows name the file only, never a server path. The id of a roadmap is
+its file stem."""
 
 from __future__ import annotations
 
@@ -48,21 +50,29 @@ class RoadmapRegistry:
     def load_dir(self, directory: Path) -> None:
         if not directory.is_dir():
             log_event("roadmaps.missing_dir", level="warning", directory=str(directory))
-            self.skipped.append({"file": str(directory), "reason": "roadmap directory does not exist"})
+            self.skipped.append({"file": directory.name, "reason": "roadmap directory does not exist"})
             return
         for path in sorted(directory.glob("*.npz")):
             try:
                 rm = Roadmap.load(path)
             except RoadmapError as exc:
-                self.skipped.append({"file": path.name, "reason": str(exc)})
-                log_event("roadmap.skipped", level="warning", file=str(path), reason=str(exc))
+                self._skip(path, str(exc))
                 continue
             except Exception as exc:  # noqa: BLE001 - a file must never take the service down
-                self.skipped.append({"file": path.name, "reason": f"{type(exc).__name__}: {exc}"})
-                log_event("roadmap.skipped", level="warning", file=str(path), reason=f"{type(exc).__name__}: {exc}")
+                self._skip(path, f"{type(exc).__name__}: {exc}")
                 continue
             self.items[path.stem] = LoadedRoadmap(path.stem, path, rm)
             log_event("roadmap.loaded", id=path.stem, cell=rm.meta.get("cell"), milestones=int(len(rm.milestones)), boxes=int(len(rm.boxes_lo)))
+
+    def _skip(self, path: Path, reason: str) -> None:
+        log_event("roadmap.skipped", level="warning", file=str(path), reason=reason)
+        public = reason
+        for full in {str(path.resolve()), str(path)}:
+            public = public.replace(full, path.name)
+        for full in {str(path.parent.resolve()), str(path.parent)}:
+            if full not in (".", ""):
+                public = public.replace(full, "<roadmap directory>")
+        self.skipped.append({"file": path.name, "reason": public})
 
     def get(self, rid: str) -> LoadedRoadmap | None:
         return self.items.get(rid)
