@@ -124,6 +124,75 @@ def test_not_a_roadmap(tmp_path: Path) -> None:
         Roadmap.load(tmp_path / "missing.npz")
 
 
+def _npy_header(shape: tuple[int, ...], dtype: str = "<f8") -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(buf, {"descr": dtype, "fortran_order": False, "shape": shape})
+    return buf.getvalue()
+
+
+def test_zip_bomb_is_refused_before_decompressing(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    """Issue 10: a small .npz whose deflated members expand to hundreds of MiB was fully
+    decompressed (890 MiB peak) before it failed. Now the zip directory is read first and a
+    compressed member is never expanded: the error comes with no allocation to speak of."""
+    import tracemalloc
+
+    _, path = small_roadmap
+    bomb = tmp_path / "bomb.npz"
+    rows = (128 << 20) // 48  # 128 MiB per box array
+    chunk = bytes(1 << 20)
+    with zipfile.ZipFile(path) as zin, zipfile.ZipFile(bomb, "w") as zout:
+        for item in zin.infolist():
+            if item.filename in ("boxes_lo.npy", "boxes_hi.npy", "box_edge.npy"):
+                shape, dtype = ((rows, 6), "<f8") if item.filename != "box_edge.npy" else ((rows,), "<i8")
+                info = zipfile.ZipInfo(item.filename)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with zout.open(info, "w", force_zip64=True) as fh:
+                    fh.write(_npy_header(shape, dtype))
+                    left = rows * (48 if item.filename != "box_edge.npy" else 8)
+                    while left > 0:
+                        fh.write(chunk[: min(left, len(chunk))])
+                        left -= len(chunk)
+            else:
+                zout.writestr(item, zin.read(item.filename))
+    with zipfile.ZipFile(bomb) as z:
+        assert sum(i.file_size for i in z.infolist()) > 256 << 20 and bomb.stat().st_size < 2 << 20
+        assert {i.compress_type for i in z.infolist() if i.filename == "boxes_lo.npy"} == {zipfile.ZIP_DEFLATED}
+    tracemalloc.start()
+    try:
+        with pytest.raises(RoadmapError, match="bomb.npz: member 'boxes_lo' is compressed"):
+            Roadmap.load(bomb)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert peak < 8 << 20, f"{peak / 2**20:.1f} MiB allocated while refusing the bomb"
+
+
+def test_npy_header_must_match_the_member_size(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    """A stored member whose .npy header declares 10^9 rows would make numpy allocate 48 GB."""
+    _, path = small_roadmap
+    bad = tmp_path / "liar.npz"
+    with zipfile.ZipFile(path) as zin, zipfile.ZipFile(bad, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "milestones.npy":
+                old = _npy_header(tuple(np.load(path)["milestones"].shape))
+                data = _npy_header((10**9, 6)) + data[len(old):]
+            zout.writestr(item, data)
+    with pytest.raises(RoadmapError, match="liar.npz: member 'milestones' declares shape"):
+        Roadmap.load(bad)
+
+
+def test_compressed_roadmaps_are_refused_with_advice(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
+    _, path = small_roadmap
+    out = tmp_path / "squeezed.npz"
+    with np.load(path) as npz:
+        np.savez_compressed(out, **{n: npz[n] for n in npz.files})
+    with pytest.raises(RoadmapError, match="compressed.*rebuild"):
+        Roadmap.load(out)
+
+
 def test_mismatched_cell(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
     _, path = small_roadmap
     with pytest.raises(RoadmapError, match="another robot"):
