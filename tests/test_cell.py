@@ -96,6 +96,21 @@ def _mutate(tmp_path: Path, old: str, new: str) -> Path:
         ('camera_pose = { xyz = [0.0, 0.0, 0.25], rot = "Rx(180)" }', "", "desired", "exactly one"),
         ("[-0.078,  0.000, 0.020],", "[-0.078, 0.000],", "target.points.0", "at least 3"),
         ("estimate = {", "estimated = {", "target.estimated", "unknown field"),
+        # issue 10: every number finite and in range, strict types
+        ('rot = "Rz(60)"', 'rot = "Rz(1e400)"', "obstacles.0.pose.rot", "finite number within ±3600 deg"),
+        ("size = [0.255, 0.175, 0.025]", "size = [1e300, 0.175, 0.025]", "obstacles.0", "[0.001, 10] m"),
+        ("size = [0.255, 0.175, 0.025]", "size = [0.255, nan, 0.025]", "obstacles.0.size.1", "finite number"),
+        ("xyz = [-0.030, 0.570, 0.185]", "xyz = [15.0, 15.0, 0.185]", "obstacles.0.pose.xyz", "at most 20 m"),
+        ("Np = 10", "Np = 31", "mpc.Np", "less than or equal to 30"),
+        ("Np = 10", 'Np = "10"', "mpc.Np", "valid integer"),
+        ("dt = 0.1", "dt = 1e-300", "mpc.dt", "greater than or equal to 0.01"),
+        ("Q = 1.0", "Q = inf", "mpc.Q", "finite number"),
+        ("fov_margin_px = 10.0", "fov_margin_px = nan", "mpc.fov_margin_px", "finite number"),
+        ("u0 = 512", "u0 = 1e300", "camera.u0", "less than or equal"),
+        ("ku = 215053.76344086\nkv", "ku = 1e-300\nkv", "camera.ku", "greater than or equal"),
+        ("skew_deg = 90\numin", "skew_deg = 1e-9\numin", "camera.skew_deg", "greater than or equal to 45"),
+        ("width = 1024", "width = 1e9", "camera.width", "valid integer"),
+        ("margin = 0.01", 'margin = "0.01"', "collision.margin", "valid number"),
     ],
 )
 def test_malformed_cell_names_file_and_field(tmp_path: Path, old: str, new: str, field: str, needle: str) -> None:

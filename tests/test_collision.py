@@ -207,3 +207,100 @@ def test_world_matches_exhaustive_fcl(experiment_world: CollisionWorld, rng: np.
             for o, ob in enumerate(w._obstacle_objs):
                 d = fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())
                 assert lb[s, o] <= max(d, 0.0) + 1e-9
+
+
+def _round_world(experiment_cell, rng: np.random.Generator) -> CollisionWorld:
+    """The paper robot among random spheres, capsules and cylinders (distances in closed form
+    or, for cylinders, FCL when apart) near its workspace."""
+    from scipy.spatial.transform import Rotation
+
+    obstacles = []
+    for i in range(12):
+        kind = ("sphere", "capsule", "cylinder")[i % 3]
+        size = (rng.uniform(0.02, 0.2),) if kind == "sphere" else (rng.uniform(0.02, 0.15), rng.uniform(0.05, 0.5))
+        T = make_transform(Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(), rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2]))
+        obstacles.append(Shape(kind, size, T, f"{kind}_{i}"))
+    return CollisionWorld(Robot.from_cell(experiment_cell), obstacles)
+
+
+def _point_segment(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    t = np.clip(((P - a) @ d) / max(float(d @ d), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(P - (a + t[:, None] * d), axis=1)
+
+
+def test_round_obstacles_match_an_independent_truth(experiment_cell, rng: np.random.Generator) -> None:
+    """Sphere and capsule obstacles are computed in closed form (FCL's penetration solver spins on
+    nested curved shapes). Independent truth: the robot shape's core segment sampled at 4001
+    points, each point's exact distance to the obstacle's core, minus both radii; the sampled
+    minimum is above the truth by at most half the spacing. Where FCL's collision test says a
+    pair touches, the distance is <= 0; where apart, FCL's own distance is at most 0.5 mm off."""
+    import fcl
+
+    from planner.collision import _core
+
+    w = _round_world(experiment_cell, rng)
+    req, creq = fcl.DistanceRequest(enable_signed_distance=True), fcl.CollisionRequest()
+    robot = w.robot
+    t = np.linspace(0.0, 1.0, 4001)[:, None]
+    n_apart = n_touch = 0
+    for q in rng.uniform(robot.lower, robot.upper, size=(60, robot.dof)):
+        poses = w.shape_poses(q)
+        for s, bs in enumerate(w.shapes):
+            w._pose_one(s, poses[s])
+            a, b, r = _core(bs.shape, poses[s])
+            P = a + t * (b - a)
+            for o, ob in enumerate(w._obstacle_objs):
+                got = w._pair_distance(s, o, poses[s])
+                touch = fcl.collide(w._objs[s], ob, creq, fcl.CollisionResult())
+                if touch:
+                    n_touch += 1
+                    assert got <= 1e-6, (bs.link, w.obstacles[o].name, got)
+                if w.obstacles[o].kind == "cylinder":
+                    continue
+                oa, ob_, orad = w._ob_core[o]
+                sampled = float(_point_segment(P, oa, ob_).min()) - r - orad
+                if sampled > 0:
+                    spacing = float(np.linalg.norm(b - a)) / 4000
+                    assert sampled - spacing / 2 - 1e-12 <= got <= sampled + 1e-12, (bs.link, w.obstacles[o].name, got, sampled)
+                if not touch:
+                    n_apart += 1
+                    assert abs(got - fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())) < 5e-4
+    assert n_apart > 500 and n_touch > 5, (n_apart, n_touch)
+
+
+def test_round_penetration_depth_is_exact_for_spheres(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<sphere radius="0.1"/>', x=0.5)
+    for x, expected in ((0.5, -0.4), (0.6, -0.3), (1.0, 0.1), (0.5 + 0.35, -0.05)):
+        w = CollisionWorld(robot, [Shape("sphere", (0.3,), make_transform(None, [x, 0.0, 0.0]), "ball")])
+        assert w.distance(np.zeros(1)) == pytest.approx(expected, abs=1e-12)
+
+
+NESTED = """
+import numpy as np
+from planner.collision import CollisionWorld
+from planner.robot import Robot
+from planner.cell import load_cell
+from planner.shapes import Shape
+from planner.transforms import make_transform
+cell = load_cell("paper-experiment")
+robot = Robot.from_cell(cell)
+rng = np.random.default_rng(0)
+for kind, size in (("sphere", (1.0,)), ("capsule", (0.5, 0.5)), ("capsule", (10.0, 10.0)), ("cylinder", (1.07, 2.42)), ("cylinder", (10.0, 10.0)), ("sphere", (10.0,))):
+    w = CollisionWorld(robot, [Shape(kind, size, np.eye(4), "nest")])
+    for q in [cell.q0, np.zeros(robot.dof), *rng.uniform(robot.lower, robot.upper, (20, robot.dof))]:
+        assert w.distance(q) < 0 and w.collides(q)
+print("ok")
+"""
+
+
+def test_nested_curved_obstacles_do_not_spin() -> None:
+    """FCL's signed distance ran for seconds to forever for a robot capsule coaxial with a capsule
+    obstacle, or inside a sphere or cylinder centred on the base: the world answers (checked in
+    a subprocess with a generous timeout, so a regression fails instead of hanging the suite)."""
+    import os
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", NESTED], capture_output=True, text=True, timeout=300, env={**os.environ})
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
