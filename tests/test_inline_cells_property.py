@@ -24,7 +24,7 @@ import httpx
 import numpy as np
 import pytest
 import uvicorn
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from clients.local_service import free_port
@@ -70,22 +70,31 @@ size_value = st.one_of(st.floats(1e-3, 10.0), st.floats(allow_nan=True, allow_in
 coord = st.one_of(st.floats(-1.5, 1.5), st.floats(-30.0, 30.0), st.sampled_from([float("inf"), float("nan"), 1e300]))
 
 
+benign_rotation = st.builds(lambda a, b: f"Rz({a!r}) Rx({b!r})", st.floats(-360, 360), st.floats(-360, 360))
+
+
 @st.composite
-def obstacle(draw: st.DrawFn, i: int) -> dict[str, Any]:
-    kind = draw(st.sampled_from(["box", "sphere", "cylinder", "capsule", "torus"]))
+def obstacle(draw: st.DrawFn, i: int, hostile: bool) -> dict[str, Any]:
+    kinds = ["box", "sphere", "cylinder", "capsule"] + (["torus"] if hostile else [])
+    kind = draw(st.sampled_from(kinds))
     n = {"box": 3, "sphere": 1, "cylinder": 2, "capsule": 2}.get(kind, 2)
-    n = draw(st.sampled_from([n, n, n, n, max(1, n - 1), n + 1]))
+    if hostile:
+        n = draw(st.sampled_from([n, n, n, n, max(1, n - 1), n + 1]))
+    size = size_value if hostile else st.floats(1e-3, 1.0)
+    xyz = coord if hostile else st.floats(-1.5, 1.5)
     return {
         "name": f"extra_{i}",
         "shape": kind,
-        "size": draw(st.lists(size_value, min_size=n, max_size=n)),
-        "pose": {"xyz": draw(st.lists(coord, min_size=3, max_size=3)), "rot": draw(st.one_of(st.just(""), rotation))},
+        "size": draw(st.lists(size, min_size=n, max_size=n)),
+        "pose": {"xyz": draw(st.lists(xyz, min_size=3, max_size=3)), "rot": draw(st.one_of(st.just(""), rotation if hostile else benign_rotation))},
     }
 
 
 @st.composite
 def hostile_cell(draw: st.DrawFn) -> tuple[dict[str, Any], list[str]]:
-    """A perturbed cell and the dotted paths it touched."""
+    """A perturbed cell and the dotted paths it touched: half the time hostile (values
+    anywhere), half benign (small changes, in-range obstacles), so both outcomes are common."""
+    hostile = draw(st.booleans())
     data = copy.deepcopy(BASE)
     touched: list[str] = []
     for _ in range(draw(st.integers(0, 3))):
@@ -93,18 +102,22 @@ def hostile_cell(draw: st.DrawFn) -> tuple[dict[str, Any], list[str]]:
         node, orig = data, BASE
         for k in path[:-1]:
             node, orig = node[k], orig[k]
-        node[path[-1]] = draw(st.one_of(hostile_number, scaled(float(orig[path[-1]]))))
+        x = float(orig[path[-1]])
+        if hostile:
+            node[path[-1]] = draw(st.one_of(hostile_number, scaled(x)))
+        elif isinstance(orig[path[-1]], float):
+            node[path[-1]] = x * draw(st.floats(0.98, 1.02))
         touched.append(".".join(map(str, path)))
     if draw(st.booleans()):
         path = draw(st.sampled_from(ROTATIONS))
         node = data
         for k in path[:-1]:
             node = node[k]
-        node[path[-1]] = draw(rotation)
+        node[path[-1]] = draw(rotation if hostile else st.sampled_from(["", "Rz(0.5)", "Rx(-0.25) Ry(0.1)"]))
         touched.append(".".join(map(str, path)))
     for _ in range(draw(st.integers(0, 3))):
         i = len(data["obstacles"])
-        data["obstacles"].append(draw(obstacle(i)))
+        data["obstacles"].append(draw(obstacle(i, hostile)))
         touched.append(f"obstacles.{i}")
     return data, touched
 
@@ -157,10 +170,11 @@ def test_inline_cells_are_refused_with_a_field_or_served_safely(served: tuple[st
     raw = json.dumps({"cell": data})
     r = httpx.post(url + "/v1/sessions", content=raw.encode(), headers={"Content-Type": "application/json"}, timeout=120)
     assert r.status_code in (201, 422), (r.status_code, r.text, touched)
+    event(f"HTTP {r.status_code}")
     if r.status_code == 422:
         msg = r.json()["message"]
-        named = [t for t in touched if any(".".join(t.split(".")[:k]) in msg for k in range(1, len(t.split(".")) + 1))]
-        assert named, (msg, touched)
+        prefixes = {".".join(t.split(".")[:k]) for t in touched for k in range(1, len(t.split(".")) + 1)}
+        assert any(f"{p}:" in msg or f"{p}." in msg for p in prefixes), (msg, touched)
         return
     sid = r.json()["id"]
     try:
