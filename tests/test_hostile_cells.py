@@ -333,7 +333,7 @@ def test_cell_files_still_find_a_robot_next_to_them(tmp_path: Path) -> None:
     (tmp_path / "cell.toml").write_text(text)
     cell = load_cell(tmp_path / "cell.toml")
     assert cell.urdf_path() == tmp_path / "arm.urdf"
-    with pytest.raises(CellError, match="not a bundled robot file"):
+    with pytest.raises(CellError, match="not a bundled or served robot file"):
         parse_cell({**tomllib.loads(text)}, "inline")
 
 

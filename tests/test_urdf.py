@@ -180,11 +180,11 @@ def test_cell_values_of_a_prismatic_joint_are_millimetres(tmp_path: Path) -> Non
     data = tomllib.loads(cell_file.read_text())
     data["robot"].update(tip_link="panda_leftfinger", held={}, upper_deg=[166, 101, 166, -4, 166, 215, 166, 35])
     data["start"]["q_deg"] = [*data["start"]["q_deg"], 30.0]
-    cell = parse_cell(data, str(cell_file))
+    cell = parse_cell(data, str(cell_file), base_dir=cell_file.parent)
     robot = Robot.from_cell(cell)
     np.testing.assert_allclose(cell.q0[-1], 0.030)
     np.testing.assert_allclose(cell.q0[0], np.radians(data["start"]["q_deg"][0]))
     np.testing.assert_allclose([robot.lower[-1], robot.upper[-1]], [0.0, 0.035])
     data["start"]["q_deg"][-1] = 36.0  # beyond the 35 mm upper limit
     with pytest.raises(CellError, match=r"start.q_deg: joint\(s\) \[8\] outside"):
-        parse_cell(data, str(cell_file))
+        parse_cell(data, str(cell_file), base_dir=cell_file.parent)
