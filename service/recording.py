@@ -91,6 +91,40 @@ def blueprint(dof: int) -> rrb.Blueprint:
     )
 
 
+def release_streams() -> None:
+    """Drop the native side of every rerun stream no Python object holds any more."""
+    from rerun import bindings
+
+    bindings.flush_and_cleanup_orphaned_recordings()
+
+
+def save_with_blueprint(rec: rr.RecordingStream, path: Path, bp: rrb.Blueprint) -> None:
+    """``rec.save(path, default_blueprint=bp)`` without leaking the blueprint stream.
+
+    rerun's ``save`` builds the blueprint in a stream of its own whose memory sink refers
+    back to that stream, so the stream is never orphaned and its two threads live as long
+    as the process. The same steps here, with the blueprint stream disconnected once its
+    messages are in the file (rerun-sdk 0.41, pinned; on an API change this falls back to
+    the plain ``save``, and the thread-bound test says so)."""
+    from rerun import bindings
+    from rerun.recording_stream import RecordingStream
+
+    try:
+        native = bindings.new_blueprint(application_id=APP_ID, make_default=False, make_thread_default=False, default_enabled=True)
+        stream = RecordingStream._from_native(native)
+        stream.set_time("blueprint", sequence=0)
+        bp.to_blueprint()._log_to_stream(stream)
+        memory = stream.memory_recording()
+    except (AttributeError, TypeError):  # pragma: no cover - another rerun version
+        rec.save(str(path), default_blueprint=bp)
+        return
+    try:
+        bindings.save(path=str(path), default_blueprint=memory.storage, recording=rec.to_native(), write_footer=True)
+    finally:
+        stream.disconnect()
+        del memory, stream, native
+
+
 class SessionRecorder:
     def __init__(self, path: Path, task: ServoTask, session_id: str, flush_every_s: float = 0.5) -> None:
         self.path = Path(path)
@@ -103,7 +137,7 @@ class SessionRecorder:
         self._last_seen: Array = np.full((task.n_points, 2), np.nan)
         self._limits_pending = True
         self.rec = rr.RecordingStream(APP_ID, recording_id=session_id)
-        self.rec.save(str(self.path), default_blueprint=blueprint(task.robot.dof))
+        save_with_blueprint(self.rec, self.path, blueprint(task.robot.dof))
         self._log_static()
         self.rec.flush()
         self.closed = False
@@ -204,10 +238,21 @@ class SessionRecorder:
             self.rec.flush()
 
     def close(self) -> None:
-        if not self.closed:
-            self.rec.flush()
-            self.rec.disconnect()
-            self.closed = True
+        """Finish the file (footer) and release the stream's native threads and buffers.
+
+        rerun keeps every Python-created ``RecordingStream`` alive on its side (its batcher
+        and writer threads keep running after ``disconnect()``) until it is dropped there:
+        ``flush_and_cleanup_orphaned_recordings`` drops every stream no Python object refers
+        to any more, this one and the blueprint stream ``save()`` made. Without it each
+        recorded session left 4 OS threads and ~2 MB behind for the life of the process."""
+        if self.closed:
+            return
+        self.closed = True
+        rec, self.rec = self.rec, None
+        rec.flush()
+        rec.disconnect()
+        del rec
+        release_streams()
 
 
 def snapshot(path: Path, out: Path) -> Path:
