@@ -177,9 +177,14 @@ def serve(
     from service import logs
     from service.app import create_app
 
+    from service.server import config
+
     logs.configure(log_level)
     app_ = create_app(settings)
-    uvicorn.run(app_, host=settings.host, port=settings.port, log_level=log_level, access_log=False, timeout_graceful_shutdown=10)
+    server = uvicorn.Server(config(app_, settings, log_level=log_level))
+    server.run()
+    if not server.started:
+        raise typer.Exit(3)  # as uvicorn.run: the app did not start (see the log)
 
 
 @app.command()

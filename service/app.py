@@ -5,14 +5,16 @@ Routes (DESIGN.md): ``GET /healthz``, ``GET /metrics``, ``GET /v1/roadmaps``,
 /v1/sessions/{id}``, ``GET /v1/sessions/{id}/recording``. Every error is JSON
 ``{"error": kind, "message": text[, "detail": [...]]}``.
 
-The step and create endpoints are plain ``def``: FastAPI runs them in its thread pool, so
-a CPU-bound solve never blocks the event loop or other sessions' requests.
+The step and create endpoints run their CPU-bound work in threads (``service.admission``:
+one step per session in flight, separate pools for steps and creates), so a solve never
+blocks the event loop or other sessions' requests.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import json
 import time
 from collections.abc import AsyncIterator
@@ -24,16 +26,19 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
+import anyio.to_thread
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.admission import Pools, StepAdmission
 from service.auth import TokenGate, require_token
 from service.errors import ApiError
 from service.logs import log_event
 from service.metrics import Metrics
+from service.recording_files import repair_unfinished
 from service.roadmaps import RoadmapRegistry
 from service.schemas import ErrorBody, Health, RoadmapList, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
 from service.sessions import RecorderFactory, SessionManager
-from service.settings import Settings
+from service.settings import Settings, SettingsError, check_bind
 
 
 def _version() -> str:
@@ -102,6 +107,10 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+def _step_json(manager: Any, sid: str, body: StepRequest, later: list[Any]) -> bytes:
+    return json.dumps(manager.step(sid, body, defer=later), allow_nan=False).encode()
+
+
 def _run_all(calls: list[Any]) -> None:
     for call in calls:
         call()
@@ -148,6 +157,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     metrics = Metrics()
     roadmaps = RoadmapRegistry(settings.roadmaps_dir)
     metrics.roadmaps.set(len(roadmaps))
+    repair_unfinished(settings.recordings_dir)  # before any session of this run writes there
     if settings.workers > 1:
         from service.shards import ShardedSessions
 
@@ -157,6 +167,12 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        try:
+            check_bind(settings.host, settings.token)
+        except SettingsError as exc:
+            log_event("service.refused", level="error", reason=str(exc))
+            raise
+        app.state.pools = Pools(settings.max_sessions)
         log_event("service.started", version=_version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 
@@ -184,7 +200,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
         description="Constraint-aware visual servoing: every answered command is DCC-certified collision-free, within joint and "
         "velocity limits and keeps the tracked features in view, or it is a stop (qdot = 0) with a machine-readable reason. "
         "When the service has a token, every /v1 route needs `Authorization: Bearer <token>`. Steps of different sessions run in "
-        f"parallel; two steps of one session sent at once are serialized (the second waits for the first, 409 after {settings.lock_timeout_s:g} s). "
+        "parallel; a session has at most one step in flight: a second step sent before the first is answered gets 409 at once. "
         f"A session not stepped for {settings.watchdog_s:g} s is halted: every later step answers status stopped, reason halted.",
         lifespan=lifespan,
     )
@@ -192,6 +208,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     app.state.metrics = metrics
     app.state.roadmaps = roadmaps
     app.state.sessions = manager
+    admission = StepAdmission()
     app.add_middleware(BodyLimit, limit=settings.body_limit, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     # added last, so outermost: an unauthenticated /v1 request is refused before its body is read
     app.add_middleware(TokenGate, token=settings.token, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
@@ -223,9 +240,13 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
 
     # ------------------------------------------------------------------ open
     @app.get("/healthz", response_model=Health, tags=["operations"])
-    def healthz() -> dict[str, Any]:
-        """Liveness."""
+    async def healthz() -> dict[str, Any]:
+        """Liveness (never waits on a session or a worker process)."""
         return {"status": "ok", "version": _version(), "sessions": manager.live_count(), "roadmaps": len(roadmaps)}
+
+    @app.head("/healthz", include_in_schema=False)
+    async def healthz_head() -> Response:
+        return Response(status_code=200)
 
     @app.get("/metrics", tags=["operations"], response_class=Response)
     def prometheus() -> Response:
@@ -242,17 +263,19 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
         return roadmaps.listing()
 
     @v1.post("/sessions", status_code=201, response_model=SessionCreated, tags=["sessions"], responses={k: _ERRORS[k] for k in (409, 413, 422)} | {429: {"model": ErrorBody, "description": "too many live sessions"}})
-    def create_session(body: SessionCreate) -> JSONResponse:
+    async def create_session(request: Request, body: SessionCreate) -> JSONResponse:
         """Create a servo session from a cell (bundled name or inline object) and an optional roadmap id."""
-        s = manager.create(body)
+        s = await anyio.to_thread.run_sync(manager.create, body, limiter=request.app.state.pools.create)
         return JSONResponse(manager.created_body(s), status_code=201, headers={"Location": f"/v1/sessions/{s.id}"})
 
     @v1.post("/sessions/{session_id}/step", response_model=StepResponse, tags=["sessions"], responses={k: _ERRORS[k] for k in (404, 409, 413, 422)})
-    def step(session_id: str, body: StepRequest) -> Response:
-        """One servo step: the certified command, or a stop with a reason."""
+    async def step(request: Request, session_id: str, body: StepRequest) -> Response:
+        """One servo step: the certified command, or a stop with a reason. A session has at most one step in
+        flight: a step sent while the session's previous one is still being answered gets 409 at once."""
         later: list[Any] = []
-        out = manager.step(session_id, body, defer=later)
-        return Response(json.dumps(out, allow_nan=False), media_type="application/json", background=BackgroundTask(_run_all, later) if later else None)
+        with admission.one_at_a_time(session_id):
+            out = await anyio.to_thread.run_sync(functools.partial(_step_json, manager, session_id, body, later), limiter=request.app.state.pools.steps)
+        return Response(out, media_type="application/json", background=BackgroundTask(_run_all, later) if later else None)
 
     @v1.get("/sessions/{session_id}", response_model=SessionState, tags=["sessions"], responses={404: _ERRORS[404]})
     def get_session(session_id: str) -> dict[str, Any]:

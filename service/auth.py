@@ -3,6 +3,11 @@
 When the service has a token (``SERVOPLAN_TOKEN``), every ``/v1`` request must carry
 ``Authorization: Bearer <token>``; the comparison is constant-time. Without a token the
 routes are open, and ``servoplan serve`` refuses to bind anything but loopback.
+
+The rule is enforced where requests arrive too, whatever server runs the app: without a
+token (or with one shorter than ``MIN_TOKEN_LENGTH``), a request that reached the service on
+a non-loopback address (the ASGI scope's ``server``: the local address of its connection)
+is answered 403, so ``create_app`` served on 0.0.0.0 by another ASGI server stays local.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from typing import Any
 from fastapi import Request
 
 from service.errors import ApiError
+from service.settings import MIN_TOKEN_LENGTH, TOKEN_ENV, is_loopback
 
 _CHALLENGE = {"WWW-Authenticate": 'Bearer realm="servoplan"'}
 
@@ -46,24 +52,46 @@ class TokenGate:
         self.app = app
         self.token = token
         self.on_reject = on_reject
+        self.loopback_only = not token or len(token) < MIN_TOKEN_LENGTH
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        path = scope.get("path", "") if scope["type"] == "http" else ""
-        if self.token and (path == "/v1" or path.startswith("/v1/")):
-            header = None
-            for name, value in scope.get("headers", []):
-                if name == b"authorization":
-                    header = value.decode("latin-1")
-                    break
-            try:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        try:
+            if self.loopback_only:
+                check_local(scope.get("server"), self.token)
+            path = scope.get("path", "")
+            if self.token and (path == "/v1" or path.startswith("/v1/")):
+                header = None
+                for name, value in scope.get("headers", []):
+                    if name == b"authorization":
+                        header = value.decode("latin-1")
+                        break
                 check_token(self.token, header)
-            except ApiError as exc:
-                if self.on_reject is not None:
-                    self.on_reject(exc.status)
-                body = json.dumps(exc.body()).encode()
-                headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-                headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (exc.headers or {}).items()]
-                await send({"type": "http.response.start", "status": exc.status, "headers": headers})
-                await send({"type": "http.response.body", "body": body})
+        except ApiError as exc:
+            if self.on_reject is not None:
+                self.on_reject(exc.status)
+            if scope["type"] == "websocket":
+                await send({"type": "websocket.close", "code": 1008})
                 return
+            body = json.dumps(exc.body()).encode()
+            headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+            headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (exc.headers or {}).items()]
+            await send({"type": "http.response.start", "status": exc.status, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+            return
         await self.app(scope, receive, send)
+
+
+def check_local(server: Any, token: str | None) -> None:
+    """Raise a 403 ApiError when a request arrived on a non-loopback address (``server``: the
+    ASGI scope's (host, port); None for a Unix socket, which is local)."""
+    if server is None or is_loopback(str(server[0])):
+        return
+    why = "no token" if not token else f"a token shorter than {MIN_TOKEN_LENGTH} characters"
+    raise ApiError(
+        403, "loopback_only",
+        f"this service has {why}, so it answers only on loopback (127.0.0.1); its operator must set {TOKEN_ENV} "
+        f"(at least {MIN_TOKEN_LENGTH} random characters) to serve other addresses",
+    )

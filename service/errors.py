@@ -29,3 +29,17 @@ def validation(message: str, detail: list[dict[str, Any]] | None = None) -> ApiE
 
 def not_found(message: str) -> ApiError:
     return ApiError(404, "not_found", message)
+
+
+def too_many_sessions(limit: int) -> ApiError:
+    """The one 429 of both session managers (one process or ``--workers N``)."""
+    return ApiError(429, "too_many_sessions", f"the service already runs {limit} live sessions (its limit); DELETE finished sessions or retry later", headers={"Retry-After": "1"})
+
+
+def worker_lost(sid: str, why: str) -> ApiError:
+    """A session whose worker process died or froze (``--workers N``): it is gone for good."""
+    return ApiError(410, "session_lost", f"session {sid!r} was lost: {why}; stop the robot and create a new session")
+
+
+def unavailable(message: str) -> ApiError:
+    return ApiError(503, "unavailable", message, headers={"Retry-After": "1"})

@@ -264,7 +264,7 @@ def snapshot(path: Path, out: Path) -> Path:
     exe = Path(sys.executable).parent / "rerun"
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "wb") as fh:
-        r = subprocess.run([str(exe) if exe.exists() else "rerun", "rrd", "optimize", str(path)], stdout=fh, stderr=subprocess.PIPE, text=False)
+        r = subprocess.run([str(exe) if exe.exists() else "rerun", "rrd", "optimize", str(path)], stdout=fh, stderr=subprocess.PIPE, text=False, timeout=300)
     if r.returncode != 0:
         raise RuntimeError(f"{path}: rerun could not read the recording: {r.stderr.decode(errors='replace').strip().splitlines()[-1:]}")
     return out

@@ -7,9 +7,10 @@ cell. It holds a ``ServoTask``, the ``Regions`` of its roadmap, the goal configu
 ``MpcServo``: the controller that enforces the safety invariant. The service adds no
 algorithm; it validates, serializes, times, records and answers.
 
-Concurrency: each session has a lock. Two steps of one session sent at once are
-*serialized* (the second waits for the first, up to ``lock_timeout_s``, then gets 409).
-Steps of different sessions run in parallel threads.
+Concurrency: each session has a lock; the app admits at most one step per session at a
+time (``service.admission``: a second step sent while one is in flight gets 409 at once),
+so the lock is contended only by delete and the watchdog (a step waits for it up to
+``lock_timeout_s``, then 409). Steps of different sessions run in parallel threads.
 
 Watchdog: a session that has not been stepped for ``watchdog_s`` (counted from its last
 answered step, or from its creation) is halted: its recording is closed, its controller
@@ -50,10 +51,11 @@ from planner.cell import BUNDLED_CELLS, Cell, CellError, load_cell, parse_cell
 from planner.dcc import Dcc
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
-from service.errors import ApiError, not_found, validation
+from service.errors import ApiError, not_found, too_many_sessions, validation
 from service.logs import log_event
 from service.metrics import Metrics
 from service.record_worker import RecorderWorker
+from service.recording_files import past_recording
 from service.roadmaps import RoadmapRegistry
 from service.schemas import SessionCreate, StepRequest
 from service.settings import Settings
@@ -108,6 +110,8 @@ class Session:
     last_key: tuple[str, str] = ("moving", "")
     last_t: float | None = None  # t of the last step answered while active
     lock: threading.Lock = field(default_factory=threading.Lock)
+    unrecorded: collections.deque[tuple[Any, ...]] = field(default_factory=collections.deque)  # answered steps not yet handed to the recorder
+    record_lock: threading.Lock = field(default_factory=threading.Lock)
 
     @property
     def dof(self) -> int:
@@ -276,8 +280,7 @@ class SessionManager:
         return session
 
     def _too_many(self) -> ApiError:
-        n = self.settings.max_sessions
-        return ApiError(429, "too_many_sessions", f"the service already runs {n} live sessions (its limit); DELETE finished sessions or retry later", headers={"Retry-After": "1"})
+        return too_many_sessions(self.settings.max_sessions)
 
     def created_body(self, s: Session) -> dict[str, Any]:
         return {
@@ -343,11 +346,11 @@ class SessionManager:
             index = s.steps
             s.steps += 1
             if s.recorder is not None:  # queued: written by the session's recorder thread
-                rec = s.recorder
+                s.unrecorded.append((index, t, q, feats, result))
                 if defer is None:
-                    rec.log_step(index, t, q, feats, result)
+                    self._hand_to_recorder(s)
                 else:
-                    defer.append(lambda: rec.log_step(index, t, q, feats, result))
+                    defer.append(lambda: self._hand_to_recorder(s))
             s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
             key = (result.status, result.reason)
             if key != s.last_key and result.status != "moving":
@@ -472,7 +475,20 @@ class SessionManager:
         log_event(f"session.{why}", session=s.id, steps=s.steps, was=was)
         self._update_gauge()
 
+    @staticmethod
+    def _hand_to_recorder(s: Session) -> None:
+        """Queue the session's answered steps for its recorder, in step order (a deferred call
+        may run after a later step's, or after a snapshot or close wanted them: whoever comes
+        first queues them all)."""
+        with s.record_lock:
+            rec = s.recorder
+            while s.unrecorded:
+                item = s.unrecorded.popleft()
+                if rec is not None:
+                    rec.log_step(*item)
+
     def _close_recorder(self, s: Session, text: str | None) -> None:
+        self._hand_to_recorder(s)
         rec, s.recorder = s.recorder, None
         if rec is None:
             return
@@ -500,7 +516,10 @@ class SessionManager:
             ended_path = self._ended.get(sid)
             known = s is not None or sid in self._ended
         if not known:
-            raise not_found(f"no session {sid!r}")
+            past = past_recording(self.recordings_dir, sid)
+            if past is not None:
+                return past, False  # a session of an earlier run of the service
+            raise not_found(f"no session {sid!r} and no recording of that id")
         if s is None:
             if ended_path is not None and ended_path.is_file():
                 return ended_path, False
@@ -511,6 +530,7 @@ class SessionManager:
             if path is not None and path.is_file():
                 return path, False  # halted: the file is finished
             raise not_found(f"session {sid!r} has no recording (the recorder failed to start; see the service log)")
+        self._hand_to_recorder(s)  # every step answered so far is in the snapshot
         fd, tmp = tempfile.mkstemp(prefix=f"{sid}-", suffix=".rrd")
         with rec.pause() as consistent:
             if not rec.path.is_file():

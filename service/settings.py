@@ -10,6 +10,7 @@
 | ``SERVOPLAN_MAX_SESSIONS`` | ``16`` | live sessions at once (more: 429) |
 | ``SERVOPLAN_WATCHDOG_S`` | ``5`` | a session not stepped for this long is halted |
 | ``SERVOPLAN_BODY_LIMIT`` | ``262144`` | largest request body in bytes (more: 413) |
+| ``SERVOPLAN_READ_TIMEOUT_S`` | ``10`` | a request must arrive whole (headers and body) within this (else 408) |
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 TOKEN_ENV = "SERVOPLAN_TOKEN"
+MIN_TOKEN_LENGTH = 16  # characters a token must have when the service binds beyond loopback
 
 
 class SettingsError(ValueError):
@@ -43,6 +45,8 @@ class Settings:
     ended_kept: int = 1000  # how many ended sessions' recordings stay downloadable by id
     sweep_interval_s: float | None = None  # watchdog scan period; default min(1, watchdog_s / 4)
     workers: int = 1  # processes that hold sessions; 1: sessions live in the HTTP process
+    read_timeout_s: float = 10.0  # a request must arrive whole within this (service.server)
+    worker_timeout_s: float = 30.0  # longest wait for a worker process's answer (--workers N); then 503
 
     def __post_init__(self) -> None:
         if self.token is not None and not self.token.strip():
@@ -55,6 +59,10 @@ class Settings:
             raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
         if not self.watchdog_s > 0:
             raise SettingsError(f"watchdog_s must be > 0, got {self.watchdog_s}")
+        if not 0 < self.read_timeout_s <= 600:
+            raise SettingsError(f"read_timeout_s must be in (0, 600], got {self.read_timeout_s}")
+        if not 0 < self.worker_timeout_s <= 600:
+            raise SettingsError(f"worker_timeout_s must be in (0, 600], got {self.worker_timeout_s}")
         if self.body_limit < 1024:
             raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
         for name in ("roadmaps_dir", "recordings_dir"):
@@ -91,6 +99,7 @@ class Settings:
         vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
         vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
         vals["workers"] = num("SERVOPLAN_WORKERS", int)
+        vals["read_timeout_s"] = num("SERVOPLAN_READ_TIMEOUT_S", float)
         vals.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known
@@ -108,16 +117,26 @@ def is_loopback(host: str) -> bool:
     if h == "localhost":
         return True
     try:
-        return ipaddress.ip_address(h).is_loopback
+        addr = ipaddress.ip_address(h.split("%", 1)[0])
     except ValueError:
         return False  # a host name other than localhost: could resolve to anything
+    mapped = getattr(addr, "ipv4_mapped", None)
+    return bool((mapped or addr).is_loopback)
 
 
 def check_bind(host: str, token: str | None) -> None:
-    """Raise SettingsError when ``host`` is not loopback and there is no token."""
-    if not token and not is_loopback(host):
+    """Raise SettingsError when ``host`` is not loopback and there is no token, or the token
+    is shorter than ``MIN_TOKEN_LENGTH`` characters (guessable)."""
+    if is_loopback(host):
+        return
+    if not token:
         raise SettingsError(
             f"refusing to bind {host!r} without a token: set {TOKEN_ENV} (a long random string; clients send "
             f"'Authorization: Bearer <token>'), e.g. `docker run -e {TOKEN_ENV}=$(openssl rand -hex 32) ...`, "
             "or bind 127.0.0.1"
+        )
+    if len(token) < MIN_TOKEN_LENGTH:
+        raise SettingsError(
+            f"refusing to bind {host!r} with a {len(token)}-character token: a token must have at least {MIN_TOKEN_LENGTH} "
+            f"characters beyond loopback (e.g. {TOKEN_ENV}=$(openssl rand -hex 32))"
         )

@@ -13,6 +13,7 @@ import uvicorn
 
 from clients.local_service import free_port
 from service.app import create_app
+from service.server import config
 from service.settings import Settings
 
 
@@ -22,7 +23,7 @@ def running(settings: Settings | None = None, recorder_factory: Any = None, **kw
     None records nothing, "default" records with ``service.recording``."""
     settings = (settings or Settings()).with_(port=free_port(), **kw)
     app = create_app(settings, recorder_factory=recorder_factory)
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=settings.port, log_level="warning", lifespan="on"))
+    server = uvicorn.Server(config(app, settings.with_(host="127.0.0.1")))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
     url = f"http://127.0.0.1:{settings.port}"

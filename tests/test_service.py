@@ -344,7 +344,8 @@ def test_concurrent_sessions_do_not_interfere(url: str, task: ServoTask, cell: C
         assert len(out[i]) >= 30
 
 
-def test_two_steps_of_one_session_at_once_are_serialized(url: str, task: ServoTask, cell: Cell) -> None:
+def test_steps_of_one_session_sent_at_once_are_answered_in_order_or_refused(url: str, task: ServoTask, cell: Cell) -> None:
+    """At most one step per session in flight: the others get 409 busy at once (never queued)."""
     with ServoClient(url) as c:
         sid = c.create_session("paper-experiment")
     q = cell.q0
@@ -354,16 +355,23 @@ def test_two_steps_of_one_session_at_once_are_serialized(url: str, task: ServoTa
 
     def go() -> None:
         with ServoClient(url) as cc:
+            cc.health()  # connected before the barrier
             barrier.wait()
-            got.append(cc.step(sid, q, f, 0.0))
+            try:
+                got.append(cc.step(sid, q, f, 0.0))
+            except ServiceError as exc:
+                got.append((exc.status, exc.code))
 
     ths = [threading.Thread(target=go) for _ in range(4)]
     for th in ths:
         th.start()
     for th in ths:
         th.join(30)
-    assert sorted(a["step"] for a in got) == [0, 1, 2, 3]
-    assert all(a["status"] == "moving" for a in got)
+    answered = [a for a in got if isinstance(a, dict)]
+    assert len(got) == 4 and answered
+    assert all(a == (409, "busy") for a in got if not isinstance(a, dict)), got
+    assert sorted(a["step"] for a in answered) == list(range(len(answered)))
+    assert all(a["status"] == "moving" for a in answered)
     with ServoClient(url) as c:
         c.delete(sid)
 
@@ -588,7 +596,7 @@ def test_serve_refuses_public_bind_without_token(monkeypatch: pytest.MonkeyPatch
     assert r.exit_code == 2 and "SERVOPLAN_TOKEN" in r.output
     assert is_loopback("127.0.0.1") and is_loopback("localhost") and is_loopback("::1") and is_loopback("127.1.2.3")
     assert not is_loopback("0.0.0.0") and not is_loopback("10.0.0.1") and not is_loopback("example.org")
-    check_bind("0.0.0.0", "tok")  # with a token it may
+    check_bind("0.0.0.0", "t" * 16)  # with a token it may (of at least 16 characters: tests/test_hostile_clients.py)
 
 
 def test_sim_cli_over_rest(url: str, tmp_path: Path) -> None:

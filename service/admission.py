@@ -1,0 +1,60 @@
+"""Per-session admission of steps, and the thread pools the routes run in.
+
+A step is CPU-bound work in a thread. Left to FastAPI's one shared pool, 60 concurrent
+steps of one session each took a pool slot and waited there on that session's lock, and
+another session's steps queued behind them for seconds (until its watchdog halted it).
+Two rules make that impossible:
+
+- *one step per session in flight, none queued*: a step of a session that already has a
+  step running is answered 409 at once, on the event loop, before it takes a thread;
+- *separate, explicitly sized pools*: steps run in a pool of ``max_sessions`` threads, so
+  every live session always finds a thread for its one admitted step; session creation
+  (cell parsing, IK, building the collision world: the costly call) runs in a pool of
+  ``CREATE_THREADS``; everything else in FastAPI's default pool, sized ``OTHER_THREADS``.
+
+The cost of one admitted step is bounded by the MPC settings' bounds (horizons, iteration
+cap: ``service.schemas`` / ``planner.cell``), so a session's thread is freed in bounded time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import anyio
+import anyio.to_thread
+
+from service.errors import ApiError
+
+CREATE_THREADS = 2
+OTHER_THREADS = 16
+
+
+class StepAdmission:
+    """The sessions with a step in flight. Used only from the event loop's thread, so the
+    check and the mark are one atomic step without a lock."""
+
+    def __init__(self) -> None:
+        self._busy: set[str] = set()
+
+    @contextlib.contextmanager
+    def one_at_a_time(self, sid: str) -> Iterator[None]:
+        if sid in self._busy:
+            raise ApiError(409, "busy", f"session {sid!r} is still busy with an earlier step; send one step at a time (wait for each answer)")
+        self._busy.add(sid)
+        try:
+            yield
+        finally:
+            self._busy.discard(sid)
+
+    def __len__(self) -> int:
+        return len(self._busy)
+
+
+class Pools:
+    """The capacity limiters of the three pools (created inside the running event loop)."""
+
+    def __init__(self, max_sessions: int) -> None:
+        self.steps = anyio.CapacityLimiter(max_sessions)
+        self.create = anyio.CapacityLimiter(CREATE_THREADS)
+        anyio.to_thread.current_default_thread_limiter().total_tokens = OTHER_THREADS

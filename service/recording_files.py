@@ -1,0 +1,72 @@
+"""The recordings directory across restarts: past sessions' files by id, and unfinished files repaired.
+
+A session's recording is ``<recordings>/<session-id>.rrd``; session ids are 16 lowercase hex
+digits (``secrets.token_hex(8)``). After a restart the service no longer knows the session,
+but the file is still the session's: ``past_recording`` finds it, accepting only an id of
+exactly that form, so no request can name any other file.
+
+A service killed (SIGKILL, power loss) while a session was live leaves its file without the
+footer rerun writes on close: readable, but ``rerun rrd verify`` fails. ``repair_unfinished``
+runs at start-up, before any session exists, and re-encodes each such file with rerun's own
+``rrd optimize`` (every message that was flushed, plus a footer), replacing it atomically.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from service.logs import log_event
+
+SESSION_ID = re.compile(r"[0-9a-f]{16}")
+
+
+def is_session_id(sid: str) -> bool:
+    return SESSION_ID.fullmatch(sid) is not None
+
+
+def past_recording(recordings_dir: Path | None, sid: str) -> Path | None:
+    """The finished recording of a session this process does not know (an earlier run's), or None."""
+    if recordings_dir is None or not is_session_id(sid):
+        return None
+    path = recordings_dir / f"{sid}.rrd"
+    return path if path.is_file() else None
+
+
+def _finished(path: Path) -> bool:
+    from rerun import bindings
+
+    return bool(bindings.check_for_rrd_footer(str(path)))
+
+
+def repair_unfinished(recordings_dir: Path | None) -> list[str]:
+    """Give every session recording without a footer one (see the module docstring); the
+    session ids repaired. A file rerun cannot read at all is left as it is, and logged."""
+    if recordings_dir is None or not recordings_dir.is_dir():
+        return []
+    try:
+        from service.recording import snapshot
+    except ImportError:  # pragma: no cover - recording unavailable: nothing to repair with
+        return []
+    repaired = []
+    for path in sorted(recordings_dir.glob("*.rrd")):
+        sid = path.stem
+        if not is_session_id(sid) or not path.is_file():
+            continue
+        try:
+            if _finished(path):
+                continue
+        except Exception:  # noqa: BLE001 - unreadable header: try the repair anyway
+            pass
+        tmp = path.with_name(f".{sid}.repair")
+        try:
+            snapshot(path, tmp)
+            os.replace(tmp, path)
+        except Exception as exc:  # noqa: BLE001 - one bad file must not stop the service
+            tmp.unlink(missing_ok=True)
+            log_event("recording.repair_failed", level="warning", session=sid, reason=str(exc)[:300])
+            continue
+        repaired.append(sid)
+        log_event("recording.repaired", session=sid, reason="no footer (the service stopped without closing it): re-encoded")
+    return repaired
