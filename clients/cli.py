@@ -182,7 +182,10 @@ def serve(
     logs.configure(log_level)
     app_ = create_app(settings)
     server = uvicorn.Server(config(app_, settings, log_level=log_level))
-    server.run()
+    try:
+        server.run()
+    except KeyboardInterrupt:  # as uvicorn.run: SIGINT re-raised after the graceful shutdown
+        pass
     if not server.started:
         raise typer.Exit(3)  # as uvicorn.run: the app did not start (see the log)
 

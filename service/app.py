@@ -173,6 +173,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             log_event("service.refused", level="error", reason=str(exc))
             raise
         app.state.pools = Pools(settings.max_sessions)
+        if hasattr(manager, "wait_ready"):
+            await asyncio.to_thread(manager.wait_ready)
         log_event("service.started", version=_version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import os
 import re
+from collections.abc import Iterable
 from pathlib import Path
 
 from service.logs import log_event
@@ -40,9 +41,10 @@ def _finished(path: Path) -> bool:
     return bool(bindings.check_for_rrd_footer(str(path)))
 
 
-def repair_unfinished(recordings_dir: Path | None) -> list[str]:
-    """Give every session recording without a footer one (see the module docstring); the
-    session ids repaired. A file rerun cannot read at all is left as it is, and logged."""
+def repair_unfinished(recordings_dir: Path | None, sessions: Iterable[str] | None = None) -> list[str]:
+    """Give every session recording without a footer one (see the module docstring), or
+    only those of ``sessions`` (ids of sessions that can no longer write: their process is
+    gone); the session ids repaired. A file rerun cannot read at all is left as it is, and logged."""
     if recordings_dir is None or not recordings_dir.is_dir():
         return []
     try:
@@ -50,7 +52,8 @@ def repair_unfinished(recordings_dir: Path | None) -> list[str]:
     except ImportError:  # pragma: no cover - recording unavailable: nothing to repair with
         return []
     repaired = []
-    for path in sorted(recordings_dir.glob("*.rrd")):
+    paths = sorted(recordings_dir.glob("*.rrd")) if sessions is None else [recordings_dir / f"{sid}.rrd" for sid in sessions if is_session_id(sid)]
+    for path in paths:
         sid = path.stem
         if not is_session_id(sid) or not path.is_file():
             continue

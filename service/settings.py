@@ -11,6 +11,8 @@
 | ``SERVOPLAN_WATCHDOG_S`` | ``5`` | a session not stepped for this long is halted |
 | ``SERVOPLAN_BODY_LIMIT`` | ``262144`` | largest request body in bytes (more: 413) |
 | ``SERVOPLAN_READ_TIMEOUT_S`` | ``10`` | a request must arrive whole (headers and body) within this (else 408) |
+| ``SERVOPLAN_WORKERS`` | ``1`` | processes that hold the sessions (``servoplan serve --workers``) |
+| ``SERVOPLAN_WORKER_TIMEOUT_S`` | ``30`` | longest wait for a worker process's answer (then 503, and the worker is replaced) |
 """
 
 from __future__ import annotations
@@ -100,6 +102,7 @@ class Settings:
         vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
         vals["workers"] = num("SERVOPLAN_WORKERS", int)
         vals["read_timeout_s"] = num("SERVOPLAN_READ_TIMEOUT_S", float)
+        vals["worker_timeout_s"] = num("SERVOPLAN_WORKER_TIMEOUT_S", float)
         vals.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known

@@ -8,22 +8,42 @@ goes to that worker over a pipe. Workers answer one call at a time; calls for se
 on different workers run in parallel. The answers are the ones a single-process service
 gives (the same ``SessionManager`` computes them), so the API does not change.
 
-The HTTP process counts the steps, latencies and stops for ``/metrics`` from the answers.
+Isolation, the guarantees:
+
+- *no unbounded wait on a worker*: every call waits at most ``worker_timeout_s`` for the
+  worker's pipe and as long again for its answer; ``/healthz`` and the session cap read
+  counts the HTTP process keeps, never a pipe;
+- *a dead or frozen worker is replaced*: a call that finds the worker gone (pipe closed,
+  process exited) or gets no answer in time, or a watchdog sweep that finds the process
+  dead or unresponsive, kills it and starts a new one in its place. Its sessions are lost:
+  each answers 410 ``session_lost`` naming why (the call that found a frozen worker gets 503);
+  their recordings stay downloadable by id, repaired (``service.recording_files``);
+- *one session cap*: live counts per worker are kept here, updated by every answer and by
+  the sweep (an upper bound: sessions are created only through here, and only the worker's
+  watchdog lowers its count), and a create reserves its place under one lock, so
+  ``max_sessions`` holds across workers, with the same 429 as one process;
+- *metrics*: the HTTP process counts steps, latencies and stops from the answers, and the
+  workers' watchdog halts from the halt totals every answer carries.
 """
 
 from __future__ import annotations
 
+import collections
 import multiprocessing as mp
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from service.errors import ApiError, not_found
+from service.errors import ApiError, not_found, too_many_sessions, unavailable, worker_lost
+from service.logs import log_event
 from service.metrics import Metrics
+from service.recording_files import past_recording, repair_unfinished
 from service.schemas import SessionCreate, StepRequest
 from service.settings import Settings
+
+_LOST_KEPT = 10_000
 
 
 @dataclass
@@ -32,25 +52,31 @@ class _Created:
     body: dict[str, Any]
 
 
+def _halted_total(metrics: Metrics) -> int:
+    return int(metrics.registry.get_sample_value("servoplan_sessions_halted_total") or 0)
+
+
 def _worker_main(conn: Any, settings: Settings) -> None:
-    """One worker: a SessionManager answering calls from the pipe, sweeping its watchdog."""
+    """One worker: a SessionManager answering calls from the pipe, sweeping its watchdog.
+    Every answer is (status, payload, live sessions, sessions halted so far)."""
     import signal
 
     from service.roadmaps import RoadmapRegistry
     from service.sessions import SessionManager
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the HTTP process shuts the workers down
-    manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), Metrics())
+    metrics = Metrics()
+    manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
     last_sweep = time.monotonic()
     while True:
         if conn.poll(settings.sweep_s):
             try:
                 op, args = conn.recv()
-            except EOFError:
+            except (EOFError, OSError):
                 break
             if op == "stop":
                 manager.close_all("shutdown")
-                conn.send(("ok", None))
+                conn.send(("ok", None, 0, _halted_total(metrics)))
                 break
             later: list[Callable[[], None]] = []
             try:
@@ -67,15 +93,16 @@ def _worker_main(conn: Any, settings: Settings) -> None:
                 elif op == "recording":
                     path, temporary = manager.recording_file(args[0])
                     out = (str(path), temporary)
-                elif op == "live":
-                    out = manager.live_count()
+                elif op == "ping":
+                    out = None
                 else:
                     raise ApiError(500, "internal_error", f"unknown worker call {op!r}")
-                conn.send(("ok", out))
+                reply: tuple[Any, ...] = ("ok", out)
             except ApiError as exc:
-                conn.send(("err", (exc.status, exc.code, exc.message, exc.detail, exc.headers)))
+                reply = ("err", (exc.status, exc.code, exc.message, exc.detail, exc.headers))
             except Exception as exc:  # noqa: BLE001
-                conn.send(("err", (500, "internal_error", f"{type(exc).__name__}: {exc}", None, None)))
+                reply = ("err", (500, "internal_error", f"{type(exc).__name__}: {exc}", None, None))
+            conn.send((*reply, manager.live_count(), _halted_total(metrics)))
             for fn in later:
                 fn()
         now = time.monotonic()
@@ -84,31 +111,102 @@ def _worker_main(conn: Any, settings: Settings) -> None:
             last_sweep = now
 
 
+class _WorkerGone(Exception):
+    """The worker process died or froze; ``why`` says which."""
+
+    def __init__(self, why: str, frozen: bool) -> None:
+        super().__init__(why)
+        self.why = why
+        self.frozen = frozen
+
+
+@dataclass
+class _Worker:
+    proc: Any
+    conn: Any
+    generation: int
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    sessions: set[str] = field(default_factory=set)
+    live: int = 0  # upper bound of its live sessions (see the module docstring)
+    halted: int = 0  # its watchdog halts reported so far
+
+
 class ShardedSessions:
     """The ``SessionManager`` calls the app makes, answered by worker processes."""
 
     def __init__(self, settings: Settings, metrics: Metrics, workers: int) -> None:
         self.settings = settings
         self.metrics = metrics
-        ctx = mp.get_context("spawn")
-        self._conns = []
-        self._procs = []
-        for _ in range(workers):
-            parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker_main, args=(child, settings), daemon=True, name="servoplan-worker")
-            proc.start()
-            self._conns.append(parent)
-            self._procs.append(proc)
-        self._locks = [threading.Lock() for _ in range(workers)]
+        self._ctx = mp.get_context("spawn")
+        self._lock = threading.Lock()  # routes, counts, reservations, the worker list
         self._route: dict[str, int] = {}
-        self._load = [0] * workers
-        self._lock = threading.Lock()
+        self._lost: collections.OrderedDict[str, str] = collections.OrderedDict()
+        self._creating = 0
+        self._closing = False
+        self._workers = [self._start(g) for g in range(workers)]
         self.recording_enabled = settings.recordings_dir is not None
 
-    def _call(self, w: int, op: str, *args: Any) -> Any:
-        with self._locks[w]:
-            self._conns[w].send((op, args))
-            status, payload = self._conns[w].recv()
+    # ---------------------------------------------------------------- processes
+    def _start(self, generation: int) -> _Worker:
+        parent, child = self._ctx.Pipe()
+        proc = self._ctx.Process(target=_worker_main, args=(child, self.settings), daemon=True, name="servoplan-worker")
+        proc.start()
+        child.close()
+        return _Worker(proc, parent, generation)
+
+    def _replace(self, w: int, worker: _Worker, why: str) -> None:
+        """Kill ``worker`` (slot ``w``) and start another there; its sessions are lost."""
+        with self._lock:
+            if self._workers[w] is not worker or self._closing:
+                return  # already replaced by another caller (or shutting down)
+            lost = sorted(worker.sessions)
+            for sid in lost:
+                self._route.pop(sid, None)
+                self._lost[sid] = why
+            while len(self._lost) > _LOST_KEPT:
+                self._lost.popitem(last=False)
+            replacement = self._start(worker.generation + len(self._workers))
+            self._workers[w] = replacement
+        if worker.proc.is_alive():
+            worker.proc.kill()
+        worker.proc.join(5)
+        worker.conn.close()
+        log_event("worker.replaced", level="error", worker=w, pid=worker.proc.pid, new_pid=replacement.proc.pid, reason=why, sessions_lost=len(lost))
+        if lost and self.settings.recordings_dir is not None:
+            threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
+
+    def _exchange(self, worker: _Worker, op: str, args: tuple[Any, ...], timeout: float) -> tuple[Any, ...]:
+        if not worker.lock.acquire(timeout=timeout):
+            raise unavailable(f"the worker process holding this session did not take the call within {timeout:g} s; retry")
+        try:
+            try:
+                worker.conn.send((op, args))
+                if not worker.conn.poll(timeout):
+                    alive = worker.proc.is_alive()
+                    raise _WorkerGone(f"its worker process did not answer within {timeout:g} s" if alive else "its worker process died", frozen=alive)
+                reply = worker.conn.recv()
+            except (EOFError, OSError) as exc:
+                raise _WorkerGone(f"its worker process died ({type(exc).__name__}, exit code {worker.proc.exitcode})", frozen=False) from None
+        finally:
+            worker.lock.release()
+        status, payload, live, halted = reply
+        with self._lock:
+            worker.live = int(live)
+            if halted > worker.halted:
+                self.metrics.sessions_halted.inc(halted - worker.halted)
+                worker.halted = int(halted)
+        return status, payload
+
+    def _call(self, w: int, op: str, *args: Any, sid: str | None = None) -> Any:
+        with self._lock:
+            worker = self._workers[w]
+        try:
+            status, payload = self._exchange(worker, op, args, self.settings.worker_timeout_s)
+        except _WorkerGone as gone:
+            self._replace(w, worker, gone.why)
+            if gone.frozen:
+                raise unavailable(f"{'session ' + repr(sid) + ': ' if sid else ''}{gone.why}; it was restarted and its sessions are lost (they answer 410)") from None
+            raise worker_lost(sid, gone.why) if sid else unavailable(f"{gone.why}; it was restarted, retry") from None
         if status == "err":
             code, name, message, detail, headers = payload
             raise ApiError(code, name, message, detail, headers)
@@ -117,27 +215,34 @@ class ShardedSessions:
     def _worker_of(self, sid: str) -> int:
         with self._lock:
             w = self._route.get(sid)
+            lost = self._lost.get(sid)
         if w is None:
+            if lost is not None:
+                raise worker_lost(sid, lost)
             raise not_found(f"no session {sid!r}: create one with POST /v1/sessions (sessions do not survive a restart of the service)")
         return w
 
+    # ------------------------------------------------------------------- calls
     def live_count(self) -> int:
-        return sum(int(self._call(w, "live")) for w in range(len(self._conns)))
+        """Live sessions (an upper bound, never a pipe call: see the module docstring)."""
+        with self._lock:
+            return sum(wk.live for wk in self._workers) + self._creating
 
     def create(self, body: SessionCreate) -> _Created:
-        if self.live_count() >= self.settings.max_sessions:
-            raise ApiError(429, "too_many_sessions", f"{self.settings.max_sessions} sessions are live (the limit); delete one or wait", headers={"Retry-After": "5"})
         with self._lock:
-            w = min(range(len(self._load)), key=lambda i: self._load[i])
-            self._load[w] += 1
+            if sum(wk.live for wk in self._workers) + self._creating >= self.settings.max_sessions:
+                raise too_many_sessions(self.settings.max_sessions)
+            self._creating += 1
+            w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live, len(self._workers[i].sessions)))
         try:
             out = self._call(w, "create", body.model_dump(mode="json"))
-        except Exception:
             with self._lock:
-                self._load[w] -= 1
-            raise
-        with self._lock:
-            self._route[out["id"]] = w
+                worker = self._workers[w]
+                worker.sessions.add(out["id"])
+                self._route[out["id"]] = w
+        finally:
+            with self._lock:
+                self._creating -= 1
         self.metrics.sessions_created.inc()
         return _Created(out["id"], out)
 
@@ -146,36 +251,75 @@ class ShardedSessions:
 
     def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
         t0 = time.perf_counter()
-        out = self._call(self._worker_of(sid), "step", sid, req)
+        out = self._call(self._worker_of(sid), "step", sid, req, sid=sid)
         self.metrics.observe_step(out.get("status", ""), out.get("reason", ""), time.perf_counter() - t0, out.get("timings_ms") or {})
         return out
 
     def state(self, sid: str) -> dict[str, Any]:
-        return self._call(self._worker_of(sid), "state", sid)
+        return self._call(self._worker_of(sid), "state", sid, sid=sid)
 
     def delete(self, sid: str) -> dict[str, Any]:
         w = self._worker_of(sid)
-        out = self._call(w, "delete", sid)
+        out = self._call(w, "delete", sid, sid=sid)
         with self._lock:
-            self._load[w] = max(0, self._load[w] - 1)
+            self._route.pop(sid, None)
+            self._workers[w].sessions.discard(sid)
         return out
 
     def recording_file(self, sid: str) -> tuple[Path, bool]:
-        path, temporary = self._call(self._worker_of(sid), "recording", sid)
+        with self._lock:
+            routed = sid in self._route
+        if not routed:
+            past = past_recording(self.settings.recordings_dir, sid)
+            if past is not None:
+                return past, False  # a lost session's, or one of an earlier run
+        path, temporary = self._call(self._worker_of(sid), "recording", sid, sid=sid)
         return Path(path), bool(temporary)
 
+    def wait_ready(self) -> None:
+        """Block until every worker answers (its imports done), each within ``worker_timeout_s``;
+        a worker that does not is replaced once. Called at start-up, before the first request."""
+        for w in range(len(self._workers)):
+            for _ in range(2):
+                with self._lock:
+                    worker = self._workers[w]
+                try:
+                    self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
+                    break
+                except _WorkerGone as gone:
+                    self._replace(w, worker, f"{gone.why} at start-up")
+
     def sweep(self) -> None:
-        """Each worker sweeps its own sessions."""
+        """Each worker sweeps its own sessions; here: replace dead or unresponsive workers,
+        refresh the live counts (a worker busy answering a call is left alone)."""
+        for w in range(len(self._workers)):
+            with self._lock:
+                worker = self._workers[w]
+                if self._closing:
+                    return
+            if not worker.proc.is_alive():
+                self._replace(w, worker, f"its worker process died (exit code {worker.proc.exitcode})")
+                continue
+            if worker.lock.locked():
+                continue
+            try:
+                self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
+            except _WorkerGone as gone:
+                self._replace(w, worker, gone.why)
+            except ApiError:
+                pass
 
     def close_all(self, why: str = "shutdown") -> None:
-        for w, conn in enumerate(self._conns):
+        with self._lock:
+            self._closing = True
+            workers = list(self._workers)
+        for worker in workers:
             try:
-                with self._locks[w]:
-                    conn.send(("stop", ()))
-                    conn.recv()
-            except (EOFError, OSError, BrokenPipeError):
+                self._exchange(worker, "stop", (), self.settings.worker_timeout_s)
+            except (_WorkerGone, ApiError, EOFError, OSError, BrokenPipeError):
                 pass
-        for p in self._procs:
-            p.join(timeout=10)
-            if p.is_alive():
-                p.terminate()
+        for worker in workers:
+            worker.proc.join(timeout=10)
+            if worker.proc.is_alive():
+                worker.proc.kill()
+                worker.proc.join(5)
