@@ -11,7 +11,8 @@ gives (the same ``SessionManager`` computes them), so the API does not change.
 Isolation, the guarantees:
 
 - *no unbounded wait on a worker*: every call waits at most ``worker_timeout_s`` for the
-  worker's pipe and as long again for its answer; ``/healthz`` and the session cap read
+  worker's pipe and as long again for its answer (a create ``CREATE_TIMEOUT_FACTOR`` times that,
+  a fresh worker's first answer ``STARTUP_TIMEOUT_S``); ``/healthz`` and the session cap read
   counts the HTTP process keeps, never a pipe;
 - *a dead or frozen worker is replaced*: a call that finds the worker gone (pipe closed,
   process exited) or gets no answer in time, or a watchdog sweep that finds the process
@@ -44,6 +45,8 @@ from service.schemas import SessionCreate, StepRequest
 from service.settings import Settings
 
 _LOST_KEPT = 10_000
+CREATE_TIMEOUT_FACTOR = 4  # a create (cell, IK, collision world) may take this many worker timeouts
+STARTUP_TIMEOUT_S = 120.0  # a fresh worker's first answer (imports, warm-up) may take this long
 
 
 @dataclass
@@ -67,6 +70,7 @@ def _worker_main(conn: Any, settings: Settings) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the HTTP process shuts the workers down
     metrics = Metrics()
     manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
+    _warm_up(manager)
     last_sweep = time.monotonic()
     while True:
         if conn.poll(settings.sweep_s):
@@ -111,6 +115,18 @@ def _worker_main(conn: Any, settings: Settings) -> None:
             last_sweep = now
 
 
+def _warm_up(manager: Any) -> None:
+    """Imports and bundled cells a create needs, loaded before the worker answers its first call."""
+    import planner.ik  # noqa: F401
+    from planner.cell import BUNDLED_CELLS
+
+    for name in BUNDLED_CELLS:
+        try:
+            manager._bundled(name)
+        except Exception:  # noqa: BLE001  # pragma: no cover - a create names the problem
+            pass
+
+
 class _WorkerGone(Exception):
     """The worker process died or froze; ``why`` says which."""
 
@@ -128,6 +144,9 @@ class _Worker:
     lock: threading.Lock = field(default_factory=threading.Lock)
     sessions: set[str] = field(default_factory=set)
     live: int = 0  # upper bound of its live sessions (see the module docstring)
+    pending: int = 0  # creates reserved on it, not answered yet
+    retired: str | None = None  # why it was replaced, once it was
+    ready: bool = False  # it has answered once (a fresh process imports for seconds first)
     halted: int = 0  # its watchdog halts reported so far
 
 
@@ -159,6 +178,7 @@ class ShardedSessions:
         with self._lock:
             if self._workers[w] is not worker or self._closing:
                 return  # already replaced by another caller (or shutting down)
+            worker.retired = why
             lost = sorted(worker.sessions)
             for sid in lost:
                 self._route.pop(sid, None)
@@ -176,6 +196,8 @@ class ShardedSessions:
             threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
 
     def _exchange(self, worker: _Worker, op: str, args: tuple[Any, ...], timeout: float) -> tuple[Any, ...]:
+        if not worker.ready:
+            timeout = max(timeout, STARTUP_TIMEOUT_S)
         if not worker.lock.acquire(timeout=timeout):
             raise unavailable(f"the worker process holding this session did not take the call within {timeout:g} s; retry")
         try:
@@ -190,6 +212,7 @@ class ShardedSessions:
         finally:
             worker.lock.release()
         status, payload, live, halted = reply
+        worker.ready = True
         with self._lock:
             worker.live = int(live)
             if halted > worker.halted:
@@ -200,10 +223,13 @@ class ShardedSessions:
     def _call(self, w: int, op: str, *args: Any, sid: str | None = None) -> Any:
         with self._lock:
             worker = self._workers[w]
+        timeout = self.settings.worker_timeout_s * (CREATE_TIMEOUT_FACTOR if op == "create" else 1)
         try:
-            status, payload = self._exchange(worker, op, args, self.settings.worker_timeout_s)
+            status, payload = self._exchange(worker, op, args, timeout)
         except _WorkerGone as gone:
             self._replace(w, worker, gone.why)
+            if worker.retired is not None and worker.retired != gone.why:  # replaced meanwhile (the sweep): that is why
+                raise worker_lost(sid, worker.retired) if sid else unavailable(f"{worker.retired}; it was restarted, retry") from None
             if gone.frozen:
                 raise unavailable(f"{'session ' + repr(sid) + ': ' if sid else ''}{gone.why}; it was restarted and its sessions are lost (they answer 410)") from None
             raise worker_lost(sid, gone.why) if sid else unavailable(f"{gone.why}; it was restarted, retry") from None
@@ -233,16 +259,21 @@ class ShardedSessions:
             if sum(wk.live for wk in self._workers) + self._creating >= self.settings.max_sessions:
                 raise too_many_sessions(self.settings.max_sessions)
             self._creating += 1
-            w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live, len(self._workers[i].sessions)))
+            w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
+            reserved = self._workers[w]
+            reserved.pending += 1
         try:
             out = self._call(w, "create", body.model_dump(mode="json"))
             with self._lock:
                 worker = self._workers[w]
+                if worker is not reserved:  # pragma: no cover - replaced between the answer and here
+                    raise worker_lost(out["id"], reserved.retired or "its worker process was replaced")
                 worker.sessions.add(out["id"])
                 self._route[out["id"]] = w
         finally:
             with self._lock:
                 self._creating -= 1
+                reserved.pending -= 1
         self.metrics.sessions_created.inc()
         return _Created(out["id"], out)
 
@@ -300,8 +331,8 @@ class ShardedSessions:
             if not worker.proc.is_alive():
                 self._replace(w, worker, f"its worker process died (exit code {worker.proc.exitcode})")
                 continue
-            if worker.lock.locked():
-                continue
+            if worker.lock.locked() or not worker.ready:
+                continue  # answering a call, or still starting (the caller's timeout covers it)
             try:
                 self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
             except _WorkerGone as gone:
