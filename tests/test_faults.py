@@ -377,8 +377,8 @@ def test_measurements_jump_or_go_stale(url: str) -> None:
 
 # ====================================================== (d) restart mid-session
 RESTARTS = {
-    # a crash of the service as `servoplan serve` runs it (its default workers: one process per core)
-    "crash": (signal.SIGKILL, {}),
+    # a crash of the service with its sessions in worker processes (`servoplan serve --workers 2`)
+    "crash": (signal.SIGKILL, {"SERVOPLAN_WORKERS": "2"}),
     # the same crash of a single-process service (sessions in the HTTP process)
     "crash-single": (signal.SIGKILL, {"SERVOPLAN_WORKERS": "1"}),
     # a graceful restart (SIGTERM: every recording is closed, so the file verifies as it is)
@@ -446,6 +446,9 @@ def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
                 c.state(sid)
             assert exc.value.status == 404
             assert c.roadmaps() == listing  # the same roadmaps, verified and served again
+            # the lost session's recording is still served by its id, from the recordings directory
+            served = c.recording(sid, tmp_path / "served-after-restart.rrd")
+            assert served.read_bytes() == (recordings / f"{sid}.rrd").read_bytes()
 
             # the cell controller starts over from where the robot is: a new session, certified commands
             sid2 = c.create_session(CELL.name, roadmap="exp30", q0=plant.q)
@@ -464,8 +467,8 @@ def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
         assert recorded == 23 if sig == signal.SIGTERM else 21 <= recorded <= 23, recorded
         r = subprocess.run([str(RERUN), "rrd", "verify", str(rec)], capture_output=True, text=True, timeout=60)
         raw_verifies = r.returncode == 0
-        if sig == signal.SIGTERM:  # a graceful shutdown closed the recording: complete as it is
-            assert raw_verifies, r.stderr
+        # a graceful shutdown closed the recording; after a crash the restarted service repaired it
+        assert raw_verifies, r.stderr
         snap = snapshot(rec, tmp_path / "killed-snapshot.rrd")
         r = subprocess.run([str(RERUN), "rrd", "verify", str(snap)], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0, r.stderr
