@@ -24,7 +24,7 @@ from collections.abc import Iterator
 import anyio
 import anyio.to_thread
 
-from service.errors import ApiError
+from service.errors import SessionBusy
 
 CREATE_THREADS = 2
 OTHER_THREADS = 16
@@ -40,7 +40,7 @@ class StepAdmission:
     @contextlib.contextmanager
     def one_at_a_time(self, sid: str) -> Iterator[None]:
         if sid in self._busy:
-            raise ApiError(409, "busy", f"session {sid!r} is still busy with an earlier step; send one step at a time (wait for each answer)")
+            raise SessionBusy(f"session {sid!r} is still busy with an earlier step; send one step at a time (wait for each answer)")
         self._busy.add(sid)
         try:
             yield

@@ -1,9 +1,11 @@
 """The FastAPI application: ``create_app(settings)``.
 
-Routes (DESIGN.md): ``GET /healthz``, ``GET /metrics``, ``GET /v1/roadmaps``,
+Routes (``service.routes``): ``GET``/``HEAD /healthz``, ``GET /metrics``, ``GET /v1/roadmaps``,
 ``POST /v1/sessions`` (201), ``POST /v1/sessions/{id}/step``, ``GET``/``DELETE
-/v1/sessions/{id}``, ``GET /v1/sessions/{id}/recording``. Every error is JSON
-``{"error": kind, "message": text[, "detail": [...]]}``.
+/v1/sessions/{id}``, ``GET /v1/sessions/{id}/recording``. ``create_app`` builds what the
+routes are given (``app.state``: settings, metrics, roadmaps, the session manager, the step
+admission, the thread pools), the middlewares and the lifespan. Every error is JSON
+``{"error": kind, "message": text[, "detail": [...]]}`` (``service.http_errors``).
 
 The step and create endpoints run their CPU-bound work in threads (``service.admission``:
 one step per session in flight, separate pools for steps and creates), so a solve never
@@ -14,38 +16,28 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import json
 import time
 from collections.abc import AsyncIterator
-from importlib import metadata
 from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI, Request
-from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, Response
-from starlette.background import BackgroundTask
-from starlette.exceptions import HTTPException as StarletteHTTPException
-import anyio.to_thread
+from fastapi import APIRouter, Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service import http_errors
 from service.admission import Pools, StepAdmission
 from service.auth import TokenGate, require_token
-from service.errors import ApiError
 from service.logs import log_event
 from service.metrics import Metrics
 from service.recording_files import repair_unfinished
 from service.roadmaps import RoadmapRegistry
-from service.schemas import ErrorBody, Health, RoadmapList, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
+from service.routes import health
+from service.routes import roadmaps as roadmaps_routes
+from service.routes import sessions as sessions_routes
+from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
-
-
-def _version() -> str:
-    try:
-        return metadata.version("servoplan")
-    except metadata.PackageNotFoundError:  # pragma: no cover
-        return "0+unknown"
+from service.version import version
 
 
 class BodyLimit:
@@ -107,51 +99,6 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-def _step_json(manager: Any, sid: str, body: StepRequest, later: list[Any]) -> bytes:
-    return json.dumps(manager.step(sid, body, defer=later), allow_nan=False).encode()
-
-
-def _run_all(calls: list[Any]) -> None:
-    for call in calls:
-        call()
-
-
-def _loc(loc: Any) -> str:
-    parts = [str(x) for x in loc]
-    if parts and parts[0] in ("body", "path", "query", "header"):
-        parts = parts[1:]
-    return ".".join(parts) or "(body)"
-
-
-def _validation_message(errors: list[dict[str, Any]]) -> str:
-    lines = []
-    for e in errors[:10]:
-        kind = e.get("type", "")
-        msg = str(e.get("msg", "")).removeprefix("Value error, ")
-        if kind == "json_invalid":
-            ctx = e.get("ctx", {}) or {}
-            return f"the request body is not valid JSON ({ctx.get('error', msg)}); send Content-Type: application/json"
-        if kind == "extra_forbidden":
-            msg = "unknown field (misspelt?)"
-        elif kind == "finite_number":
-            msg = "must be a finite number (JSON has no NaN or infinity; send null for an untracked feature)"
-        elif kind == "missing":
-            msg = "required field missing"
-        lines.append(f"{_loc(e.get('loc', ()))}: {msg}")
-    if len(errors) > 10:
-        lines.append(f"... and {len(errors) - 10} more")
-    return "; ".join(lines)
-
-
-_ERRORS = {
-    401: {"model": ErrorBody, "description": "missing or wrong bearer token"},
-    404: {"model": ErrorBody, "description": "unknown session"},
-    409: {"model": ErrorBody, "description": "conflict"},
-    413: {"model": ErrorBody, "description": "body too large"},
-    422: {"model": ErrorBody, "description": "invalid input; the message says which field and why"},
-}
-
-
 def create_app(settings: Settings | None = None, recorder_factory: RecorderFactory | None | str = "default") -> FastAPI:
     settings = settings or Settings.from_env()
     metrics = Metrics()
@@ -175,7 +122,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
         app.state.pools = Pools(settings.max_sessions)
         if hasattr(manager, "wait_ready"):
             await asyncio.to_thread(manager.wait_ready)
-        log_event("service.started", version=_version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), auth=bool(settings.token),
+        log_event("service.started", version=version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 
         async def watchdog() -> None:
@@ -198,7 +145,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
 
     app = FastAPI(
         title="servoplan",
-        version=_version(),
+        version=version(),
         description="Constraint-aware visual servoing: every answered command is DCC-certified collision-free, within joint and "
         "velocity limits and keeps the tracked features in view, or it is a stop (qdot = 0) with a machine-readable reason. "
         "When the service has a token, every /v1 route needs `Authorization: Bearer <token>`. Steps of different sessions run in "
@@ -210,92 +157,16 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     app.state.metrics = metrics
     app.state.roadmaps = roadmaps
     app.state.sessions = manager
-    admission = StepAdmission()
+    app.state.admission = StepAdmission()
     app.add_middleware(BodyLimit, limit=settings.body_limit, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     # added last, so outermost: an unauthenticated /v1 request is refused before its body is read
     app.add_middleware(TokenGate, token=settings.token, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
 
-    @app.exception_handler(ApiError)
-    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
-        metrics.rejected.labels(str(exc.status)).inc()
-        return JSONResponse(exc.body(), status_code=exc.status, headers=exc.headers)
-
-    @app.exception_handler(RequestValidationError)
-    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
-        metrics.rejected.labels("422").inc()
-        errors = list(exc.errors())
-        detail = [{"loc": _loc(e.get("loc", ())), "msg": str(e.get("msg", "")), "type": e.get("type", "")} for e in errors[:50]]
-        return JSONResponse({"error": "validation", "message": _validation_message(errors), "detail": detail}, status_code=422)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
-        if exc.status_code == 400 and exc.detail == "There was an error parsing the body":
-            # FastAPI's answer to a body it cannot even decode (not UTF-8): the same 422 as malformed JSON
-            cause = exc.__cause__
-            why = f"{type(cause).__name__}: {cause}" if cause is not None else "unreadable"
-            metrics.rejected.labels("422").inc()
-            return JSONResponse({"error": "validation", "message": f"the request body is not valid JSON ({why}); send UTF-8 JSON with Content-Type: application/json"}, status_code=422)
-        metrics.rejected.labels(str(exc.status_code)).inc()
-        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
-        message = f"no route {request.method} {request.url.path}; see /docs" if exc.status_code in (404, 405) else str(exc.detail)
-        return JSONResponse({"error": code, "message": message}, status_code=exc.status_code, headers=getattr(exc, "headers", None))
-
-    # ------------------------------------------------------------------ open
-    @app.get("/healthz", response_model=Health, tags=["operations"])
-    async def healthz() -> dict[str, Any]:
-        """Liveness (never waits on a session or a worker process)."""
-        return {"status": "ok", "version": _version(), "sessions": manager.live_count(), "roadmaps": len(roadmaps)}
-
-    @app.head("/healthz", include_in_schema=False)
-    async def healthz_head() -> Response:
-        return Response(status_code=200)
-
-    @app.get("/metrics", tags=["operations"], response_class=Response)
-    def prometheus() -> Response:
-        """Prometheus text exposition."""
-        metrics.live_sessions.set(manager.live_count())
-        return Response(metrics.render(), media_type=metrics.content_type)
-
-    # -------------------------------------------------------------------- v1
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)], responses={401: _ERRORS[401]})
-
-    @v1.get("/roadmaps", response_model=RoadmapList, tags=["roadmaps"])
-    def list_roadmaps() -> dict[str, Any]:
-        """The roadmaps loaded at start-up (and the files skipped, with why)."""
-        return roadmaps.listing()
-
-    @v1.post("/sessions", status_code=201, response_model=SessionCreated, tags=["sessions"], responses={k: _ERRORS[k] for k in (409, 413, 422)} | {429: {"model": ErrorBody, "description": "too many live sessions"}})
-    async def create_session(request: Request, body: SessionCreate) -> JSONResponse:
-        """Create a servo session from a cell (bundled name or inline object) and an optional roadmap id."""
-        s = await anyio.to_thread.run_sync(manager.create, body, limiter=request.app.state.pools.create)
-        return JSONResponse(manager.created_body(s), status_code=201, headers={"Location": f"/v1/sessions/{s.id}"})
-
-    @v1.post("/sessions/{session_id}/step", response_model=StepResponse, tags=["sessions"], responses={k: _ERRORS[k] for k in (404, 409, 413, 422)})
-    async def step(request: Request, session_id: str, body: StepRequest) -> Response:
-        """One servo step: the certified command, or a stop with a reason. A session has at most one step in
-        flight: a step sent while the session's previous one is still being answered gets 409 at once."""
-        later: list[Any] = []
-        with admission.one_at_a_time(session_id):
-            out = await anyio.to_thread.run_sync(functools.partial(_step_json, manager, session_id, body, later), limiter=request.app.state.pools.steps)
-        return Response(out, media_type="application/json", background=BackgroundTask(_run_all, later) if later else None)
-
-    @v1.get("/sessions/{session_id}", response_model=SessionState, tags=["sessions"], responses={404: _ERRORS[404]})
-    def get_session(session_id: str) -> dict[str, Any]:
-        """Session state."""
-        return manager.state(session_id)
-
-    @v1.delete("/sessions/{session_id}", tags=["sessions"], responses={404: _ERRORS[404]})
-    def delete_session(session_id: str) -> dict[str, Any]:
-        """End the session and close its recording (the recording stays downloadable)."""
-        return manager.delete(session_id)
-
-    @v1.get("/sessions/{session_id}/recording", tags=["sessions"], response_class=FileResponse, responses={404: _ERRORS[404], 200: {"content": {"application/octet-stream": {}}, "description": "the .rrd file"}})
-    def recording(session_id: str) -> FileResponse:
-        """The session's rerun recording (.rrd): the finished file, or a consistent snapshot of a live one."""
-        path, temporary = manager.recording_file(session_id)
-        cleanup = BackgroundTask(path.unlink, missing_ok=True) if temporary else None
-        return FileResponse(path, media_type="application/octet-stream", filename=f"{session_id}.rrd", background=cleanup)
-
+    http_errors.install(app, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
+    app.include_router(health.router)
+    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)], responses={401: {"model": ErrorBody, "description": "missing or wrong bearer token"}})
+    v1.include_router(roadmaps_routes.router)
+    v1.include_router(sessions_routes.router)
     app.include_router(v1)
     app.state.started = time.time()
     return app

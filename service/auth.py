@@ -18,23 +18,21 @@ from typing import Any
 
 from fastapi import Request
 
-from service.errors import ApiError
+from service.errors import DomainError, LoopbackOnly, Unauthorized
+from service.http_errors import answer
 from service.settings import MIN_TOKEN_LENGTH, TOKEN_ENV, is_loopback
 
-_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="servoplan"'}
-
-
 def check_token(expected: str | None, header: str | None) -> None:
-    """Raise a 401 ApiError unless ``header`` is ``Bearer <expected>`` (or no token is configured)."""
+    """Raise ``Unauthorized`` unless ``header`` is ``Bearer <expected>`` (or no token is configured)."""
     if not expected:
         return
     if not header:
-        raise ApiError(401, "unauthorized", "missing Authorization header: send 'Authorization: Bearer <token>' (the service's SERVOPLAN_TOKEN)", headers=_CHALLENGE)
+        raise Unauthorized("missing Authorization header: send 'Authorization: Bearer <token>' (the service's SERVOPLAN_TOKEN)")
     scheme, _, value = header.strip().partition(" ")
     if scheme.lower() != "bearer" or not value.strip():
-        raise ApiError(401, "unauthorized", "Authorization header must be 'Bearer <token>'", headers=_CHALLENGE)
+        raise Unauthorized("Authorization header must be 'Bearer <token>'")
     if not hmac.compare_digest(value.strip().encode("utf-8"), expected.encode("utf-8")):
-        raise ApiError(401, "unauthorized", "invalid bearer token", headers=_CHALLENGE)
+        raise Unauthorized("invalid bearer token")
 
 
 def require_token(request: Request) -> None:
@@ -69,29 +67,29 @@ class TokenGate:
                         header = value.decode("latin-1")
                         break
                 check_token(self.token, header)
-        except ApiError as exc:
+        except DomainError as exc:
+            status, content, extra = answer(exc)
             if self.on_reject is not None:
-                self.on_reject(exc.status)
+                self.on_reject(status)
             if scope["type"] == "websocket":
                 await send({"type": "websocket.close", "code": 1008})
                 return
-            body = json.dumps(exc.body()).encode()
+            body = json.dumps(content).encode()
             headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-            headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (exc.headers or {}).items()]
-            await send({"type": "http.response.start", "status": exc.status, "headers": headers})
+            headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in extra.items()]
+            await send({"type": "http.response.start", "status": status, "headers": headers})
             await send({"type": "http.response.body", "body": body})
             return
         await self.app(scope, receive, send)
 
 
 def check_local(server: Any, token: str | None) -> None:
-    """Raise a 403 ApiError when a request arrived on a non-loopback address (``server``: the
+    """Raise ``LoopbackOnly`` when a request arrived on a non-loopback address (``server``: the
     ASGI scope's (host, port); None for a Unix socket, which is local)."""
     if server is None or is_loopback(str(server[0])):
         return
     why = "no token" if not token else f"a token shorter than {MIN_TOKEN_LENGTH} characters"
-    raise ApiError(
-        403, "loopback_only",
+    raise LoopbackOnly(
         f"this service has {why}, so it answers only on loopback (127.0.0.1); its operator must set {TOKEN_ENV} "
         f"(at least {MIN_TOKEN_LENGTH} random characters) to serve other addresses",
     )

@@ -45,7 +45,9 @@ class GuardedHttpTools(HttpToolsProtocol):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self._deadline: asyncio.TimerHandle | None = None
-        self._head_bytes: int | None = 0  # None once the current request's headers are complete
+        self._head_bytes: int | None = 0  # bytes received in the current request's head; None once it is complete
+        self._head_size = 0  # its request target and headers, as parsed
+        self._refused = False
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
@@ -56,27 +58,46 @@ class GuardedHttpTools(HttpToolsProtocol):
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
+        if self._refused:
+            return
         if self._head_bytes is not None:
             self._head_bytes += len(data)
-            if self._head_bytes > MAX_HEAD_BYTES:
-                self._refuse(431, "Request Header Fields Too Large", "headers_too_large", f"request line and headers larger than {MAX_HEAD_BYTES} bytes")
-                return
         super().data_received(data)
+        if self._head_bytes is not None and self._head_bytes > MAX_HEAD_BYTES:  # still no end of the headers
+            self._too_large()
 
     # parser callbacks
     def on_message_begin(self) -> None:
+        if self._refused:
+            return
         super().on_message_begin()
-        self._head_bytes = 0
+        self._head_bytes = self._head_size = 0
         if self._deadline is None:
             self._arm()
 
+    def on_url(self, url: bytes) -> None:
+        self._head_size += len(url)
+        super().on_url(url)
+
+    def on_header(self, name: bytes, value: bytes) -> None:
+        self._head_size += len(name) + len(value) + 4
+        super().on_header(name, value)
+
     def on_headers_complete(self) -> None:
         self._head_bytes = None
+        if self._refused or self._head_size > MAX_HEAD_BYTES:
+            self._too_large()
+            return
         super().on_headers_complete()
+
+    def on_body(self, body: bytes) -> None:
+        if not self._refused:
+            super().on_body(body)
 
     def on_message_complete(self) -> None:
         self._disarm()
-        super().on_message_complete()
+        if not self._refused:
+            super().on_message_complete()
 
     def on_response_complete(self) -> None:
         super().on_response_complete()
@@ -96,7 +117,11 @@ class GuardedHttpTools(HttpToolsProtocol):
         self._deadline = None
         self._refuse(408, "Request Timeout", "request_timeout", f"the request did not arrive whole within {self.read_timeout_s:g} s")
 
+    def _too_large(self) -> None:
+        self._refuse(431, "Request Header Fields Too Large", "headers_too_large", f"request line and headers larger than {MAX_HEAD_BYTES} bytes")
+
     def _refuse(self, status: int, reason: str, code: str, message: str) -> None:
+        self._refused = True
         self._disarm()
         if self.transport is None or self.transport.is_closing():
             return

@@ -51,7 +51,7 @@ from planner.cell import BUNDLED_CELLS, Cell, CellError, load_cell, parse_cell
 from planner.dcc import Dcc
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
-from service.errors import ApiError, not_found, too_many_sessions, validation
+from service.errors import InternalError, RoadmapMismatch, SessionBusy, TooManySessions, not_found, too_many_sessions, validation
 from service.logs import log_event
 from service.metrics import Metrics
 from service.record_worker import RecorderWorker
@@ -185,7 +185,7 @@ class SessionManager:
             try:
                 return self._bundled(spec), spec
             except CellError as exc:  # pragma: no cover - bundled cells are tested
-                raise ApiError(500, "bad_bundled_cell", str(exc)) from None
+                raise InternalError(f"bundled cell {spec!r} does not load: {exc}") from None
         urdf = spec.get("robot", {}).get("urdf") if isinstance(spec.get("robot"), dict) else None
         if isinstance(urdf, str) and ("/" in urdf or "\\" in urdf or urdf.startswith(".")):
             raise validation(f"cell.robot.urdf: an inline cell can only name a bundled robot file (e.g. 'crs_a465.urdf'), not a path ({urdf!r})")
@@ -229,7 +229,7 @@ class SessionManager:
             try:
                 loaded.roadmap.check_cell(cell, loaded.id)
             except RoadmapError as exc:
-                raise ApiError(409, "roadmap_mismatch", f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
+                raise RoadmapMismatch(f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
         task = ServoTask.from_cell(cell)
         q0 = cell.q0 if body.q0 is None else self._check_q(task, body.q0, "q0")
         overrides = body.mpc.overrides() if body.mpc is not None else {}
@@ -279,7 +279,7 @@ class SessionManager:
         )
         return session
 
-    def _too_many(self) -> ApiError:
+    def _too_many(self) -> TooManySessions:
         return too_many_sessions(self.settings.max_sessions)
 
     def created_body(self, s: Session) -> dict[str, Any]:
@@ -317,7 +317,7 @@ class SessionManager:
         t = float(req.t)
         t_lock = time.perf_counter()
         if not s.lock.acquire(timeout=self.settings.lock_timeout_s):
-            raise ApiError(409, "busy", f"session {sid!r} is still busy with an earlier step after {self.settings.lock_timeout_s:g} s; send one step at a time")
+            raise SessionBusy(f"session {sid!r} is still busy with an earlier step after {self.settings.lock_timeout_s:g} s; send one step at a time")
         try:
             lock_wait = (time.perf_counter() - t_lock) * 1e3
             if s.state == "ended":

@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
-from service.errors import ApiError, not_found, too_many_sessions, unavailable, worker_lost
+from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
 from service.logs import log_event
 from service.metrics import Metrics
 from service.recording_files import past_recording, repair_unfinished
@@ -100,12 +100,12 @@ def _worker_main(conn: Any, settings: Settings) -> None:
                 elif op == "ping":
                     out = None
                 else:
-                    raise ApiError(500, "internal_error", f"unknown worker call {op!r}")
+                    raise InternalError(f"unknown worker call {op!r}")
                 reply: tuple[Any, ...] = ("ok", out)
-            except ApiError as exc:
-                reply = ("err", (exc.status, exc.code, exc.message, exc.detail, exc.headers))
+            except DomainError as exc:
+                reply = ("err", to_wire(exc))
             except Exception as exc:  # noqa: BLE001
-                reply = ("err", (500, "internal_error", f"{type(exc).__name__}: {exc}", None, None))
+                reply = ("err", to_wire(InternalError(f"{type(exc).__name__}: {exc}")))
             conn.send((*reply, manager.live_count(), _halted_total(metrics)))
             for fn in later:
                 fn()
@@ -234,8 +234,7 @@ class ShardedSessions:
                 raise unavailable(f"{'session ' + repr(sid) + ': ' if sid else ''}{gone.why}; it was restarted and its sessions are lost (they answer 410)") from None
             raise worker_lost(sid, gone.why) if sid else unavailable(f"{gone.why}; it was restarted, retry") from None
         if status == "err":
-            code, name, message, detail, headers = payload
-            raise ApiError(code, name, message, detail, headers)
+            raise from_wire(payload)
         return payload
 
     def _worker_of(self, sid: str) -> int:
@@ -337,7 +336,7 @@ class ShardedSessions:
                 self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
             except _WorkerGone as gone:
                 self._replace(w, worker, gone.why)
-            except ApiError:
+            except DomainError:
                 pass
 
     def close_all(self, why: str = "shutdown") -> None:
@@ -347,7 +346,7 @@ class ShardedSessions:
         for worker in workers:
             try:
                 self._exchange(worker, "stop", (), self.settings.worker_timeout_s)
-            except (_WorkerGone, ApiError, EOFError, OSError, BrokenPipeError):
+            except (_WorkerGone, DomainError, EOFError, OSError, BrokenPipeError):
                 pass
         for worker in workers:
             worker.proc.join(timeout=10)

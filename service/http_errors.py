@@ -1,0 +1,114 @@
+"""Domain errors as HTTP answers: the one place that knows each error's status and code.
+
+Every error answer is JSON ``{"error": code, "message": text[, "detail": [...]]}``, with
+``Retry-After`` when the error says when to retry and ``WWW-Authenticate`` on 401. The
+routes, the middlewares (``service.auth``, ``service.app.BodyLimit``) and the exception
+handlers ``install`` registers all answer through ``answer``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service import errors as e
+
+#: kind -> (HTTP status, the body's "error" code); a subclass not listed takes its base's
+STATUS: dict[type[e.DomainError], tuple[int, str]] = {
+    e.InvalidInput: (422, "validation"),
+    e.Unauthorized: (401, "unauthorized"),
+    e.LoopbackOnly: (403, "loopback_only"),
+    e.NotFound: (404, "not_found"),
+    e.SessionBusy: (409, "busy"),
+    e.RoadmapMismatch: (409, "roadmap_mismatch"),
+    e.SessionLost: (410, "session_lost"),
+    e.TooManySessions: (429, "too_many_sessions"),
+    e.InternalError: (500, "internal_error"),
+    e.Unavailable: (503, "unavailable"),
+    e.DomainError: (500, "internal_error"),
+}
+
+_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="servoplan"'}
+
+
+def status_of(exc: e.DomainError) -> tuple[int, str]:
+    for cls in type(exc).__mro__:
+        if cls in STATUS:
+            return STATUS[cls]  # type: ignore[index]
+    return 500, "internal_error"  # pragma: no cover - DomainError is in the table
+
+
+def answer(exc: e.DomainError) -> tuple[int, dict[str, Any], dict[str, str]]:
+    """(status, JSON body, headers) of ``exc``."""
+    status, code = status_of(exc)
+    body: dict[str, Any] = {"error": code, "message": exc.message}
+    if exc.detail is not None:
+        body["detail"] = exc.detail
+    headers: dict[str, str] = {}
+    if exc.retry_after is not None:
+        headers["Retry-After"] = f"{exc.retry_after:g}"
+    if status == 401:
+        headers.update(_CHALLENGE)
+    return status, body, headers
+
+
+def _loc(loc: Any) -> str:
+    parts = [str(x) for x in loc]
+    if parts and parts[0] in ("body", "path", "query", "header"):
+        parts = parts[1:]
+    return ".".join(parts) or "(body)"
+
+
+def _validation_message(errors: list[dict[str, Any]]) -> str:
+    lines = []
+    for err in errors[:10]:
+        kind = err.get("type", "")
+        msg = str(err.get("msg", "")).removeprefix("Value error, ")
+        if kind == "json_invalid":
+            ctx = err.get("ctx", {}) or {}
+            return f"the request body is not valid JSON ({ctx.get('error', msg)}); send Content-Type: application/json"
+        if kind == "extra_forbidden":
+            msg = "unknown field (misspelt?)"
+        elif kind == "finite_number":
+            msg = "must be a finite number (JSON has no NaN or infinity; send null for an untracked feature)"
+        elif kind == "missing":
+            msg = "required field missing"
+        lines.append(f"{_loc(err.get('loc', ()))}: {msg}")
+    if len(errors) > 10:
+        lines.append(f"... and {len(errors) - 10} more")
+    return "; ".join(lines)
+
+
+def install(app: FastAPI, on_reject: Any) -> None:
+    """Register the handlers: domain errors, request validation, Starlette's own HTTP errors.
+    ``on_reject(status)`` counts each refusal (the metrics)."""
+
+    @app.exception_handler(e.DomainError)
+    async def _domain(request: Request, exc: e.DomainError) -> JSONResponse:
+        status, body, headers = answer(exc)
+        on_reject(status)
+        return JSONResponse(body, status_code=status, headers=headers or None)
+
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        on_reject(422)
+        errs = list(exc.errors())
+        detail = [{"loc": _loc(x.get("loc", ())), "msg": str(x.get("msg", "")), "type": x.get("type", "")} for x in errs[:50]]
+        return JSONResponse({"error": "validation", "message": _validation_message(errs), "detail": detail}, status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        if exc.status_code == 400 and exc.detail == "There was an error parsing the body":
+            # FastAPI's answer to a body it cannot even decode (not UTF-8): the same 422 as malformed JSON
+            cause = exc.__cause__
+            why = f"{type(cause).__name__}: {cause}" if cause is not None else "unreadable"
+            on_reject(422)
+            return JSONResponse({"error": "validation", "message": f"the request body is not valid JSON ({why}); send UTF-8 JSON with Content-Type: application/json"}, status_code=422)
+        on_reject(exc.status_code)
+        code = {404: "not_found", 405: "method_not_allowed"}.get(exc.status_code, "http_error")
+        message = f"no route {request.method} {request.url.path}; see /docs" if exc.status_code in (404, 405) else str(exc.detail)
+        return JSONResponse({"error": code, "message": message}, status_code=exc.status_code, headers=getattr(exc, "headers", None))

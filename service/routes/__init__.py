@@ -1,0 +1,1 @@
+"""The HTTP routes, one router per resource: ``health`` (liveness, metrics), ``roadmaps``, ``sessions``."""
