@@ -8,9 +8,10 @@ cell. It holds a ``ServoTask``, the ``Regions`` of its roadmap, the goal configu
 algorithm; it validates, serializes, times, records and answers.
 
 Concurrency: each session has a lock; the app admits at most one step per session at a
-time (``service.admission``: a second step sent while one is in flight gets 409 at once),
-so the lock is contended only by delete and the watchdog (a step waits for it up to
-``lock_timeout_s``, then 409). Steps of different sessions run in parallel threads.
+time (``service.admission``: a second step sent while one is in flight is refused at once,
+``SessionBusy``), so the lock is contended only by delete and the watchdog (a step waits for
+it up to ``lock_timeout_s``, then ``SessionBusy``). Refusals are domain errors
+(``service.errors``); ``service.http_errors`` says how HTTP answers them. Steps of different sessions run in parallel threads.
 
 Watchdog: a session that has not been stepped for ``watchdog_s`` (counted from its last
 answered step, or from its creation) is halted: its recording is closed, its controller
