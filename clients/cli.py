@@ -191,9 +191,17 @@ def serve(
     from service import logs
     from service.app import create_app
 
+    from service.server import config
+
     logs.configure(log_level)
     app_ = create_app(settings)
-    uvicorn.run(app_, host=settings.host, port=settings.port, log_level=log_level, access_log=False, timeout_graceful_shutdown=10)
+    server = uvicorn.Server(config(app_, settings, log_level=log_level))
+    try:
+        server.run()
+    except KeyboardInterrupt:  # as uvicorn.run: SIGINT re-raised after the graceful shutdown
+        pass
+    if not server.started:
+        raise typer.Exit(3)  # as uvicorn.run: the app did not start (see the log)
 
 
 @app.command()

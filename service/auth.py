@@ -3,6 +3,11 @@
 When the service has a token (``SERVOPLAN_TOKEN``), every ``/v1`` request must carry
 ``Authorization: Bearer <token>``; the comparison is constant-time. Without a token the
 routes are open, and ``servoplan serve`` refuses to bind anything but loopback.
+
+The rule is enforced where requests arrive too, whatever server runs the app: without a
+token (or with one shorter than ``MIN_TOKEN_LENGTH``), a request that reached the service on
+a non-loopback address (the ASGI scope's ``server``: the local address of its connection)
+is answered 403, so ``create_app`` served on 0.0.0.0 by another ASGI server stays local.
 """
 
 from __future__ import annotations
@@ -13,22 +18,21 @@ from typing import Any
 
 from fastapi import Request
 
-from service.errors import ApiError
-
-_CHALLENGE = {"WWW-Authenticate": 'Bearer realm="servoplan"'}
-
+from service.errors import DomainError, LoopbackOnly, Unauthorized
+from service.http_errors import answer
+from service.settings import MIN_TOKEN_LENGTH, TOKEN_ENV, is_loopback
 
 def check_token(expected: str | None, header: str | None) -> None:
-    """Raise a 401 ApiError unless ``header`` is ``Bearer <expected>`` (or no token is configured)."""
+    """Raise ``Unauthorized`` unless ``header`` is ``Bearer <expected>`` (or no token is configured)."""
     if not expected:
         return
     if not header:
-        raise ApiError(401, "unauthorized", "missing Authorization header: send 'Authorization: Bearer <token>' (the service's SERVOPLAN_TOKEN)", headers=_CHALLENGE)
+        raise Unauthorized("missing Authorization header: send 'Authorization: Bearer <token>' (the service's SERVOPLAN_TOKEN)")
     scheme, _, value = header.strip().partition(" ")
     if scheme.lower() != "bearer" or not value.strip():
-        raise ApiError(401, "unauthorized", "Authorization header must be 'Bearer <token>'", headers=_CHALLENGE)
+        raise Unauthorized("Authorization header must be 'Bearer <token>'")
     if not hmac.compare_digest(value.strip().encode("utf-8"), expected.encode("utf-8")):
-        raise ApiError(401, "unauthorized", "invalid bearer token", headers=_CHALLENGE)
+        raise Unauthorized("invalid bearer token")
 
 
 def require_token(request: Request) -> None:
@@ -46,24 +50,50 @@ class TokenGate:
         self.app = app
         self.token = token
         self.on_reject = on_reject
+        self.loopback_only = not token or len(token) < MIN_TOKEN_LENGTH
 
     async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
-        path = scope.get("path", "") if scope["type"] == "http" else ""
-        if self.token and (path == "/v1" or path.startswith("/v1/")):
-            header = None
-            for name, value in scope.get("headers", []):
-                if name == b"authorization":
-                    header = value.decode("latin-1")
-                    break
-            try:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        try:
+            if self.loopback_only:
+                check_local(scope.get("server"), self.token)
+            path = scope.get("path", "")
+            if self.token and (path == "/v1" or path.startswith("/v1/")):
+                header = None
+                for name, value in scope.get("headers", []):
+                    if name == b"authorization":
+                        header = value.decode("latin-1")
+                        break
                 check_token(self.token, header)
-            except ApiError as exc:
-                if self.on_reject is not None:
-                    self.on_reject(exc.status)
-                body = json.dumps(exc.body()).encode()
-                headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-                headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in (exc.headers or {}).items()]
-                await send({"type": "http.response.start", "status": exc.status, "headers": headers})
-                await send({"type": "http.response.body", "body": body})
+        except DomainError as exc:
+            status, content, extra = answer(exc)
+            if self.on_reject is not None:
+                self.on_reject(status)
+            if scope["type"] == "websocket":
+                # accepted, then closed with the reason: a client sees why (a close before the
+                # accept reaches it only as an HTTP 403 without a message)
+                await receive()
+                await send({"type": "websocket.accept"})
+                await send({"type": "websocket.close", "code": 1008, "reason": exc.message[:120]})
                 return
+            body = json.dumps(content).encode()
+            headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+            headers += [(k.lower().encode("latin-1"), v.encode("latin-1")) for k, v in extra.items()]
+            await send({"type": "http.response.start", "status": status, "headers": headers})
+            await send({"type": "http.response.body", "body": body})
+            return
         await self.app(scope, receive, send)
+
+
+def check_local(server: Any, token: str | None) -> None:
+    """Raise ``LoopbackOnly`` when a request arrived on a non-loopback address (``server``: the
+    ASGI scope's (host, port); None for a Unix socket, which is local)."""
+    if server is None or is_loopback(str(server[0])):
+        return
+    why = "no token" if not token else f"a token shorter than {MIN_TOKEN_LENGTH} characters"
+    raise LoopbackOnly(
+        f"this service has {why}, so it answers only on loopback (127.0.0.1); its operator must set {TOKEN_ENV} "
+        f"(at least {MIN_TOKEN_LENGTH} random characters) to serve other addresses",
+    )

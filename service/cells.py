@@ -102,7 +102,7 @@ class CellRegistry:
         return None if item is None else item.cell
 
     def resolve(self, spec: str | dict[str, Any]) -> tuple[Cell, str]:
-        """The cell a session asks for: (cell, "name" or "inline"); ApiError 422 otherwise."""
+        """The cell a session asks for: (cell, "name" or "inline"); InvalidInput (422) otherwise."""
         if isinstance(spec, str):
             cell = self.get(spec)
             if cell is None:

@@ -13,12 +13,12 @@ Protocol
 - Each text frame the client sends is a ``StepRequest`` object; the answer frame is the
   ``StepResponse`` the REST route would give (with ``timings_ms.service_ms``).
 - A frame that REST would answer with a 4xx (a field out of range, a decreasing ``t``, a
-  busy session) is answered with ``{"error", "message", "status"[, "detail"]}`` and the
+  busy session: at most one step per session is in flight, REST and stream together) is answered with ``{"error", "message", "status"[, "detail"]}`` and the
   stream stays open: the session is unchanged, as after a REST 4xx.
 - A frame that is not a JSON object (binary, not UTF-8, not JSON, not an object) closes
   the stream with **1007** (invalid payload) and the reason; one larger than the service's
   body limit with **1009**.
-- The session ended (deleted, or forgotten after a halt): close **4410**.
+- The session ended (deleted, forgotten after a halt, or lost with its worker): close **4410**.
 - Watchdog: no frame for ``watchdog_s`` closes the stream with **4408**; the session is
   halted by the service's watchdog as for REST (later steps answer ``halted``).
 """
@@ -36,7 +36,8 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
 from service.auth import check_token
-from service.errors import ApiError
+from service.errors import DomainError
+from service.http_errors import answer
 from service.schemas import StepRequest
 
 router = APIRouter()
@@ -74,16 +75,19 @@ async def stream(ws: WebSocket, session_id: str) -> None:
     manager = app.state.sessions
     await ws.accept()
     try:
-        check_token(settings.token, ws.headers.get("authorization"))
-    except ApiError as exc:
-        app.state.metrics.rejected.labels(str(exc.status)).inc()
+        check_token(settings.token, ws.headers.get("authorization"))  # TokenGate refuses first; kept for apps without it
+    except DomainError as exc:
+        app.state.metrics.rejected.labels("401").inc()
         await ws.close(CLOSE_POLICY, _reason(exc.message))
         return
     try:
         await anyio.to_thread.run_sync(manager.state, session_id)
-    except ApiError as exc:
-        await ws.close(CLOSE_UNKNOWN if exc.status == 404 else CLOSE_POLICY, _reason(exc.message))
+    except DomainError as exc:
+        status, _, _ = answer(exc)
+        await ws.close(CLOSE_UNKNOWN if status in (404, 410) else CLOSE_POLICY, _reason(exc.message))
         return
+    admission = app.state.admission
+    pools = app.state.pools
     limit = settings.body_limit
     while True:
         try:
@@ -116,13 +120,15 @@ async def stream(ws: WebSocket, session_id: str) -> None:
             continue
         later: list[Callable[[], None]] = []
         try:
-            out = await anyio.to_thread.run_sync(partial(manager.step, session_id, req, defer=later))
-        except ApiError as exc:
-            app.state.metrics.rejected.labels(str(exc.status)).inc()
-            if exc.status == 404:
+            with admission.one_at_a_time(session_id):
+                out = await anyio.to_thread.run_sync(partial(manager.step, session_id, req, defer=later), limiter=pools.steps)
+        except DomainError as exc:
+            status, body, _ = answer(exc)
+            app.state.metrics.rejected.labels(str(status)).inc()
+            if status in (404, 410):
                 await ws.close(CLOSE_ENDED, _reason(exc.message))
                 return
-            await ws.send_text(json.dumps({**exc.body(), "status": exc.status}))
+            await ws.send_text(json.dumps({**body, "status": status}))
             continue
         try:
             await ws.send_text(json.dumps(out, allow_nan=False))
