@@ -167,12 +167,13 @@ def serve(
     watchdog: Annotated[Optional[float], typer.Option(min=0.01, help="halt a session not stepped for this many seconds (default $SERVOPLAN_WATCHDOG_S or 5)")] = None,
     log_level: Annotated[str, typer.Option(help="uvicorn and event log level")] = "info",
     workers: Annotated[Optional[int], typer.Option(min=1, max=64, help="processes that hold the sessions (default $SERVOPLAN_WORKERS or 1: in the HTTP process)")] = None,
+    replica: Annotated[Optional[str], typer.Option(help="this replica's name behind a load balancer (default $SERVOPLAN_REPLICA): session ids become NAME-<hex>, see deploy/haproxy.cfg")] = None,
 ) -> None:
     """The servo service (uvicorn). Without a token it binds loopback only."""
     from service.settings import Settings, SettingsError, check_bind
 
     try:
-        settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog, workers=workers)
+        settings = Settings.from_env(token_env=token_env, host=host, port=port, roadmaps_dir=roadmaps, recordings_dir=recordings, max_sessions=max_sessions, watchdog_s=watchdog, workers=workers, replica=replica)
         check_bind(settings.host, settings.token)
     except SettingsError as exc:
         _fail(str(exc))

@@ -31,7 +31,6 @@ import collections
 import logging
 import math
 import os
-import secrets
 import shutil
 import tempfile
 import threading
@@ -51,6 +50,7 @@ from planner.dcc import Dcc
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
 from service.errors import ApiError, not_found, validation
+from service.ids import new_session_id, recording_name
 from service.logs import log_event
 from service.metrics import Metrics
 from service.record_worker import RecorderWorker
@@ -243,11 +243,11 @@ class SessionManager:
                 log_event("session.no_goal", level="warning", cell=cell.name, reason=str(exc))
         regions = Regions(Dcc(task.world), loaded.roadmap if loaded else None)
         servo = MpcServo(task, regions, mpc, goal_q=goal_q)
-        sid = secrets.token_hex(8)
+        sid = new_session_id(st.replica)
         session = Session(sid, cell, task, servo, mpc, loaded.id if loaded else None, q0, goal_q, time.time(), time.monotonic())
         if self.recording_enabled:
             assert self.recordings_dir is not None and self.recorder_factory is not None
-            path = self.recordings_dir / f"{sid}.rrd"
+            path = self.recordings_dir / recording_name(sid)
             session.recording_path = path
             try:
                 # the recorder gets its own task (own collision world): it runs in another thread

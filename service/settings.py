@@ -10,6 +10,7 @@
 | ``SERVOPLAN_MAX_SESSIONS`` | ``16`` | live sessions at once (more: 429) |
 | ``SERVOPLAN_WATCHDOG_S`` | ``5`` | a session not stepped for this long is halted |
 | ``SERVOPLAN_BODY_LIMIT`` | ``262144`` | largest request body in bytes (more: 413) |
+| ``SERVOPLAN_REPLICA`` | unset | this replica's name behind a load balancer: session ids become ``<name>-<hex>`` (``service.ids``) |
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
+
+from service.ids import valid_replica
 
 TOKEN_ENV = "SERVOPLAN_TOKEN"
 
@@ -43,6 +46,7 @@ class Settings:
     ended_kept: int = 1000  # how many ended sessions' recordings stay downloadable by id
     sweep_interval_s: float | None = None  # watchdog scan period; default min(1, watchdog_s / 4)
     workers: int = 1  # processes that hold sessions; 1: sessions live in the HTTP process
+    replica: str | None = None  # name prefixed to session ids, for routing by a load balancer (service.ids)
 
     def __post_init__(self) -> None:
         if self.token is not None and not self.token.strip():
@@ -57,6 +61,8 @@ class Settings:
             raise SettingsError(f"watchdog_s must be > 0, got {self.watchdog_s}")
         if self.body_limit < 1024:
             raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
+        if self.replica is not None and not valid_replica(self.replica):
+            raise SettingsError(f"replica must be lower-case letters and digits, starting with a letter, at most 16 characters (no '-'), got {self.replica!r}")
         for name in ("roadmaps_dir", "recordings_dir"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, Path):
@@ -91,6 +97,7 @@ class Settings:
         vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
         vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
         vals["workers"] = num("SERVOPLAN_WORKERS", int)
+        vals["replica"] = env.get("SERVOPLAN_REPLICA") or None
         vals.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known
