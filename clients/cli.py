@@ -203,38 +203,40 @@ def bench(
 
 @app.command()
 def replay(
-    file: Annotated[Path, typer.Argument(help="a session recording (.rrd)")],
+    file: Annotated[Optional[Path], typer.Argument(help="a session recording (.rrd); omit with --follow")] = None,
     web: Annotated[bool, typer.Option(help="serve the web viewer on 127.0.0.1 instead of opening the native viewer")] = False,
     web_port: Annotated[int, typer.Option(min=1, max=65535, help="HTTP port of the web viewer")] = 9090,
     grpc_port: Annotated[int, typer.Option(min=1, max=65535, help="gRPC port the web viewer reads from")] = 9876,
+    follow: Annotated[Optional[tuple[str, str]], typer.Option(metavar="URL SESSION_ID", help="watch a running session of the service at URL live (its recording as it is written)")] = None,
+    token: Annotated[Optional[str], typer.Option(help="bearer token for --follow (default: $SERVOPLAN_TOKEN)")] = None,
 ) -> None:
-    """Open a recording in the rerun viewer (native, or --web on 127.0.0.1)."""
-    from clients.replay import (
-        check_recording,
-        start_viewer,
-        stop_viewer,
-        wait_for_port,
-        web_url,
-    )
+    """Open a recording in the rerun viewer (native, or --web on 127.0.0.1), or --follow a running session."""
+    from clients.replay import check_recording, run_viewer
 
-    if not file.is_file():
-        _fail(f"{file}: no such recording")
-    problem = check_recording(file)
-    if problem and "footer" not in problem:
-        _fail(f"{file}: not a readable rerun recording: {problem}")
+    if (file is None) == (follow is None):
+        _fail("give a recording FILE or --follow URL SESSION_ID (not both)")
     if not web and not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY"):
         _fail("no display for the native viewer; use --web to serve the web viewer on 127.0.0.1")
-    proc = start_viewer(file, web, web_port, grpc_port)
-    try:
-        if web:
-            if not wait_for_port(web_port):
-                _fail(f"the web viewer did not start on 127.0.0.1:{web_port}")
-            console.print(f"web viewer: {web_url(web_port, grpc_port)}  (Ctrl-C to stop)")
-        proc.wait()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        stop_viewer(proc)
+    live = None
+    if follow is not None:
+        from clients.client import ServiceError
+        from clients.follow import LiveRecording
+
+        url, session_id = follow
+        live = LiveRecording(url, session_id, token or os.environ.get("SERVOPLAN_TOKEN") or None)
+        try:
+            live.open()
+        except ServiceError as exc:
+            live.close()
+            _fail(f"--follow: {exc}")
+    else:
+        assert file is not None
+        if not file.is_file():
+            _fail(f"{file}: no such recording")
+        problem = check_recording(file)
+        if problem and "footer" not in problem:
+            _fail(f"{file}: not a readable rerun recording: {problem}")
+    raise typer.Exit(run_viewer(file, web, web_port, grpc_port, lambda text: (err if text.startswith("error") else console).print(text, markup=False, highlight=False, soft_wrap=True), follow=live))
 
 
 @app.command()

@@ -2,18 +2,27 @@
 
 The native viewer needs a display. ``--web`` serves rerun's web viewer and its gRPC proxy
 on 127.0.0.1 only and prints the URL. The ``rerun`` on PATH is a Python wrapper around
-the real binary, so the viewer runs in its own process group and is stopped as a group.
+the real binary, so the viewer runs in its own process group and is stopped as a group,
+on Ctrl-C and on SIGTERM alike. ``--follow URL SESSION_ID`` feeds the viewer's stdin
+(``rerun -``) with a running session's live recording (``clients.follow``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from clients.follow import LiveRecording
 
 
 def rerun_executable() -> str:
@@ -26,11 +35,12 @@ def rerun_executable() -> str:
     return found
 
 
-def viewer_command(path: Path, web: bool, web_port: int = 9090, grpc_port: int = 9876) -> list[str]:
+def viewer_command(path: Path | None, web: bool, web_port: int = 9090, grpc_port: int = 9876) -> list[str]:
+    """The rerun command line; ``path`` None: read the recording from stdin (``rerun -``)."""
     cmd = [rerun_executable()]
     if web:
         cmd += ["--serve-web", "--bind", "127.0.0.1", "--web-viewer-port", str(web_port), "--port", str(grpc_port)]
-    return [*cmd, str(path)]
+    return [*cmd, "-" if path is None else str(path)]
 
 
 def check_recording(path: Path) -> str | None:
@@ -39,11 +49,13 @@ def check_recording(path: Path) -> str | None:
     return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["unreadable"])[-1]
 
 
-def start_viewer(path: Path, web: bool, web_port: int = 9090, grpc_port: int = 9876) -> subprocess.Popen:
+def start_viewer(path: Path | None, web: bool, web_port: int = 9090, grpc_port: int = 9876) -> subprocess.Popen:
+    """The viewer on ``path``, or (None) on what is written to the returned process's stdin."""
     env = {**os.environ, "RERUN_ANALYTICS": "0"}
     subprocess.run([rerun_executable(), "analytics", "disable"], capture_output=True, env=env)
     return subprocess.Popen(viewer_command(path, web, web_port, grpc_port), start_new_session=True, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE if web else None)
+                            stdin=subprocess.PIPE if path is None else subprocess.DEVNULL,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL if web else None)
 
 
 def stop_viewer(proc: subprocess.Popen) -> None:
@@ -71,3 +83,64 @@ def wait_for_port(port: int, timeout: float = 15.0) -> bool:
                 return True
         time.sleep(0.2)
     return False
+
+
+class _Terminated(Exception):
+    """SIGTERM arrived: stop like Ctrl-C."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    raise _Terminated()
+
+
+def run_viewer(file: Path | None, web: bool, web_port: int, grpc_port: int, say: Callable[[str], None],
+               follow: LiveRecording | None = None) -> int:
+    """Run the viewer on ``file``, or on ``follow``'s live stream, until the viewer exits or
+    Ctrl-C / SIGTERM; the viewer's whole process group is stopped either way. 0 on a clean
+    stop, 1 when the live stream failed (the viewer keeps what it got until stopped)."""
+    previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    proc = start_viewer(file, web, web_port, grpc_port)
+    copier: threading.Thread | None = None
+    failed: list[str] = []
+    try:
+        if follow is not None:  # fed first: rerun reads stdin before it serves the web viewer
+            assert proc.stdin is not None
+            stdin = proc.stdin
+
+            def sink(chunk: bytes) -> None:
+                stdin.write(chunk)
+                stdin.flush()
+
+            def copy() -> None:
+                try:
+                    follow.copy_to(sink)
+                    say(f"session {follow.session_id} is no longer active ({follow.received} bytes received); the viewer keeps its recording until Ctrl-C")
+                except BrokenPipeError:
+                    pass  # the viewer was closed
+                except Exception as exc:  # noqa: BLE001 - reported, the viewer stays up
+                    failed.append(str(exc))
+                    say(f"error: {exc}")
+                finally:
+                    with contextlib.suppress(OSError):
+                        stdin.close()
+
+            copier = threading.Thread(target=copy, name="follow", daemon=True)
+            copier.start()
+        if web:
+            if not wait_for_port(web_port):
+                say(f"error: the web viewer did not start on 127.0.0.1:{web_port}")
+                return 2
+            say(f"web viewer: {web_url(web_port, grpc_port)}  (Ctrl-C to stop)")
+        proc.wait()
+    except (KeyboardInterrupt, _Terminated):
+        pass
+    finally:
+        if follow is not None:
+            follow.stop()
+        stop_viewer(proc)
+        if follow is not None:
+            follow.close()
+        if copier is not None:
+            copier.join(timeout=5)
+        signal.signal(signal.SIGTERM, previous)
+    return 1 if failed else 0

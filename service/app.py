@@ -28,6 +28,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.auth import TokenGate, require_token
 from service.errors import ApiError
+from service.live import live_router
 from service.logs import log_event
 from service.metrics import Metrics
 from service.roadmaps import RoadmapRegistry
@@ -272,5 +273,6 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
         return FileResponse(path, media_type="application/octet-stream", filename=f"{session_id}.rrd", background=cleanup)
 
     app.include_router(v1)
+    app.include_router(live_router(manager, settings))
     app.state.started = time.time()
     return app
