@@ -154,16 +154,17 @@ class SimulatedCell(threading.Thread):
 
 
 def test_live_view_of_a_running_session(page: ViewerPage, tmp_path: Path) -> None:
-    settings = Settings(recordings_dir=tmp_path / "recordings", watchdog_s=10.0)
+    settings = Settings(recordings_dir=tmp_path / "recordings", watchdog_s=120.0)
     with running(settings, recorder_factory="default") as url:
         sid = httpx.post(url + "/v1/sessions", json={"cell": "paper-experiment"}, timeout=60).json()["id"]
         cell = SimulatedCell(url, sid)
-        cell.start()
         cli = None
         try:
             cli, ports = _open_replay(["--follow", url, sid], page)
-            rows, ids = page.wait_for(lambda rows, ids: SESSION_ENTITIES <= set(rows), "the running session's entities")
-            assert ids == {sid}
+            rows, ids = page.wait_for(lambda rows, ids: {"/image/bounds", "/image/desired", "/world/obstacles/box"} <= set(rows), "the new session's static entities")
+            assert ids == {sid} and "/series/servo/error_px" not in rows
+            cell.start()  # the cell starts stepping while the viewer watches
+            rows, _ = page.wait_for(lambda rows, ids: SESSION_ENTITIES <= set(rows), "the running session's entities")
             first, stepped = rows["/series/servo/error_px"], cell.steps
             rows, _ = page.wait_for(lambda rows, ids: rows.get("/series/servo/error_px", 0) >= first + 3, "new steps arriving", timeout=90)
             assert cell.steps > stepped and cell.error is None, cell.error
