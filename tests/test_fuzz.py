@@ -233,7 +233,8 @@ def check_moving(q: np.ndarray, features: list[Any], ans: dict[str, Any]) -> Non
 
 # -------------------------------------------------------------------------- tests
 @pytest.mark.filterwarnings("ignore::RuntimeWarning")  # overflow inside numpy on 1e308-pixel inputs: answered, not an error
-@schema.parametrize()
+# the live recording stream follows an active session until it ends, so it is not fuzzed here (tests/test_live.py checks its refusals)
+@schema.exclude(path_regex=r"/recording/live$").parametrize()
 @settings(max_examples=MAX_EXAMPLES, derandomize=True, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 def test_api_fuzz(case: Any, live: Live) -> None:
     pp = case.path_parameters
