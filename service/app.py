@@ -30,6 +30,7 @@ from service import http_errors
 from service.admission import Pools, StepAdmission
 from service.auth import TokenGate, require_token
 from service.cells import CellRegistry
+from service.live import live_router
 from service.logs import log_event
 from service.metrics import Metrics
 from service.recording_files import repair_unfinished
@@ -177,5 +178,6 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     v1.include_router(sessions_routes.router)
     app.include_router(v1)
     app.include_router(stream_router)
+    app.include_router(live_router(manager, settings))
     app.state.started = time.time()
     return app

@@ -1,7 +1,7 @@
 """The recordings directory across restarts: past sessions' files by id, and unfinished files repaired.
 
-A session's recording is ``<recordings>/<session-id>.rrd``; session ids are 16 lowercase hex
-digits (``secrets.token_hex(8)``). After a restart the service no longer knows the session,
+A session's recording is ``<recordings>/<session-id>.rrd``; session ids are
+``[<replica>-]<16 lowercase hex digits>`` (``service.ids``). After a restart the service no longer knows the session,
 but the file is still the session's: ``past_recording`` finds it, accepting only an id of
 exactly that form, so no request can name any other file.
 
@@ -14,17 +14,14 @@ runs at start-up, before any session exists, and re-encodes each such file with 
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterable
 from pathlib import Path
 
+from service.ids import SESSION_ID_RE
 from service.logs import log_event
 
-SESSION_ID = re.compile(r"[0-9a-f]{16}")
-
-
 def is_session_id(sid: str) -> bool:
-    return SESSION_ID.fullmatch(sid) is not None
+    return SESSION_ID_RE.fullmatch(sid) is not None
 
 
 def past_recording(recordings_dir: Path | None, sid: str) -> Path | None:

@@ -14,6 +14,7 @@
 | ``SERVOPLAN_READ_TIMEOUT_S`` | ``10`` | a request must arrive whole (headers and body) within this (else 408) |
 | ``SERVOPLAN_WORKERS`` | ``1`` | processes that hold the sessions (``servoplan serve --workers``) |
 | ``SERVOPLAN_WORKER_TIMEOUT_S`` | ``30`` | longest wait for a worker process's answer (then 503, and the worker is replaced) |
+| ``SERVOPLAN_REPLICA`` | unset | this replica's name behind a load balancer: session ids become ``<name>-<hex>`` (``service.ids``) |
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
+
+from service.ids import valid_replica
 
 TOKEN_ENV = "SERVOPLAN_TOKEN"
 MIN_TOKEN_LENGTH = 16  # characters a token must have when the service binds beyond loopback
@@ -51,6 +54,7 @@ class Settings:
     workers: int = 1  # processes that hold sessions; 1: sessions live in the HTTP process
     read_timeout_s: float = 10.0  # a request must arrive whole within this (service.server)
     worker_timeout_s: float = 30.0  # longest wait for a worker process's answer (--workers N); then 503
+    replica: str | None = None  # name prefixed to session ids, for routing by a load balancer (service.ids)
 
     def __post_init__(self) -> None:
         if self.token is not None and not self.token.strip():
@@ -69,6 +73,8 @@ class Settings:
             raise SettingsError(f"worker_timeout_s must be in (0, 600], got {self.worker_timeout_s}")
         if self.body_limit < 1024:
             raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
+        if self.replica is not None and not valid_replica(self.replica):
+            raise SettingsError(f"replica must be lower-case letters and digits, starting with a letter, at most 16 characters (no '-'), got {self.replica!r}")
         for name in ("roadmaps_dir", "recordings_dir", "cells_dir"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, Path):
@@ -106,6 +112,7 @@ class Settings:
         vals["workers"] = num("SERVOPLAN_WORKERS", int)
         vals["read_timeout_s"] = num("SERVOPLAN_READ_TIMEOUT_S", float)
         vals["worker_timeout_s"] = num("SERVOPLAN_WORKER_TIMEOUT_S", float)
+        vals["replica"] = env.get("SERVOPLAN_REPLICA") or None
         vals.update({k: v for k, v in overrides.items() if v is not None})
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known
