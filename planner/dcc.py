@@ -78,6 +78,13 @@ class Dcc:
         """Seed the cache with distances computed elsewhere (a roadmap's milestones)."""
         self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin - self.world.distance_tolerance
 
+    def seed_eta(self, q: Array, eta: Array) -> None:
+        """Seed the cache with η(q) as ``eta`` returned it (in another process, say): bit for bit
+        the value a query here would give, so certificates do not depend on where it came from."""
+        if len(self._cache) >= self.cache_limit:
+            self._cache.clear()
+        self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(eta, dtype=float)
+
     def motion(self, dq: Array) -> Array:
         """ℓ_k bound per body for a joint displacement dq."""
         return np.abs(dq) @ self.R

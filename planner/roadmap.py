@@ -15,7 +15,7 @@ import hashlib
 import json
 import time
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from importlib import metadata
 from pathlib import Path
@@ -200,7 +200,284 @@ def _checksum(arrays: dict[str, Array]) -> str:
     return h.hexdigest()
 
 
+Mapper = Callable[[Callable[[Any], Any], Iterable[Any]], Iterable[Any]]
+"""``map``-like executor: ``mapper(fn, items)`` gives ``fn(item)`` for every item, in the order
+of the items. ``builtins.map`` is the serial one; the function is pure and picklable, so a
+mapper may run it in other processes or on other machines, and run an item again."""
+
+CANDIDATE_BLOCK = 512
+SAMPLE_BATCH = 128
+EDGE_BATCH = 256
+
+_PROCESS_DCC: dict[tuple[str, str], Dcc] = {}
+
+
+def _process_dcc(cell: Cell) -> Dcc:
+    """This process's DCC for ``cell`` (built once per process and cell content)."""
+    key = (cell.content_hash(), cell.robot_hash())
+    dcc = _PROCESS_DCC.get(key)
+    if dcc is None:
+        if len(_PROCESS_DCC) >= 4:
+            _PROCESS_DCC.clear()
+        dcc = _PROCESS_DCC[key] = Dcc(CollisionWorld.from_cell(cell))
+    return dcc
+
+
+class _LocalDcc:
+    """Pickles to its cell alone: in the building process it uses the caller's DCC, elsewhere
+    one built from the cell (``CollisionWorld.from_cell``), so both give the same answers."""
+
+    def __init__(self, cell: Cell, dcc: Dcc | None) -> None:
+        self.cell = cell
+        self._dcc = dcc
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "_dcc"}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state, _dcc=None)
+
+    def dcc(self) -> Dcc:
+        if self._dcc is None:
+            self._dcc = _process_dcc(self.cell)
+        return self._dcc
+
+
+class ClearanceBatch(_LocalDcc):
+    """Pure: configurations (B, dof) -> η (B, bodies), the per-body clearance beyond the margin
+    (``Dcc.eta``); a configuration is a valid milestone when every η > 0."""
+
+    def __call__(self, qs: Array) -> Array:
+        dcc = self.dcc()
+        return np.array([dcc.eta(q) for q in np.asarray(qs, dtype=float)]).reshape(len(qs), -1)
+
+
+class EdgeCertifier(_LocalDcc):
+    """Pure: candidate edges (C, 2) of milestone indices -> their DCC verdicts.
+
+    Each motion runs from ``milestones[a]`` to ``milestones[b]`` (the direction OMPL's PRM
+    checks it in: from the earlier milestone to the new one). The milestones' η travel with
+    the certifier and seed the DCC cache, so no endpoint is measured twice. Returns
+    ``(free (C,) bool, boxes per edge (C,) int, boxes_lo, boxes_hi, distance queries)``, the
+    boxes of the free edges in order, each edge's boxes ordered from a to b.
+    """
+
+    def __init__(self, cell: Cell, milestones: Array, eta: Array, dcc: Dcc | None = None) -> None:
+        super().__init__(cell, dcc)
+        self.milestones = np.ascontiguousarray(milestones, dtype=float)
+        self.eta = np.asarray(eta, dtype=float)
+        self._seeded: Dcc | None = None
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        super().__setstate__(state)
+        self._seeded = None
+
+    def __call__(self, pairs: Array) -> tuple[Array, Array, Array, Array, int]:
+        dcc = self.dcc()
+        if self._seeded is not dcc:
+            for q, e in zip(self.milestones, self.eta):
+                dcc.seed_eta(q, e)
+            self._seeded = dcc
+        q0 = dcc.queries
+        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+        free = np.zeros(len(pairs), dtype=bool)
+        count = np.zeros(len(pairs), dtype=np.int64)
+        lo_parts, hi_parts = [], []
+        for c, (a, b) in enumerate(pairs):
+            res = dcc.check(self.milestones[a], self.milestones[b])
+            if res.free:
+                free[c] = True
+                count[c] = len(res.boxes_lo)
+                lo_parts.append(res.boxes_lo)
+                hi_parts.append(res.boxes_hi)
+        dof = self.milestones.shape[1]
+        lo = np.concatenate(lo_parts) if lo_parts else np.zeros((0, dof))
+        hi = np.concatenate(hi_parts) if hi_parts else np.zeros((0, dof))
+        return free, count, lo, hi, dcc.queries - q0
+
+
+def candidate_edges(milestones: Array, k: int, block: int = CANDIDATE_BLOCK) -> Array:
+    """The motions OMPL's PRM (``og.PRM``, k-nearest connection) tries, all at once: for each
+    milestone m, in sampling order, its ``k`` nearest earlier milestones n < m (Euclidean
+    joint distance), nearest first; rows (n, m).
+
+    PRM's connection rule tries every one of them whatever the earlier checks said, so the
+    candidate set is fixed by the milestones alone and the checks can run in any order or
+    in parallel. Blocks of ``block`` milestones: a k-d tree over all earlier blocks plus exact
+    distances within the block; O(V·log V) per block.
+    """
+    from scipy.spatial import cKDTree
+
+    Q = np.ascontiguousarray(milestones, dtype=float)
+    V = len(Q)
+    rows: list[Array] = []
+    for s in range(0, V, block):
+        e = min(s + block, V)
+        B = Q[s:e]
+        inner = np.sqrt(((B[:, None, :] - B[None, :, :]) ** 2).sum(axis=2))
+        inner[np.triu_indices(e - s)] = np.inf  # only earlier milestones of the block
+        d_parts, i_parts = [inner], [np.broadcast_to(np.arange(s, e), inner.shape)]
+        if s > 0:
+            kk = min(k, s)
+            d, i = cKDTree(Q[:s]).query(B, k=kk)
+            d_parts.append(np.asarray(d).reshape(len(B), kk))
+            i_parts.append(np.asarray(i).reshape(len(B), kk))
+        D = np.concatenate(d_parts, axis=1)
+        I = np.concatenate(i_parts, axis=1)
+        order = np.lexsort((I, D), axis=1)[:, :k]
+        Dk = np.take_along_axis(D, order, axis=1)
+        Ik = np.take_along_axis(I, order, axis=1)
+        m = np.broadcast_to(np.arange(s, e)[:, None], Ik.shape)
+        keep = np.isfinite(Dk)
+        rows.append(np.stack([Ik[keep], m[keep]], axis=1))
+    return np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 2), dtype=np.int64)
+
+
+def _sample_milestones(
+    sampler: ClearanceBatch, lower: Array, upper: Array, n: int, rng: np.random.Generator, run: Mapper,
+    progress: Callable[[str, int, int], None] | None,
+) -> tuple[Array, Array, int]:
+    """The first ``n`` valid draws of ``rng.uniform(lower, upper)``: the same sequence
+    ``SeededSampler`` gives OMPL, drawn in blocks (numpy draws a block as it draws its rows
+    one by one) and measured in batches over ``run``. Returns (milestones, η, draws measured)."""
+    dof = len(lower)
+    got_q: list[Array] = []
+    got_e: list[Array] = []
+    drawn = 0
+    limit = 1000 * n
+    while len(got_q) < n:
+        need = n - len(got_q)
+        rate = len(got_q) / drawn if drawn else 1.0
+        size = min(int(np.ceil(need / max(rate, 0.01) * 1.05)) + 8, limit - drawn)
+        if size <= 0:
+            raise RuntimeError(
+                f"only {len(got_q)} of {n} milestones in {drawn} uniform draws: the obstacles and margin leave almost no free joint space"
+            )
+        Q = rng.uniform(lower, upper, size=(size, dof))
+        batches = [Q[i : i + SAMPLE_BATCH] for i in range(0, size, SAMPLE_BATCH)]
+        for qs, eta in zip(batches, run(sampler, batches)):
+            drawn += len(qs)
+            ok = np.all(eta > 0, axis=1)
+            for q, e in zip(qs[ok], eta[ok]):
+                if len(got_q) < n:
+                    got_q.append(q)
+                    got_e.append(e)
+            if progress is not None:
+                progress("milestones", len(got_q), n)
+    return np.array(got_q), np.array(got_e), drawn
+
+
 def build_roadmap(
+    cell: Cell,
+    milestones: int = 1000,
+    seed: int = 0,
+    k_neighbors: int = 10,
+    progress: Callable[[str, int, int], None] | None = None,
+    world: CollisionWorld | None = None,
+    executor: Mapper | None = None,
+) -> Roadmap:
+    """A PRM of ``milestones`` valid states with every edge DCC-certified: OMPL's ``og.PRM``
+    (k-nearest connection, ``build_roadmap_ompl``) computed in batches.
+
+    1. milestones: the first ``milestones`` draws of ``default_rng(seed).uniform`` over the
+       joint box with η > 0 for every body (``ClearanceBatch``, mapped);
+    2. candidates: each milestone's ``k_neighbors`` nearest earlier ones (``candidate_edges``);
+    3. certification: DCC on every candidate, from the earlier milestone to the later
+       (``EdgeCertifier``, mapped; the parallel part);
+    4. the certified candidates are the edges; milestones without one are dropped (as OMPL's
+       ``PlannerData`` drops them), the rest keep their sampling order.
+
+    ``executor`` maps the pure functions of steps 1 and 3 over batches (``Mapper``; default
+    serial, in this process, with ``world`` if given, which must be
+    ``CollisionWorld.from_cell(cell)``). The same cell, seed and parameters give the same
+    roadmap, bit for bit, whatever the executor, the number of workers or the process.
+    ``progress(phase, done, total)`` with phase "milestones" then "edges".
+    """
+    if milestones < 2:
+        raise ValueError("a roadmap needs at least 2 milestones")
+    if k_neighbors < 1:
+        raise ValueError("k_neighbors must be at least 1")
+    world = world or CollisionWorld.from_cell(cell)
+    robot = world.robot
+    dof = robot.dof
+    dcc = Dcc(world)
+    run: Mapper = executor if executor is not None else map
+    rng = np.random.default_rng(int(seed))
+    timings: dict[str, float] = {}
+
+    t0 = time.perf_counter()
+    Q, eta, drawn = _sample_milestones(ClearanceBatch(cell, dcc), robot.lower, robot.upper, int(milestones), rng, run, progress)
+    t1 = time.perf_counter()
+    timings["milestones"] = t1 - t0
+    pairs = candidate_edges(Q, int(k_neighbors))
+    t2 = time.perf_counter()
+    timings["candidates"] = t2 - t1
+
+    certifier = EdgeCertifier(cell, Q, eta, dcc)
+    batches = [pairs[i : i + EDGE_BATCH] for i in range(0, len(pairs), EDGE_BATCH)]
+    free_parts, count_parts, lo_parts, hi_parts = [], [], [], []
+    queries = drawn
+    done = 0
+    for batch, (free, count, lo, hi, nq) in zip(batches, run(certifier, batches)):
+        free_parts.append(free)
+        count_parts.append(count)
+        lo_parts.append(lo)
+        hi_parts.append(hi)
+        queries += int(nq)
+        done += len(batch)
+        if progress is not None:
+            progress("edges", done, len(pairs))
+    t3 = time.perf_counter()
+    timings["certification"] = t3 - t2
+
+    free = np.concatenate(free_parts) if free_parts else np.zeros(0, dtype=bool)
+    count = np.concatenate(count_parts)[free] if count_parts else np.zeros(0, dtype=np.int64)
+    lo_all = np.concatenate(lo_parts) if lo_parts else np.zeros((0, dof))
+    hi_all = np.concatenate(hi_parts) if hi_parts else np.zeros((0, dof))
+    found = pairs[free]
+    used = np.unique(found)
+    renumber = np.full(len(Q), -1, dtype=np.int64)
+    renumber[used] = np.arange(len(used))
+    E = renumber[found].reshape(-1, 2)
+    order = np.lexsort((E[:, 1], E[:, 0]))
+    starts = np.concatenate([[0], np.cumsum(count)])[:-1]
+    take = np.concatenate([np.arange(starts[c], starts[c] + count[c]) for c in order]) if len(order) else np.zeros(0, dtype=np.int64)
+    E = E[order]
+    boxes_lo, boxes_hi = lo_all[take], hi_all[take]
+    box_edge = np.repeat(np.arange(len(E), dtype=np.int64), count[order])
+    V = Q[used] if len(used) else np.zeros((0, dof))
+    clearance = eta[used] + dcc.margin + world.distance_tolerance if len(used) else np.zeros((0, dof))
+    timings["assembly"] = time.perf_counter() - t3
+    build_s = time.perf_counter() - t0
+    meta = {
+        "cell": cell.name,
+        "cell_hash": cell.content_hash(),
+        "robot_hash": cell.robot_hash(),
+        "robot": robot.name,
+        "dof": dof,
+        "lower": robot.lower.tolist(),
+        "upper": robot.upper.tolist(),
+        "margin": dcc.margin,
+        "code_version": code_version(),
+        "planner": "PRM",
+        "connection": f"{int(k_neighbors)} nearest earlier milestones (og.PRM's rule)",
+        "milestones_requested": int(milestones),
+        "milestones_isolated": int(len(Q) - len(used)),
+        "seed": int(seed),
+        "k_neighbors": int(k_neighbors),
+        "motions_checked": int(len(pairs)),
+        "motions_certified": int(free.sum()),
+        "certified_share": round(int(free.sum()) / max(len(pairs), 1), 4),
+        "distance_queries": int(queries),
+        "validity_checks": int(drawn),
+        "build_seconds": round(build_s, 3),
+        "phase_seconds": {k: round(v, 3) for k, v in timings.items()},
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    return Roadmap(V, clearance, E, boxes_lo, boxes_hi, box_edge, meta)
+
+
+def build_roadmap_ompl(
     cell: Cell,
     milestones: int = 1000,
     seed: int = 0,
@@ -208,11 +485,13 @@ def build_roadmap(
     progress: Callable[[int], None] | None = None,
     world: CollisionWorld | None = None,
 ) -> Roadmap:
-    """Grow an OMPL PRM until it holds ``milestones`` valid states; every edge DCC-certified.
+    """The reference build: OMPL's own ``og.PRM`` grown to ``milestones`` valid states with DCC
+    as its motion validator, every motion checked inline, in one process.
 
-    The same cell, seed and parameters give the same roadmap, in a fresh process or not:
-    milestones come from a seeded numpy sampler (``SeededSampler``) and the PRM grows until
-    a milestone count, not a time.
+    ``build_roadmap`` makes the same graph (same milestones, edges and boxes; the milestones
+    numbered in another order: OMPL's ``PlannerData`` numbers them by first edge) with the
+    edge checks batched and mapped over an executor; the tests hold the two against each
+    other and the bench times both.
     """
     from ompl import base as ob
     from ompl import geometric as og
