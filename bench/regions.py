@@ -26,12 +26,12 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
         from planner.roadmap import build_roadmap
 
         n_ms = 1000 if quick else 5000
-        last = [-1]
+        last = [("", -1)]
 
-        def progress(k: int) -> None:
-            if k != last[0]:
-                last[0] = k
-                ctx.status(f"building a PRM for its boxes, {k}/{n_ms} milestones")
+        def progress(phase: str, k: int, total: int) -> None:
+            if (phase, k) != last[0]:
+                last[0] = (phase, k)
+                ctx.status(f"building a PRM for its boxes, {k}/{total} {phase}")
 
         rm = build_roadmap(ctx.cell(), milestones=n_ms, seed=0, progress=progress, world=ctx.world())
         ctx.cache.setdefault("roadmaps", {})[n_ms] = rm

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -40,24 +41,51 @@ def roadmap_build(
     milestones: Annotated[int, typer.Option(min=2, max=200_000, help="milestones to grow the PRM to")] = 1000,
     seed: Annotated[int, typer.Option(help="OMPL random seed: same seed, same roadmap")] = 0,
     neighbors: Annotated[int, typer.Option(min=1, max=100, help="PRM nearest neighbours tried per milestone")] = 10,
+    scheduler: Annotated[Optional[str], typer.Option(help="address of an existing Dask scheduler (tcp://host:port); default: a local cluster of this machine's cores")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, help="local cluster processes (default: one per core)")] = None,
+    serial: Annotated[bool, typer.Option("--serial", help="build in this process, no cluster")] = False,
 ) -> None:
-    """Build an OMPL PRM over the joint limits with FCL validity and DCC-certified edges."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
-
+    """Build a PRM over the joint limits with FCL validity and DCC-certified edges, the edges checked on Dask."""
     from planner.roadmap import build_roadmap
 
     c = _load_cell(cell)
-    with Progress(TextColumn("[bold]PRM[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
-        task = bar.add_task(c.name, total=milestones)
-        rm = build_roadmap(c, milestones=milestones, seed=seed, k_neighbors=neighbors, progress=lambda n: bar.update(task, completed=n))
+    with _executor(scheduler, workers, serial) as executor, _progress("PRM") as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(phase: str, done: int, total: int) -> None:
+            if phase not in tasks:
+                tasks[phase] = bar.add_task(f"{c.name}: {phase}", total=total)
+            bar.update(tasks[phase], completed=done, total=total)
+
+        rm = build_roadmap(c, milestones=milestones, seed=seed, k_neighbors=neighbors, progress=progress, executor=executor)
     rm.save(out)
     _print_summary(rm.summary(), f"roadmap {out}")
+
+
+def _progress(title: str):  # noqa: ANN202
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn(f"[bold]{title}[/] {{task.description}}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err)
+
+
+@contextmanager
+def _executor(scheduler: str | None, workers: int | None, serial: bool):  # noqa: ANN202
+    """The map-like executor of a batch command: None (this process) or a Dask cluster's."""
+    if serial:
+        if scheduler is not None or workers is not None:
+            _fail("--serial runs in this process: drop --scheduler and --workers")
+        yield None
+        return
+    if scheduler is not None and workers is not None:
+        _fail("--workers sizes a local cluster; an existing one (--scheduler) has its own workers")
+    from clients.cluster import ClusterError, cluster
+
+    try:
+        with cluster(scheduler=scheduler, workers=workers) as executor:
+            err.print(f"dask: {executor.workers} workers" + (f" at {scheduler}" if scheduler else " on this machine (127.0.0.1)"))
+            yield executor
+    except ClusterError as exc:
+        _fail(f"--scheduler: {exc}")
 
 
 @roadmap_app.command("info")
@@ -244,18 +272,12 @@ def campaign(
     controllers: Annotated[str, typer.Option(help="comma-separated: mpc, mpc-roadmap, ibvs")] = "mpc,mpc-roadmap,ibvs",
     out: Annotated[Optional[Path], typer.Option(help="directory for episodes.csv, summary.json and campaign.png")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
-    workers: Annotated[Optional[int], typer.Option(min=1, help="processes (default: one per core)")] = None,
+    workers: Annotated[Optional[int], typer.Option(min=1, help="local cluster processes (default: one per core)")] = None,
     milestones: Annotated[int, typer.Option(min=50, help="roadmap size for mpc-roadmap (built once, cached)")] = 1000,
+    scheduler: Annotated[Optional[str], typer.Option(help="address of an existing Dask scheduler (tcp://host:port); default: a local cluster of this machine's cores")] = None,
+    serial: Annotated[bool, typer.Option("--serial", help="run the episodes in this process, no cluster")] = False,
 ) -> None:
-    """Randomized episodes, MPC and IBVS side by side: success, clearance, violations."""
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-    )
-
+    """Randomized episodes, MPC and IBVS side by side: success, clearance, violations; the episodes run on Dask."""
     from sim.campaign import CONTROLLERS, run_campaign
     from sim.episode import json_safe
 
@@ -264,15 +286,16 @@ def campaign(
     bad = [x for x in names if x not in CONTROLLERS]
     if bad or not names:
         _fail(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
-    roadmap_path = None
-    if "mpc-roadmap" in names:
-        from clients.roadmap_cache import cached_roadmap
+    with _executor(scheduler, workers, serial) as executor:
+        roadmap_path = None
+        if "mpc-roadmap" in names:
+            from clients.roadmap_cache import cached_roadmap
 
-        _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err)
-        err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
-    with Progress(TextColumn("[bold]campaign[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
-        task = bar.add_task(c.name, total=episodes * len(names))
-        result = run_campaign(c, episodes, seed, names, out, roadmap_path, workers=workers, progress=lambda done, total: bar.update(task, completed=done))
+            _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err, executor=executor)
+            err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
+        with _progress("campaign") as bar:
+            task = bar.add_task(c.name, total=episodes * len(names))
+            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done))
     summary = result["summary"]
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}")
     for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "median steps", "median time", "median final error"):

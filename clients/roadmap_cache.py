@@ -13,9 +13,9 @@ def cache_dir() -> Path:
     return Path(os.environ.get("SERVOPLAN_CACHE", Path.home() / ".cache" / "servoplan"))
 
 
-def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None):  # noqa: ANN201
-    """The cell's roadmap from the cache (keyed by its content hash), built if missing:
-    (roadmap, path, reused)."""
+def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None, executor: Any = None):  # noqa: ANN201
+    """The cell's roadmap from the cache (keyed by its content hash), built if missing (on
+    ``executor``, see ``build_roadmap``): (roadmap, path, reused)."""
     from planner.roadmap import Roadmap, RoadmapError, build_roadmap
 
     directory = directory or cache_dir() / "roadmaps"
@@ -28,6 +28,6 @@ def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Co
                 console.print(f"[yellow]cached roadmap unusable, rebuilding:[/] {exc}")
     if console:
         console.print(f"building the roadmap of {cell.name} ({milestones} milestones, once; cached in {directory}) ...")
-    rm = build_roadmap(cell, milestones=milestones, seed=seed)
+    rm = build_roadmap(cell, milestones=milestones, seed=seed, executor=executor)
     rm.save(path)
     return rm, path, False

@@ -150,12 +150,19 @@ class Dcc:
     # ----------------------------------------------------------------- helpers
     def _grow(self, slack: Array) -> Array:
         """e_j = c / r_j with the largest c such that 2·Σ_j R[j, k]·e_j <= slack_k for every body."""
-        w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
-        load = 2.0 * (w @ self.R)
+        return self._grow_many(np.asarray(slack, dtype=float)[None, :])[0]
+
+    def _grow_many(self, slack: Array) -> Array:
+        """``_grow`` of every row of ``slack`` (P, bodies) at once: (P, dof)."""
+        if not hasattr(self, "_grow_w"):
+            self._grow_w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
+            self._grow_load = 2.0 * (self._grow_w @ self.R)
+        w, load = self._grow_w, self._grow_load
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(load > 0, slack / load, np.inf)
-        cmin = float(np.min(c)) if np.isfinite(np.min(c)) else 0.0
-        return np.maximum(cmin, 0.0) * w * (1.0 - 1e-9)
+        cmin = np.min(c, axis=1)
+        cmin = np.where(np.isfinite(cmin), cmin, 0.0)
+        return np.maximum(cmin, 0.0)[:, None] * w * (1.0 - 1e-9)
 
     def _clip(self, lo: Array, hi: Array) -> tuple[Array, Array]:
         return np.maximum(lo, self.robot.lower), np.minimum(hi, self.robot.upper)
@@ -177,7 +184,7 @@ class Dcc:
         b = qa + t1[:, None] * dq
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         if self.inflate:
-            grow = np.array([self._grow(d[2] + d[3] - d[4]) for d in done])
+            grow = self._grow_many(np.array([d[2] + d[3] - d[4] for d in done]))
             lo, hi = lo - grow, hi + grow
         res.boxes_lo, res.boxes_hi = self._clip(lo, hi)
         res.pieces = list(zip(t0.tolist(), t1.tolist()))

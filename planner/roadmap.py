@@ -227,15 +227,18 @@ class _LocalDcc:
     """Pickles to its cell alone: in the building process it uses the caller's DCC, elsewhere
     one built from the cell (``CollisionWorld.from_cell``), so both give the same answers."""
 
+    _transient: tuple[str, ...] = ("_dcc",)
+
     def __init__(self, cell: Cell, dcc: Dcc | None) -> None:
         self.cell = cell
         self._dcc = dcc
 
     def __getstate__(self) -> dict[str, Any]:
-        return {k: v for k, v in self.__dict__.items() if k != "_dcc"}
+        return {k: v for k, v in self.__dict__.items() if k not in self._transient}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.__dict__.update(state, _dcc=None)
+        self.__dict__.update(state)
+        self.__dict__.update(dict.fromkeys(self._transient))
 
     def dcc(self) -> Dcc:
         if self._dcc is None:
@@ -262,15 +265,13 @@ class EdgeCertifier(_LocalDcc):
     boxes of the free edges in order, each edge's boxes ordered from a to b.
     """
 
+    _transient = ("_dcc", "_seeded")
+
     def __init__(self, cell: Cell, milestones: Array, eta: Array, dcc: Dcc | None = None) -> None:
         super().__init__(cell, dcc)
         self.milestones = np.ascontiguousarray(milestones, dtype=float)
         self.eta = np.asarray(eta, dtype=float)
         self._seeded: Dcc | None = None
-
-    def __setstate__(self, state: dict[str, Any]) -> None:
-        super().__setstate__(state)
-        self._seeded = None
 
     def __call__(self, pairs: Array) -> tuple[Array, Array, Array, Array, int]:
         dcc = self.dcc()

@@ -12,15 +12,15 @@ Each episode draws, from the campaign seed and its index:
 Every controller runs the same episodes (``mpc``: online DCC; ``mpc-roadmap``: with the
 cell's roadmap and its corridor; ``ibvs``: the baseline). Ground truth comes from the
 simulated plant: convergence, steps, final error, smallest clearance (dense FCL) and
-violation counts. Episodes run in parallel, one process per core.
+violation counts. Each (episode, controller) run is a pure task (``EpisodeTask``) mapped
+over an executor: serial by default, a Dask cluster from the CLI (``clients.cluster``);
+same seed, same rows, whatever runs them.
 """
 
 from __future__ import annotations
 
 import csv
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -89,15 +89,35 @@ def draw_episodes(cell: Cell, n: int, seed: int, world: Any) -> list[Episode]:
 _W: dict[str, Any] = {}
 
 
-def _init(cell_source: str, roadmap_path: str | None) -> None:
-    from planner.cell import load_cell
+def _init(cell: Cell, roadmap: Any, key: tuple[str, ...]) -> None:
     from planner.collision import CollisionWorld
-    from planner.roadmap import Roadmap
 
-    cell = load_cell(cell_source)
     _W["cell"] = cell
     _W["world"] = CollisionWorld.from_cell(cell)
-    _W["roadmap"] = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+    _W["roadmap"] = roadmap
+    _W["key"] = key
+
+
+class EpisodeTask:
+    """Pure: (episode, controller) -> its result row (``run_one``), from the cell, the
+    roadmap and the episode settings it carries. The episode's own seed drives its noise,
+    so a run repeats exactly in any process, in any order, and again after a lost worker.
+    The collision world is built once per process and cell."""
+
+    def __init__(self, cell: Cell, roadmap: Any, max_steps: int, noise_px: float, dropout: float) -> None:
+        from planner.roadmap import ARRAYS, _checksum
+
+        self.cell = cell
+        self.roadmap = roadmap
+        self.max_steps, self.noise_px, self.dropout = int(max_steps), float(noise_px), float(dropout)
+        rm_sum = _checksum({n: getattr(roadmap, n) for n in ARRAYS}) if roadmap is not None else ""
+        self.key = (cell.content_hash(), cell.robot_hash(), rm_sum)
+
+    def __call__(self, job: tuple[Episode, str]) -> dict[str, Any]:
+        if _W.get("key") != self.key:
+            _init(self.cell, self.roadmap, self.key)
+        ep, controller = job
+        return run_one(ep, controller, self.max_steps, self.noise_px, self.dropout)
 
 
 def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float) -> dict[str, Any]:
@@ -142,29 +162,30 @@ def run_campaign(
     controllers: list[str],
     out_dir: Path | None,
     roadmap_path: Path | None,
-    workers: int | None = None,
+    executor: Any = None,
     max_steps: int = 2000,
     noise_px: float = 0.3,
     dropout: float = 0.01,
     progress: Any = None,
 ) -> dict[str, Any]:
+    """Every controller on the same ``episodes`` episodes; ``executor`` maps the runs
+    (``planner.roadmap.Mapper``: serial ``map`` by default, or ``clients.cluster``'s Dask one)."""
     from planner.collision import CollisionWorld
+    from planner.roadmap import Roadmap
 
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ValueError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLERS)}")
     world = CollisionWorld.from_cell(cell)
     eps = draw_episodes(cell, episodes, seed, world)
-    source = cell.source or cell.name
-    workers = workers or max(1, os.cpu_count() or 1)
+    roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+    task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout)
     rows: list[dict[str, Any]] = []
     jobs = [(ep, c) for ep in eps for c in controllers]
-    with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(source, str(roadmap_path) if roadmap_path else None)) as pool:
-        futures = [pool.submit(run_one, ep, c, max_steps, noise_px, dropout) for ep, c in jobs]
-        for fut in as_completed(futures):
-            rows.append(fut.result())
-            if progress is not None:
-                progress(len(rows), len(jobs))
+    for row in (executor or map)(task, jobs):
+        rows.append(row)
+        if progress is not None:
+            progress(len(rows), len(jobs))
     rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
     summary = summarize(rows, controllers)
     summary.update(cell=cell.name, episodes=episodes, seed=seed)

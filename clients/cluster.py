@@ -1,0 +1,112 @@
+"""The compute cluster for batch work (roadmap builds, campaigns): ``dask.distributed``.
+
+``cluster(scheduler, workers)`` connects to an existing scheduler, or starts a local cluster
+of this machine's cores (one process per worker, one thread each, on 127.0.0.1, no
+dashboard), and yields a ``DaskMap``: the ``map``-like executor that ``build_roadmap`` and
+``run_campaign`` take. The planner and the simulation never import Dask.
+
+What a ``DaskMap`` relies on: the mapped function is pure (its answer depends on its input
+alone, so Dask may run it again after losing a worker) and picklable; it is sent to every
+worker once (``scatter(broadcast=True)``), the items one per task. Workers of an existing
+cluster need the same servoplan version and the cell's files (its URDF) at the same paths.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+CONNECT_TIMEOUT_S = 20.0
+
+
+class ClusterError(RuntimeError):
+    """No cluster to run on: the scheduler cannot be reached or has no workers."""
+
+
+def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
+    return fn(item)
+
+
+class DaskMap:
+    """``mapper(fn, items)``: ``fn(item)`` for each item on the cluster's workers, yielded in
+    the order of the items. Tasks whose worker dies are run again elsewhere by Dask."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+
+    @property
+    def workers(self) -> int:
+        return len(self.client.scheduler_info(n_workers=-1)["workers"])
+
+    def __call__(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        items = list(items)
+        if not items:
+            return iter(())
+        return self._run(fn, items)
+
+    def _run(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Any]:
+        shared = self.client.scatter(fn, broadcast=True, hash=False)
+        futures = self.client.map(_apply, [shared] * len(items), items, pure=True)
+        try:
+            for fut in futures:
+                yield fut.result()
+        finally:
+            self.client.cancel([*futures, shared])
+
+
+def _local_cluster(workers: int) -> Any:
+    from dask.distributed import LocalCluster
+
+    import planner
+
+    # the workers import this very checkout, whatever the installed package points at
+    root = str(Path(planner.__file__).resolve().parent.parent)
+    path = os.pathsep.join([root, *[p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]])
+    return LocalCluster(
+        n_workers=workers,
+        threads_per_worker=1,
+        processes=True,
+        host="127.0.0.1",
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+        env={"PYTHONPATH": path, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"},
+    )
+
+
+@contextmanager
+def cluster(scheduler: str | None = None, workers: int | None = None) -> Iterator[DaskMap]:
+    """A ``DaskMap`` on the scheduler at ``scheduler`` (``tcp://host:port``), or on a local
+    cluster of ``workers`` processes (default: one per core) started here and stopped after."""
+    from dask.distributed import Client
+
+    if scheduler is not None:
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+        except (OSError, TimeoutError, ValueError, TypeError) as exc:
+            raise ClusterError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from None
+        try:
+            try:
+                client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+            except (TimeoutError, OSError) as exc:
+                raise ClusterError(f"the Dask scheduler at {scheduler!r} has no workers ({exc})") from None
+            yield DaskMap(client)
+        finally:
+            client.close()
+        return
+    n = int(workers or os.cpu_count() or 1)
+    if n < 1:
+        raise ClusterError("a local cluster needs at least 1 worker")
+    local = _local_cluster(n)
+    try:
+        client = Client(local, set_as_default=False)
+        try:
+            client.wait_for_workers(n, timeout=60)
+            yield DaskMap(client)
+        finally:
+            client.close()
+    finally:
+        local.close()
