@@ -20,7 +20,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-CONNECT_TIMEOUT_S = 20.0
+CONNECT_TIMEOUT_S = 10.0
 
 
 class ClusterError(RuntimeError):
@@ -78,19 +78,20 @@ def _local_cluster(workers: int) -> Any:
 
 
 @contextmanager
-def cluster(scheduler: str | None = None, workers: int | None = None) -> Iterator[DaskMap]:
-    """A ``DaskMap`` on the scheduler at ``scheduler`` (``tcp://host:port``), or on a local
-    cluster of ``workers`` processes (default: one per core) started here and stopped after."""
+def cluster(scheduler: str | None = None, workers: int | None = None, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[DaskMap]:
+    """A ``DaskMap`` on the scheduler at ``scheduler`` (``tcp://host:port``; ``timeout_s`` to
+    connect and find a worker), or on a local cluster of ``workers`` processes (default: one
+    per core) started here and stopped after."""
     from dask.distributed import Client
 
     if scheduler is not None:
         try:
-            client = Client(scheduler, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
+            client = Client(scheduler, timeout=timeout_s, set_as_default=False)
         except (OSError, TimeoutError, ValueError, TypeError) as exc:
             raise ClusterError(f"cannot reach the Dask scheduler at {scheduler!r}: {exc}") from None
         try:
             try:
-                client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+                client.wait_for_workers(1, timeout=timeout_s)
             except (TimeoutError, OSError) as exc:
                 raise ClusterError(f"the Dask scheduler at {scheduler!r} has no workers ({exc})") from None
             yield DaskMap(client)
