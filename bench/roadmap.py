@@ -1,4 +1,5 @@
-"""Bench section ``roadmap``: the PRM build with DCC edges, and its repeatability."""
+"""Bench section ``roadmap``: the PRM build with DCC edges, serial, on a local Dask cluster and
+as OMPL's own PRM (the baseline), with its phases, and its repeatability."""
 
 from __future__ import annotations
 
@@ -53,6 +54,68 @@ def _fresh_checksum(proc: subprocess.Popen) -> str | None:
     return None
 
 
+def _status(ctx: BenchContext, what: str):  # noqa: ANN202
+    last = [("", -1)]
+
+    def progress(phase: str, k: int, total: int) -> None:
+        if (phase, k) != last[0]:
+            last[0] = (phase, k)
+            ctx.status(f"{what}, {k}/{total} {phase}")
+
+    return progress
+
+
+def _graph(rm) -> dict[tuple[bytes, bytes], tuple[bytes, bytes]]:  # noqa: ANN001
+    """Edges keyed by their ends' coordinates, with their boxes: a numbering-free view."""
+    out = {}
+    for e, (i, j) in enumerate(rm.edges):
+        lo, hi = rm.edge_boxes(e)
+        a, b = rm.milestones[i].tobytes(), rm.milestones[j].tobytes()
+        if a > b:
+            a, b, lo, hi = b, a, lo[::-1], hi[::-1]
+        out[(a, b)] = (np.ascontiguousarray(lo).tobytes(), np.ascontiguousarray(hi).tobytes())
+    return out
+
+
+def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_checksum: str) -> list[Figure]:  # noqa: ANN001
+    """The n-milestone build three ways in this run: OMPL's og.PRM with DCC inline (the
+    baseline, one process), the batched build in this process (timed above), and the batched
+    build on a local Dask cluster of this machine's cores; their phases, and equality."""
+    import os
+
+    from clients.cluster import cluster
+    from planner.roadmap import build_roadmap, build_roadmap_ompl
+
+    cell, world = ctx.cell(), ctx.world()
+    cores = os.cpu_count() or 1
+    t0 = time.perf_counter()
+    ompl = build_roadmap_ompl(cell, milestones=n, seed=seed, world=world)
+    ompl_s = time.perf_counter() - t0
+    same_graph = _graph(ompl) == _graph(serial)
+    ctx.status(f"starting a local Dask cluster, {cores} workers")
+    t0 = time.perf_counter()
+    with cluster(workers=cores) as dask_map:
+        startup_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        rm = build_roadmap(cell, milestones=n, seed=seed, progress=_status(ctx, f"building PRM on Dask ({cores} workers)"), executor=dask_map)
+        dask_s = time.perf_counter() - t0
+    serial_s = float(serial.meta["build_seconds"])
+    ph, sph = rm.meta["phase_seconds"], serial.meta["phase_seconds"]
+    rest = ph["milestones"] + ph["candidates"] + ph["assembly"]
+    return [
+        Figure(f"build on Dask, {n} milestones", dask_s, "s", 10.0, detail=f"local cluster, {cores} worker processes × 1 thread, started beforehand ({startup_s:.1f} s); "
+               f"{dask_s and serial_s / dask_s:.2f}× the serial build, {dask_s and ompl_s / dask_s:.2f}× OMPL's PRM"),
+        Figure(f"  baseline: OMPL og.PRM, DCC inline, {n} milestones", ompl_s, "s", detail="one process, every motion checked inside growRoadmap (the build before batching)"),
+        Figure(f"  serial batched build, {n} milestones", serial_s, "s", detail=f"this process; phases: milestones {sph['milestones']:.2f} s, candidates {sph['candidates']:.2f} s, "
+               f"certification {sph['certification']:.2f} s, assembly {sph['assembly']:.2f} s"),
+        Figure(f"  Dask build phases, {n} milestones", ph["certification"], "s", detail=f"certification (parallel); the rest {rest:.2f} s: milestones {ph['milestones']:.2f} s (parallel FCL), "
+               f"candidates {ph['candidates']:.2f} s (serial k-d tree), assembly {ph['assembly']:.2f} s (serial)"),
+        Figure("  Dask cluster start-up", startup_s, "s", detail=f"LocalCluster, {cores} processes, until all workers joined"),
+        Figure(f"same roadmap on Dask as serial ({n})", float(_roadmap_checksum(rm) == serial_checksum), "bool", 1.0, compare=">=", detail="checksums of all arrays"),
+        Figure(f"same graph as OMPL's og.PRM ({n})", float(same_graph), "bool", 1.0, compare=">=", detail="milestones, edges and boxes bit for bit; numbering aside"),
+    ]
+
+
 @section("roadmap", "PRM roadmap build with DCC edges")
 def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
     """PRM build on paper-experiment at several sizes: time, edges, boxes, certified share,
@@ -68,12 +131,7 @@ def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
     checksums: dict[int, str] = {}
     with tempfile.TemporaryDirectory(prefix="servoplan-bench-") as tmp:
         for n in sizes:
-            last = [-1]
-
-            def progress(k: int, n: int = n) -> None:
-                if k != last[0]:
-                    last[0] = k
-                    ctx.status(f"building PRM, {k}/{n} milestones")
+            progress = _status(ctx, "building PRM")
 
             t0 = time.perf_counter()
             rm = build_roadmap(cell, milestones=n, seed=seed, progress=progress, world=world)
@@ -97,6 +155,7 @@ def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
                 Figure(f"mean box volume, {n} milestones", s["mean_box_volume_rad6"], "rad⁶", detail=f"median {s['median_box_volume_rad6']:.3g} rad⁶"),
                 Figure(f"load time, {n} milestones", float(np.median(loads)), "ms", detail=f"median of 5 Roadmap.load(path, cell), {size_mb:.1f} MB file"),
             ]
+    figures += _parallel_figures(ctx, sizes[-1], seed, roadmaps[sizes[-1]], checksums[sizes[-1]])
     # Same seed, same roadmap: two fresh processes against each other, and this process's
     # builds (its first at this size and a rebuild) against them. Started after the timed
     # builds, so they do not disturb those.

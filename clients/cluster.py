@@ -27,8 +27,18 @@ class ClusterError(RuntimeError):
     """No cluster to run on: the scheduler cannot be reached or has no workers."""
 
 
+WARM_UP = ("planner.roadmap", "sim.campaign")
+
+
 def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
     return fn(item)
+
+
+def _import(names: tuple[str, ...]) -> None:
+    import importlib
+
+    for name in names:
+        importlib.import_module(name)
 
 
 class DaskMap:
@@ -94,6 +104,7 @@ def cluster(scheduler: str | None = None, workers: int | None = None, timeout_s:
                 client.wait_for_workers(1, timeout=timeout_s)
             except (TimeoutError, OSError) as exc:
                 raise ClusterError(f"the Dask scheduler at {scheduler!r} has no workers ({exc})") from None
+            client.run(_import, WARM_UP)
             yield DaskMap(client)
         finally:
             client.close()
@@ -106,6 +117,7 @@ def cluster(scheduler: str | None = None, workers: int | None = None, timeout_s:
         client = Client(local, set_as_default=False)
         try:
             client.wait_for_workers(n, timeout=60)
+            client.run(_import, WARM_UP)
             yield DaskMap(client)
         finally:
             client.close()

@@ -441,11 +441,13 @@ def build_roadmap(
     renumber[used] = np.arange(len(used))
     E = renumber[found].reshape(-1, 2)
     order = np.lexsort((E[:, 1], E[:, 0]))
-    starts = np.concatenate([[0], np.cumsum(count)])[:-1]
-    take = np.concatenate([np.arange(starts[c], starts[c] + count[c]) for c in order]) if len(order) else np.zeros(0, dtype=np.int64)
+    starts = np.cumsum(count) - count  # each certified candidate's first box in lo_all
+    n_sorted = count[order]
+    first = np.cumsum(n_sorted) - n_sorted
+    take = np.repeat(starts[order] - first, n_sorted) + np.arange(int(n_sorted.sum()))
     E = E[order]
     boxes_lo, boxes_hi = lo_all[take], hi_all[take]
-    box_edge = np.repeat(np.arange(len(E), dtype=np.int64), count[order])
+    box_edge = np.repeat(np.arange(len(E), dtype=np.int64), n_sorted)
     V = Q[used] if len(used) else np.zeros((0, dof))
     clearance = eta[used] + dcc.margin + world.distance_tolerance if len(used) else np.zeros((0, dof))
     timings["assembly"] = time.perf_counter() - t3
