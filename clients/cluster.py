@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -24,7 +25,18 @@ CONNECT_TIMEOUT_S = 10.0
 
 
 class ClusterError(RuntimeError):
-    """No cluster to run on: the scheduler cannot be reached or has no workers."""
+    """No cluster to run on: a malformed or unreachable scheduler address, or no workers."""
+
+
+_ADDRESS = re.compile(r"^(?:(tcp|tls)://)?(\[[0-9a-fA-F:]+\]|[A-Za-z0-9._-]+):(\d{1,5})$")
+
+
+def check_address(address: str) -> str:
+    """``address`` as Dask takes it (``tcp://host:port``), or ClusterError saying what is wrong."""
+    m = _ADDRESS.match(address.strip())
+    if not m or not 0 < int(m.group(3)) < 65536:
+        raise ClusterError(f"{address!r} is not a scheduler address: expected tcp://HOST:PORT (or tls://), port 1-65535")
+    return f"{m.group(1) or 'tcp'}://{m.group(2)}:{m.group(3)}"
 
 
 WARM_UP = ("planner.roadmap", "sim.campaign")
@@ -95,6 +107,7 @@ def cluster(scheduler: str | None = None, workers: int | None = None, timeout_s:
     from dask.distributed import Client
 
     if scheduler is not None:
+        scheduler = check_address(scheduler)
         try:
             client = Client(scheduler, timeout=timeout_s, set_as_default=False)
         except (OSError, TimeoutError, ValueError, TypeError) as exc:

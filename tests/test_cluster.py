@@ -97,6 +97,13 @@ def test_killed_worker_loses_no_episode(dask_map: DaskMap, experiment_cell: Cell
     assert killed[0][0] not in client.run(os.getpid).values()
 
 
+@pytest.mark.parametrize("address", ["foo", "", "127.0.0.1", "tcp://127.0.0.1:99999", "inproc://x", "tcp://host:1/path"])
+def test_malformed_scheduler_address_is_refused_before_connecting(address: str) -> None:
+    with pytest.raises(ClusterError, match="not a scheduler address: expected tcp://HOST:PORT"):
+        with cluster(scheduler=address):
+            pass
+
+
 def test_unreachable_scheduler_is_a_clear_error() -> None:
     with pytest.raises(ClusterError, match="cannot reach the Dask scheduler at 'tcp://127.0.0.1:9'"):
         with cluster(scheduler="tcp://127.0.0.1:9", timeout_s=2.0):
