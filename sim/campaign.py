@@ -23,12 +23,15 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planner.cell import CameraSpec, Cell, Pose
+
+if TYPE_CHECKING:
+    from planner.roadmap import Mapper
 
 CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
 
@@ -162,7 +165,7 @@ def run_campaign(
     controllers: list[str],
     out_dir: Path | None,
     roadmap_path: Path | None,
-    executor: Any = None,
+    executor: Mapper | None = None,
     max_steps: int = 2000,
     noise_px: float = 0.3,
     dropout: float = 0.01,
