@@ -77,10 +77,17 @@ def _graph(rm) -> dict[tuple[bytes, bytes], tuple[bytes, bytes]]:  # noqa: ANN00
     return out
 
 
-def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_checksum: str) -> list[Figure]:  # noqa: ANN001
+def _worker_cpu(client) -> dict[str, float]:  # noqa: ANN001
+    return client.run(time.process_time)
+
+
+def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_checksum: str, serial_cpu: float) -> list[Figure]:  # noqa: ANN001
     """The n-milestone build three ways in this run: OMPL's og.PRM with DCC inline (the
     baseline, one process), the batched build in this process (timed above), and the batched
-    build on a local Dask cluster of this machine's cores; their phases, and equality."""
+    build on a local Dask cluster of this machine's cores; their phases, and equality.
+
+    CPU seconds beside the wall times: on a machine shared with other work the wall time
+    of a parallel build says little, the CPU each worker spent says what it costs."""
     import os
 
     from clients.cluster import cluster
@@ -88,25 +95,30 @@ def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_check
 
     cell, world = ctx.cell(), ctx.world()
     cores = os.cpu_count() or 1
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ompl = build_roadmap_ompl(cell, milestones=n, seed=seed, world=world)
-    ompl_s = time.perf_counter() - t0
+    ompl_s, ompl_cpu = time.perf_counter() - t0, time.process_time() - c0
     same_graph = _graph(ompl) == _graph(serial)
     ctx.status(f"starting a local Dask cluster, {cores} workers")
     t0 = time.perf_counter()
     with cluster(workers=cores) as dask_map:
         startup_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
+        w0 = _worker_cpu(dask_map.client)
+        t0, c0 = time.perf_counter(), time.process_time()
         rm = build_roadmap(cell, milestones=n, seed=seed, progress=_status(ctx, f"building PRM on Dask ({cores} workers)"), executor=dask_map)
-        dask_s = time.perf_counter() - t0
+        dask_s, main_cpu = time.perf_counter() - t0, time.process_time() - c0
+        w1 = _worker_cpu(dask_map.client)
+    spent = sorted((w1[a] - w0[a] for a in w1 if a in w0), reverse=True)
     serial_s = float(serial.meta["build_seconds"])
     ph, sph = rm.meta["phase_seconds"], serial.meta["phase_seconds"]
     rest = ph["milestones"] + ph["candidates"] + ph["assembly"]
     return [
         Figure(f"build on Dask, {n} milestones", dask_s, "s", 10.0, detail=f"local cluster, {cores} worker processes × 1 thread, started beforehand ({startup_s:.1f} s); "
                f"{dask_s and serial_s / dask_s:.2f}× the serial build, {dask_s and ompl_s / dask_s:.2f}× OMPL's PRM"),
-        Figure(f"  baseline: OMPL og.PRM, DCC inline, {n} milestones", ompl_s, "s", detail="one process, every motion checked inside growRoadmap (the build before batching)"),
-        Figure(f"  serial batched build, {n} milestones", serial_s, "s", detail=f"this process; phases: milestones {sph['milestones']:.2f} s, candidates {sph['candidates']:.2f} s, "
+        Figure(f"  Dask build, CPU of the busiest worker, {n} milestones", spent[0] if spent else float("nan"), "s",
+               detail=f"workers {', '.join(f'{x:.1f}' for x in spent)} s CPU, this process {main_cpu:.1f} s (scheduler, client, serial phases)"),
+        Figure(f"  baseline: OMPL og.PRM, DCC inline, {n} milestones", ompl_s, "s", detail=f"one process, every motion checked inside growRoadmap (the build before batching); {ompl_cpu:.1f} s CPU"),
+        Figure(f"  serial batched build, {n} milestones", serial_s, "s", detail=f"this process, {serial_cpu:.1f} s CPU; phases: milestones {sph['milestones']:.2f} s, candidates {sph['candidates']:.2f} s, "
                f"certification {sph['certification']:.2f} s, assembly {sph['assembly']:.2f} s"),
         Figure(f"  Dask build phases, {n} milestones", ph["certification"], "s", detail=f"certification (parallel); the rest {rest:.2f} s: milestones {ph['milestones']:.2f} s (parallel FCL), "
                f"candidates {ph['candidates']:.2f} s (serial k-d tree), assembly {ph['assembly']:.2f} s (serial)"),
@@ -129,13 +141,15 @@ def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
     figures: list[Figure] = []
     roadmaps: dict[int, Any] = ctx.cache.setdefault("roadmaps", {})
     checksums: dict[int, str] = {}
+    cpu: dict[int, float] = {}
     with tempfile.TemporaryDirectory(prefix="servoplan-bench-") as tmp:
         for n in sizes:
             progress = _status(ctx, "building PRM")
 
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             rm = build_roadmap(cell, milestones=n, seed=seed, progress=progress, world=world)
             build_s = time.perf_counter() - t0
+            cpu[n] = time.process_time() - c0
             roadmaps[n] = rm
             checksums[n] = _roadmap_checksum(rm)
             s = rm.summary()
@@ -155,7 +169,7 @@ def bench_roadmap(ctx: BenchContext, quick: bool) -> list[Figure]:
                 Figure(f"mean box volume, {n} milestones", s["mean_box_volume_rad6"], "rad⁶", detail=f"median {s['median_box_volume_rad6']:.3g} rad⁶"),
                 Figure(f"load time, {n} milestones", float(np.median(loads)), "ms", detail=f"median of 5 Roadmap.load(path, cell), {size_mb:.1f} MB file"),
             ]
-    figures += _parallel_figures(ctx, sizes[-1], seed, roadmaps[sizes[-1]], checksums[sizes[-1]])
+    figures += _parallel_figures(ctx, sizes[-1], seed, roadmaps[sizes[-1]], checksums[sizes[-1]], cpu[sizes[-1]])
     # Same seed, same roadmap: two fresh processes against each other, and this process's
     # builds (its first at this size and a rebuild) against them. Started after the timed
     # builds, so they do not disturb those.
