@@ -81,6 +81,7 @@ class DaskMap:
 
 
 def _local_cluster(workers: int) -> Any:
+    import dask
     from dask.distributed import LocalCluster
 
     import planner
@@ -88,6 +89,15 @@ def _local_cluster(workers: int) -> Any:
     # the workers import this very checkout, whatever the installed package points at
     root = str(Path(planner.__file__).resolve().parent.parent)
     path = os.pathsep.join([root, *[p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]])
+    # the workers' statistical profiler samples the task thread's stack every 10 ms: CPU the
+    # certification needs on a 2-core machine (the nannies pass this config to their workers)
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        return _start_local(workers, path)
+
+
+def _start_local(workers: int, path: str) -> Any:
+    from dask.distributed import LocalCluster
+
     return LocalCluster(
         n_workers=workers,
         threads_per_worker=1,
