@@ -82,7 +82,6 @@ class DaskMap:
 
 def _local_cluster(workers: int) -> Any:
     import dask
-    from dask.distributed import LocalCluster
 
     import planner
 
