@@ -1,19 +1,33 @@
-"""One MPC servo step that obeys the safety invariant (DESIGN.md).
+"""One MPC servo step that obeys the safety invariant: what the arm executes is certified.
 
-Given the measured q and features:
+Given the measured q and features at the cell controller's time t (``[execution]``:
+q read at t − L_q, image captured at t − L_f, the command effective at t_e = t + L_c):
 
-1. stop if q is outside the joint limits, too few features are tracked, or the task is
-   converged;
-2. solve the MPC without a region; if DCC certifies the whole predicted motion
-   q_0 → q_H, keep it (the paper's "DCC is able to guarantee collision-free motion for all
-   prediction steps ahead");
-3. otherwise collect the certified boxes that contain q: roadmap boxes (if a roadmap is
-   loaded), the box DCC's bisection certifies from q along the prediction (the paper's
-   online mode), and the box from q's clearance alone; choose the one that keeps most of
-   the unconstrained prediction, and solve again inside it;
-4. DCC-certify the commanded segment q → q + dt·q̇; shrink it to its certified prefix, or
-   stop with ``not_certified``; check the predicted features stay in the image and the
-   joints in their limits.
+1. extrapolate: q_e = q + the commanded motion in force from t − L_q to t_e (``Nominal``),
+   and bring the features forward to q_e with the image model (they were seen at the q
+   of t − L_f);
+2. recovery: a q past a joint limit by at most ``recovery_limit`` (0.05 rad), or with a
+   body inside the margin, gets a certified retreat (status ``recovering``, see
+   ``_recover``); farther out: stop ``out_of_limits``. Stop on too few features, or when
+   converged. Stops answer the measured q (never clipped) and q̇ = 0;
+3. plan: solve the MPC from q_e with the first input inside the execution budget
+   (velocity and acceleration the quintic-PID loop can follow). If DCC certifies the
+   predicted motion (the polyline q_0 → q_1 → … → q_Nc → q_H: the inputs change at
+   q_1 … q_Nc and are held after), keep it; otherwise collect certified boxes that contain
+   q_e (roadmap boxes, DCC's bisection along the prediction, the box from q_e's clearance),
+   choose the one that keeps most of the prediction and solve again inside it. This is
+   planning: nothing below rests on it;
+4. certify what is executed: the command q̇ (shaped to the budget), q_ref = q_e + dt·q̇,
+   and the box cover (``Dcc.certify_polyline``) of the polyline q → q_e → q_ref →
+   q_ref + brake travel, inflated per joint by encoder error + tracking tolerance + the
+   quintic's blend H_POS·dt·|q̇_in_force − q̇|. That cover holds every configuration the
+   arm occupies from now until ``valid_until`` = t_e + dt and while it brakes after it, and
+   lies inside the joint limits. If it fails, the command is shortened (λ·q̇, λ = ½, ¼, 0,
+   each shaped to the budget) or the step stops with ``not_certified``. The image is
+   checked at q_ref.
+
+The cell controller must stop the arm (brake) if no new command has taken effect by
+``valid_until``; the brake from the commanded velocity is inside the certified boxes.
 
 Stalls (the error stops falling) switch to the corridor when one is known: intermediate
 image goals from the next corridor waypoint, back to the final image once past them.
@@ -26,10 +40,12 @@ from collections import deque
 
 import numpy as np
 
+from controller.constraints import JointLimits
+from controller.execution import ExecutionModel, Nominal
 from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
-from planner.dcc import Dcc
+from planner.dcc import BoxCover, Dcc
 from planner.regions import Corridor, Region, Regions
 from planner.transforms import Array
 
@@ -43,6 +59,22 @@ def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
     return float(np.clip(min(t_hi.min(), t_lo.min(), 1.0), 0.0, 1.0))
 
 
+class _FirstInput:
+    """Bounds on the first (executed) input: the execution budget (``ExecutionModel.budget``)."""
+
+    name = "execution"
+
+    def __init__(self, lo: Array, hi: Array, nc: int) -> None:
+        pad = np.full(len(lo) * (nc - 1), np.inf)
+        self.lb, self.ub = np.concatenate([lo, -pad]), np.concatenate([hi, pad])
+
+    def bounds(self, it: object) -> tuple[Array, Array]:
+        return self.lb, self.ub
+
+    def rows(self, it: object) -> None:
+        return None
+
+
 class MpcServo:
     name = "mpc"
 
@@ -54,17 +86,34 @@ class MpcServo:
         goal_q: Array | None = None,
         min_features: int = 3,
         stall_steps: int = 40,
-        limit_tolerance: float = 1e-3,
+        recovery_limit: float = 0.05,
+        recovery_tolerance: float = 1e-3,
+        max_boxes: int = 8,
     ) -> None:
         self.task = task
         self.regions = regions or Regions(Dcc(task.world))
         self.dcc = self.regions.dcc
         self.mpc = Mpc(task, settings)
+        self.dt = self.mpc.s.dt  # the one period the MPC predicts with and the certificate covers
+        self.execution = ExecutionModel.from_cell(task.cell, task.robot.velocity_limit, self.dt)
         self.goal_q = goal_q
         self.min_features = min_features
         self.stall_steps = stall_steps
-        self.limit_tolerance = limit_tolerance
+        self.recovery_limit = float(recovery_limit)
+        self.recovery_tolerance = float(recovery_tolerance)
+        self.max_boxes = int(max_boxes)
+        self.nominal = Nominal(self.execution.brake_accel)
+        self.limit_inset = self._limit_inset()
         self.reset()
+
+    def _limit_inset(self) -> Array:
+        """How far inside the joint limits the MPC keeps its prediction, so the execution
+        cover stays inside them: the inflation at the largest blend the budget allows plus
+        the brake travel from the velocity limit."""
+        ex = self.execution
+        v = self.task.robot.velocity_limit
+        lo, hi = ex.budget(np.zeros_like(v))
+        return ex.inflation(np.zeros_like(v), 2.0 * hi) + np.abs(ex.brake_travel(v))
 
     def reset(self) -> None:
         self._warm: Array | None = None
@@ -72,6 +121,7 @@ class MpcServo:
         self._corridor: Corridor | None = None
         self._waypoint = 0
         self.last_region: Region | None = None
+        self.nominal.reset()
 
     # ----------------------------------------------------------------- helpers
     def _subgoal(self, q: Array, error: float) -> tuple[Array, str]:
@@ -109,68 +159,198 @@ class MpcServo:
         score = [(kept_fraction(q, q_end, r.lo, r.hi), float(np.sum(np.log(np.maximum(r.hi - r.lo, 1e-12))))) for r in candidates]
         return candidates[max(range(len(candidates)), key=lambda i: score[i])], queries
 
+    def _predicted_path(self, q_pred: Array) -> tuple[Region | None, int]:
+        """DCC on the predicted motion's polyline q_0 → q_1 → … → q_Nc → q_H; the certified
+        DCC box that contains q_0 if every segment is free, else None."""
+        nc = self.mpc.s.Nc
+        corners = q_pred if nc >= len(q_pred) - 1 else np.vstack([q_pred[: nc + 1], q_pred[-1:]])
+        queries = 0
+        first: Region | None = None
+        for a, b in zip(corners[:-1], corners[1:]):
+            res = self.dcc.check(a, b)
+            queries += res.queries
+            if not res.free:
+                return None, queries
+            if first is None:
+                inside = np.flatnonzero(np.all((res.boxes_lo <= q_pred[0]) & (q_pred[0] <= res.boxes_hi), axis=1))
+                first = Region(res.boxes_lo[inside[0]], res.boxes_hi[inside[0]], "certified-path") if len(inside) else None
+        return first, queries
+
+    def _stop(self, q: Array, t_e: float, reason: str, detail: str, error: float, **kw: object) -> StepResult:
+        """A stop answer: q̇ = 0, q_ref = the measured q; the cell brakes, inside the last certificate."""
+        self.nominal.stop(t_e)
+        self._warm = None
+        return StepResult.stop(q, reason, detail, error, **kw)  # type: ignore[arg-type]
+
+    def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
+                 lambdas: tuple[float, ...], limits: bool) -> tuple[Array, BoxCover, float, int] | None:
+        """The largest shortening λ·q̇ (shaped to the budget) whose execution cover is certified
+        (and inside the joint limits when ``limits``): (q̇, cover, λ, queries)."""
+        ex = self.execution
+        robot = self.task.robot
+        queries = 0
+        for lam in lambdas:
+            cmd, _ = ex.shape(lam * qdot, qp)
+            q_ref = q_e + self.dt * cmd
+            pts = np.vstack(pre + [q_ref, q_ref + ex.brake_travel(cmd)])
+            cover = self.dcc.certify_polyline(pts, ex.inflation(qp, cmd), self.max_boxes, floor)
+            queries += cover.queries
+            if not cover.ok:
+                continue
+            if limits and (np.any(cover.boxes_lo < robot.lower) or np.any(cover.boxes_hi > robot.upper)):
+                continue
+            return cmd, cover, lam, queries
+        return None
+
+    def _answer(self, status: str, reason: str, q_e: Array, cmd: Array, cover: BoxCover, t_e: float, error: float,
+                lam: float, region: Region | None, res: MpcResult | None, timings: dict[str, float], extra: dict) -> StepResult:
+        self.nominal.move(t_e, q_e, cmd, self.dt)
+        q_ref = q_e + self.dt * cmd
+        r = region or Region(cover.boxes_lo[0], cover.boxes_hi[0], "execution")
+        return StepResult(
+            cmd, q_ref, status, reason, error, (r.lo, r.hi), r.source,
+            None if res is None else res.q_pred, None if res is None else res.uv_pred,
+            float("nan") if res is None else res.cost, 0 if res is None else res.iterations, lam, timings,
+            {**extra, "certificate_slack_m": cover.slack, "boxes": len(cover.boxes_lo)},
+            (cover.boxes_lo, cover.boxes_hi), t_e + self.dt, q_e,
+        )
+
+    # ---------------------------------------------------------------- recovery
+    def _recover(self, q: Array, pre: list[Array], q_e: Array, qp: Array, t_e: float, error: float, eta_q: Array,
+                 outside: bool, timings: dict[str, float], t0: float) -> StepResult:
+        """A certified retreat, status ``recovering``.
+
+        Past a joint limit (by at most ``recovery_limit``): q̇ drives the offending joints
+        back inside (to 1 mrad within the limit) and holds the others; accepted when the
+        largest violation at q_ref is smaller than now. Inside the margin (some η_k(q) <= 0):
+        q̇ follows the finite-difference gradient of min_k η_k at q_e; accepted when FCL finds
+        min_k η_k(q_ref) > min_k η_k(q) (the clearance strictly increases over the step).
+
+        Either way the execution cover is certified with ``Dcc.certify_box`` against a floor:
+        a body outside the margin keeps it; a body inside it stays farther from the obstacles
+        than its present distance less τ_k = Σ_j R[j, k]·2·w_j + ``recovery_tolerance``
+        (w: the execution inflation, which no certificate can beat) and never closer than
+        1 mm. Shorter retreats are tried (λ = 1, ½, …, 1/16); none certified: stop
+        (``out_of_limits`` or ``no_region``).
+        """
+        robot = self.task.robot
+        ex = self.execution
+        inside = eta_q <= 0.0
+        if outside:
+            target = np.clip(q_e, robot.lower + 1e-3, robot.upper - 1e-3)
+            want = (target - q_e) / self.dt
+            kind = "joint_limits"
+        else:
+            h = 1e-3
+            grad = np.zeros(robot.dof)
+            for j in range(robot.dof):
+                e = np.zeros(robot.dof)
+                e[j] = h
+                grad[j] = (np.min(self.dcc.eta(q_e + e)) - np.min(self.dcc.eta(q_e - e))) / (2 * h)
+            if not np.any(grad):
+                return self._stop(q, t_e, "no_region", "inside the margin and no direction increases the clearance", error)
+            lim = ex.budget(np.zeros(robot.dof))[1]
+            want = grad * float(np.min(lim / np.maximum(np.abs(grad), 1e-12)))
+            kind = "margin"
+        w = ex.inflation(qp, want)
+        tau = self.dcc.motion(2.0 * w) + self.recovery_tolerance
+        floor = np.where(inside, np.maximum(eta_q - tau, -(self.dcc.margin - 1e-3)), 0.0)
+        floor = np.minimum(floor, 0.0)
+        queries = 0
+        for lam in (1.0, 0.5, 0.25, 0.125, 0.0625):
+            got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False)
+            if got is None:
+                continue
+            cmd, cover, _, n = got
+            queries += n
+            q_ref = q_e + self.dt * cmd
+            if outside:
+                before = np.max(np.maximum(robot.lower - q, q - robot.upper))
+                after = np.max(np.maximum(robot.lower - q_ref, q_ref - robot.upper))
+                better = after < before
+            else:
+                better = float(np.min(self.dcc.eta(q_ref))) > float(np.min(eta_q))
+            if better:
+                timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+                return self._answer("recovering", kind, q_e, cmd, cover, t_e, error, lam, None, None, timings, {"dcc_queries": queries})
+        reason = "out_of_limits" if outside else "no_region"
+        return self._stop(q, t_e, reason, f"no certified retreat ({kind})", error)
+
     # -------------------------------------------------------------------- step
     def step(self, q: Array, features: Array, t: float = 0.0) -> StepResult:
         t0 = time.perf_counter()
         task = self.task
         robot = task.robot
+        ex = self.execution
         q = np.asarray(q, dtype=float)
         features = np.asarray(features, dtype=float)
         tracked = np.all(np.isfinite(features), axis=1)
         error = task.image_error(features)
         timings: dict[str, float] = {}
-        if np.any(q < robot.lower - self.limit_tolerance) or np.any(q > robot.upper + self.limit_tolerance):
-            return StepResult.stop(q, "out_of_limits", "measured joints outside the joint limits", error)
-        q = np.clip(q, robot.lower, robot.upper)
+        t_read, t_e = t - ex.q_latency, t + ex.command_latency
+        dof = robot.dof
+        qp = self.nominal.velocity(t_e, dof)
+        pre = [q] + [q + self.nominal.displacement(t_read, c, dof) for c in self.nominal.corners(t_read, t_e)]
+        q_e = q + self.nominal.displacement(t_read, t_e, dof)
+        pre.append(q_e)
+        over = float(np.max(np.maximum(robot.lower - q, q - robot.upper)))
+        if over > self.recovery_limit:
+            return self._stop(q, t_e, "out_of_limits", f"measured joints {over:.3g} rad outside the joint limits (recovery up to {self.recovery_limit:g} rad)", error)
         if tracked.sum() < self.min_features:
-            return StepResult.stop(q, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
+            return self._stop(q, t_e, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
         if error < task.cell.mpc.converged_px:
-            return StepResult.stop(q, "converged", f"mean error {error:.2f} px", error)
-        desired, goal_kind = self._subgoal(q, error)
+            return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
+        eta_q = self.dcc.eta(q)
+        if over > 0.0 or np.any(eta_q <= 0.0):
+            return self._recover(q, pre, q_e, qp, t_e, error, eta_q, over > 0.0, timings, t0)
+        desired, goal_kind = self._subgoal(q_e, error)
 
-        free = self.mpc.solve(q, features, None, desired, self._warm)
+        feats = features
+        t_feat = t - ex.feature_latency
+        if t_feat != t_e:
+            q_f = q + self.nominal.displacement(t_read, t_feat, dof)
+            if np.any(q_f != q_e):
+                ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
+                feats = features + (ev.uv[0] - ev.uv[1])
+        budget = [_FirstInput(*ex.budget(qp), self.mpc.s.Nc)]
+        # the prediction stays limit_inset inside the limits; a joint already in that band may not go farther out
+        self.mpc.joint = JointLimits(np.minimum(robot.lower + self.limit_inset, q_e), np.maximum(robot.upper - self.limit_inset, q_e), self.mpc.s.Nc)
+        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget)
         timings["solve_free_ms"] = free.solve_ms
         if free.status == "infeasible":
-            return StepResult.stop(q, "infeasible", "no input satisfies joint, velocity and field-of-view limits", error, cost=free.cost)
+            return self._stop(q, t_e, "infeasible", "no input satisfies joint, velocity and field-of-view limits", error, cost=free.cost)
         tc = time.perf_counter()
-        path = self.dcc.check(q, free.q_pred[-1])
-        queries = path.queries
-        if path.free:
-            res, region = free, Region(path.boxes_lo.min(axis=0), path.boxes_hi.max(axis=0), "certified-path") if len(path.boxes_lo) else Region(q, q, "certified-path")
+        region, queries = self._predicted_path(free.q_pred)
+        if region is not None:
+            res = free
         else:
-            region, n = self._choose_region(q, free)
+            region, n = self._choose_region(q_e, free)
             queries += n
             if region is None:
-                return StepResult.stop(q, "no_region", "q has no certified box (no clearance)", error)
-            res = self.mpc.solve(q, features, (region.lo, region.hi), desired, self._warm)
+                return self._stop(q, t_e, "no_region", "q has no certified box (no clearance)", error)
+            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget)
             timings["solve_region_ms"] = res.solve_ms
             if res.status == "infeasible":
-                return StepResult.stop(q, "infeasible", f"no input keeps the prediction inside the {region.source} box", error, cost=res.cost)
+                return self._stop(q, t_e, "infeasible", f"no input keeps the prediction inside the {region.source} box", error, cost=res.cost)
         timings["dcc_ms"] = (time.perf_counter() - tc) * 1e3 - timings.get("solve_region_ms", 0.0)
 
-        qdot = np.clip(res.qdot, -robot.velocity_limit, robot.velocity_limit)
-        q1 = np.clip(q + task.dt * qdot, robot.lower, robot.upper)
-        seg = self.dcc.check(q, q1, prefix=True)
-        queries += seg.queries
-        fraction = 1.0
-        reason = ""
-        if not seg.free:
-            fraction = 0.99 * seg.certified_to
-            if fraction <= 1e-3:
-                return StepResult.stop(q, "not_certified", f"DCC could not certify the commanded motion ({seg.reason})", error)
-            qdot = qdot * fraction
-            q1 = q + task.dt * qdot
-            reason = "shortened_to_certified"
-        at_q1 = task.model.evaluate_batch(q1[None])
-        uv1, z1 = at_q1.uv[0] + res.disturbance, at_q1.depths[0]
+        tx = time.perf_counter()
+        got = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True)
+        timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
+        if got is None:
+            return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
+        cmd, cover, lam, n = got
+        queries += n
+        q_ref = q_e + self.dt * cmd
+        at_ref = task.model.evaluate_batch(q_ref[None])
+        uv1, z1 = at_ref.uv[0] + res.disturbance, at_ref.depths[0]
         umin, umax, vmin, vmax = task.camera.bounds
         inside = (uv1[:, 0] >= umin) & (uv1[:, 0] <= umax) & (uv1[:, 1] >= vmin) & (uv1[:, 1] <= vmax) & (z1 > 0)
         if not np.all(inside[tracked]):
-            return StepResult.stop(q, "infeasible", "the command would take a tracked feature out of the image", error)
+            return self._stop(q, t_e, "infeasible", "the command would take a tracked feature out of the image", error)
         self._warm = res.u
         self.last_region = region
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
-        return StepResult(
-            qdot, q1, "moving", reason, error, (region.lo, region.hi), region.source, res.q_pred, res.uv_pred, res.cost, res.iterations,
-            fraction, timings, {"goal": goal_kind, "active": res.active, "dcc_queries": queries, "mpc_status": res.status},
-        )
+        reason = "shortened_to_certified" if lam < 1.0 else ""
+        extra = {"goal": goal_kind, "active": res.active, "dcc_queries": queries, "mpc_status": res.status}
+        return self._answer("moving", reason, q_e, cmd, cover, t_e, error, lam, region, res, timings, extra)

@@ -166,6 +166,73 @@ class CollisionSpec(_Strict):
     )
 
 
+A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², the arm's manual
+
+
+class QuinticPidGains(_Strict):
+    """The inner loop's PID on each joint (a = r̈ + Kp·e + Ki·∫e + Kd·ė, reference feed-forward)."""
+
+    kp: float = Field(2500.0, gt=0.0, le=1e8, allow_inf_nan=False, description="proportional gain [1/s²] (ω², ω = 50 rad/s)")
+    ki: float = Field(12500.0, ge=0.0, le=1e10, allow_inf_nan=False, description="integral gain [1/s³] (ω³/10)")
+    kd: float = Field(100.0, ge=0.0, le=1e5, allow_inf_nan=False, description="derivative gain [1/s] (2ω)")
+
+
+class ExecutionSpec(_Strict):
+    """How the cell executes a command: the timing and the inner loop the certificate covers.
+
+    Time line of one step, in the cell controller's clock ``t`` (the step's ``t``): the
+    joints were read at t − ``q_latency_s``, the image was captured at
+    t − ``feature_latency_s``; the answer's command takes effect at t + ``command_latency_s``
+    and is in force for ``dt`` (the MPC period). Until then the previous command is in
+    force. ``inner_loop = "quintic-pid"``: over each period the joint reference is the
+    quintic from the arm's state when the command takes effect to q_ref, arriving with
+    velocity q̇ and zero acceleration, tracked at ``rate_hz`` by PID (``gains``), with
+    accelerations limited to ``accel_limit_rad_s2``; ``"ideal"``: the joints move with q̇
+    exactly. A stop is a braking ramp (min-jerk velocity profile, peak deceleration
+    ``accel_limit_rad_s2``).
+
+    ``tracking_tolerance_rad`` is the promise the inner loop makes (per joint): the
+    executed q stays within it of the nominal motion (the reference's straight part from
+    the extrapolated q to q_ref, plus the quintic's bounded blend from the previous
+    velocity, and the brake ramp). ``q_noise_rad`` bounds the encoder error of the
+    measured q. ``velocity_margin`` is the share of each velocity limit kept free for the
+    PID's velocity error. Defaults are the paper's cell: 30 fps camera with one frame of
+    tracker delay, 10 Hz outer loop, quintic interpolation and a 1 kHz PID.
+    """
+
+    q_latency_s: float = Field(0.002, ge=0.0, le=0.5, allow_inf_nan=False, description="age of the measured q at t [s]")
+    feature_latency_s: float = Field(1.0 / 30.0, ge=0.0, le=1.0, allow_inf_nan=False, description="age of the image features at t [s] (one frame at 30 fps)")
+    command_latency_s: float = Field(0.005, ge=0.0, le=0.5, allow_inf_nan=False, description="from t until the answer's command takes effect [s]")
+    frame_rate_hz: float = Field(30.0, gt=0.0, le=10000.0, allow_inf_nan=False, description="camera frame rate [Hz] (simulation)")
+    inner_loop: Literal["ideal", "quintic-pid"] = "quintic-pid"
+    rate_hz: float = Field(1000.0, ge=10.0, le=100000.0, allow_inf_nan=False, description="inner loop rate [Hz]")
+    gains: QuinticPidGains = QuinticPidGains()
+    accel_limit_rad_s2: list[Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]] | None = Field(
+        None, description="joint acceleration limits [rad/s²], one per joint (default: the A465's)"
+    )
+    tracking_tolerance_rad: list[Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)]] | float = Field(
+        0.002, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
+    )
+    q_noise_rad: float = Field(1e-4, ge=0.0, le=0.05, allow_inf_nan=False, description="bound on the encoder error of the measured q [rad]")
+    velocity_margin: float = Field(0.05, ge=0.0, lt=0.5, allow_inf_nan=False, description="share of each velocity limit kept for the PID's velocity error")
+
+    @classmethod
+    def ideal(cls) -> ExecutionSpec:
+        """No latency, exact execution: the plant that moves q += dt·q̇."""
+        return cls(q_latency_s=0.0, feature_latency_s=0.0, command_latency_s=0.0, inner_loop="ideal", tracking_tolerance_rad=0.0, q_noise_rad=0.0, velocity_margin=0.0)
+
+    def accel(self, dof: int) -> Array:
+        if self.accel_limit_rad_s2 is not None:
+            return np.asarray(self.accel_limit_rad_s2, dtype=float)
+        a = np.full(dof, A465_ACCEL_LIMITS[-1])
+        a[: min(dof, 6)] = A465_ACCEL_LIMITS[: min(dof, 6)]
+        return a
+
+    def tolerance(self, dof: int) -> Array:
+        t = self.tracking_tolerance_rad
+        return np.full(dof, float(t)) if isinstance(t, (int, float)) else np.asarray(t, dtype=float)
+
+
 class Cell(_Strict):
     name: str = Field(min_length=1, max_length=100)
     description: str = ""
@@ -178,6 +245,7 @@ class Cell(_Strict):
     start: StartSpec
     mpc: MpcSpec = MpcSpec()
     collision: CollisionSpec = CollisionSpec()
+    execution: ExecutionSpec = ExecutionSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
 
     @model_validator(mode="after")
@@ -265,6 +333,12 @@ def _check_robot(cell: Cell, source: str) -> None:
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
+    ex = cell.execution
+    for field_name, vals in (("execution.accel_limit_rad_s2", ex.accel_limit_rad_s2), ("execution.tracking_tolerance_rad", ex.tracking_tolerance_rad)):
+        if isinstance(vals, list) and len(vals) != robot.dof:
+            raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
+    if ex.inner_loop == "quintic-pid" and cell.mpc.dt * ex.rate_hz < 2.0 - 1e-9:
+        raise CellError(f"{source}: execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {cell.mpc.dt} s), got {ex.rate_hz} Hz")
     lo, hi = joint_limits(cell, robot)
     if not np.all(lo < hi):
         raise CellError(f"{source}: robot.lower_deg/upper_deg: every lower limit must be below its upper limit")

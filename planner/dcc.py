@@ -34,6 +34,17 @@ from planner.transforms import Array
 
 
 @dataclass
+class BoxCover:
+    """Boxes whose union contains an inflated polyline, each certified by ``Dcc.certify_box``."""
+
+    ok: bool
+    boxes_lo: Array  # (B, dof)
+    boxes_hi: Array
+    queries: int
+    slack: float = float("nan")  # smallest certified slack min_k(η_k(c) − Σ_j R[j, k]·h_j − floor_k) over the boxes [m]
+
+
+@dataclass
 class DccResult:
     free: bool
     boxes_lo: Array  # (B, dof)
@@ -139,6 +150,70 @@ class Dcc:
             return None
         grow = self._grow(2.0 * e)
         return self._clip(q - grow, q + grow)
+
+    def certify_box(self, lo: Array, hi: Array, floor: Array | None = None) -> tuple[bool, Array]:
+        """Is every configuration of the box [lo, hi] free with the margin? (True, slack per body) when
+
+            η_k(c) − Σ_j R[j, k]·h_j > floor_k   for every body k,     c = (lo + hi)/2, h = (hi − lo)/2
+
+        (floor 0 by default). Why it is sound: for q in the box, the straight joint
+        motion c → q moves every point of body k by at most Σ_j R[j, k]·|q_j − c_j| <=
+        Σ_j R[j, k]·h_j (``planner.bounds``: R[j, k] bounds the distance of body k's points
+        from joint j's axis, so their speed is at most Σ_j |q̇_j|·R[j, k]). The body's
+        distance to every obstacle is 1-Lipschitz in the motion of its points, so
+        d_k(q) >= d_k(c) − Σ_j R[j, k]·h_j, and d_k(c) >= FCL's value − ε. Hence
+        d_k(q) > δ + floor_k: with floor 0 the box keeps the margin δ. A negative floor
+        (``floor_k = η_k(q) − τ`` for a body already inside the margin) certifies that the
+        body gets no closer than τ below where it is. The box is not clipped to the joint
+        limits: it is the set it claims, wherever it lies.
+        """
+        lo = np.asarray(lo, dtype=float)
+        hi = np.asarray(hi, dtype=float)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+            raise ValueError("certify_box: lo and hi must be finite with lo <= hi")
+        slack = self.eta((lo + hi) / 2.0) - self.motion((hi - lo) / 2.0)
+        if floor is not None:
+            slack = slack - floor
+        return bool(np.all(slack > 0.0)), slack
+
+    def certify_polyline(self, points: Array, inflate: Array, max_boxes: int = 8, floor: Array | None = None) -> BoxCover:
+        """Certified boxes whose union contains every q within ``inflate`` (per joint) of the
+        polyline ``points`` (P, dof): one box around the whole polyline if ``certify_box``
+        accepts it, else one per segment, bisected (longest piece first) until every piece
+        is certified or ``max_boxes`` would be exceeded (then ``ok`` is False and no box is
+        returned). Why the union covers the claim: a q within w of a point γ(s) of a
+        segment piece lies in that piece's box [min(a, b) − w, max(a, b) + w]."""
+        P = np.asarray(points, dtype=float)
+        w = np.asarray(inflate, dtype=float)
+        q0 = self.queries
+        empty = np.empty((0, P.shape[1]))
+        lo, hi = P.min(axis=0) - w, P.max(axis=0) + w
+        ok, slack = self.certify_box(lo, hi, floor)
+        if ok:
+            return BoxCover(True, lo[None], hi[None], self.queries - q0, float(slack.min()))
+        pieces: list[tuple[float, Array, Array, float]] = []  # (-length, a, b, slack)
+        for a, b in zip(P[:-1], P[1:]):
+            if np.array_equal(a, b) and pieces and np.array_equal(pieces[-1][2], a):
+                continue
+            pieces.append((-float(np.max(np.abs(b - a))), a, b, -np.inf))
+        done: list[tuple[Array, Array, float]] = []
+        pending = pieces
+        while pending:
+            if len(done) + len(pending) > max_boxes:
+                return BoxCover(False, empty, empty, self.queries - q0)
+            pending.sort(key=lambda x: x[0])
+            _, a, b, _ = pending.pop(0)
+            plo, phi = np.minimum(a, b) - w, np.maximum(a, b) + w
+            ok, slack = self.certify_box(plo, phi, floor)
+            if ok:
+                done.append((plo, phi, float(slack.min())))
+                continue
+            if np.max(np.abs(b - a)) <= 1e-9:
+                return BoxCover(False, empty, empty, self.queries - q0)
+            m = (a + b) / 2.0
+            half = -float(np.max(np.abs(b - a))) / 2.0
+            pending += [(half, a, m, -np.inf), (half, m, b, -np.inf)]
+        return BoxCover(True, np.array([d[0] for d in done]), np.array([d[1] for d in done]), self.queries - q0, min(d[2] for d in done))
 
     # ----------------------------------------------------------------- helpers
     def _grow(self, slack: Array) -> Array:

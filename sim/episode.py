@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.step import StepResult
+from controller.step import MOVING, StepResult
 from sim.plant import Plant
 
 CONTROLLERS = ("mpc", "ibvs")
@@ -123,7 +123,7 @@ def run_episode(
             reason = "max_steps"
             break
         t0 = time.perf_counter()
-        plant.apply(result.qdot, plant.dt)
+        plant.apply(result.qdot, plant.dt, q_ref=result.q_ref if result.status in MOVING else None)
         t_plant += time.perf_counter() - t0
     out = plant.summary(converged)
     out["reason"] = reason

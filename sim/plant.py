@@ -21,6 +21,17 @@ Measurement
     the frame captured k periods ago (the oldest one until k periods have passed). Joints
     are measured without noise or delay; ``t`` is the plant's current time.
 
+Latency and the camera clock (the realistic plant, ``Plant.from_cell(..., execution=cell.execution)``)
+    ``q_latency``: ``measure`` at t returns q(t − q_latency) (from the 1 kHz history) plus
+    encoder error, uniform in ±``q_noise``. ``frame_rate``: the camera captures at
+    k / frame_rate; ``feature_latency``: at t the newest frame is the one captured at or
+    before t − feature_latency (one frame of tracker delay at 30 fps: exactly 1/30 s old at
+    t = 0.1·n); each frame's noise and dropout are drawn once. ``command_latency``: a
+    command given by ``apply`` at t takes effect at t + command_latency; until then the
+    previous reference continues. ``apply(q̇, dt, q_ref)`` takes the answer's q_ref; a
+    stop (q̇ = 0 and no q_ref) brakes: ṙ = v_0·(1 − s(σ)), the min-jerk ramp of
+    ``controller.execution`` with peak deceleration (1 − velocity_margin)·a_max.
+
 Execution (``tracking``)
     ``"ideal"``: q += dt·q̇ exactly, joint velocity = q̇ during the step.
 
@@ -66,13 +77,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from controller.camera import Camera
+from controller.execution import brake_accel, brake_fraction, brake_time
 from controller.image_model import ImageModel
-from planner.cell import CameraSpec, Cell, Pose
+from planner.cell import CameraSpec, Cell, ExecutionSpec, Pose
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
 from planner.transforms import Array, inv_transform
 
 TRACKING_MODES = ("ideal", "pid")
+PLANTS = ("realistic", "ideal")  # the cell's [execution] (latency, encoder error, 30 fps, quintic-PID), or q += dt·q̇
 VIOLATION_KINDS = ("joint", "velocity", "fov", "collision")
 A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², REFERENCE.md
 JOINT_TOL = 1e-9  # rad
@@ -137,6 +150,13 @@ class Plant:
         max_point_step: float = 0.002,
         min_substeps: int = 1,
         clearance_resolution: float = 1e-3,
+        q_latency: float = 0.0,
+        feature_latency: float = 0.0,
+        command_latency: float = 0.0,
+        frame_rate: float | None = None,
+        q_noise: float = 0.0,
+        pid_gains: tuple[float, float, float] | None = None,
+        velocity_margin: float = 0.0,
     ) -> None:
         if tracking not in TRACKING_MODES:
             raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
@@ -148,6 +168,19 @@ class Plant:
             raise ValueError(f"delay_steps must be a non-negative integer, got {delay_steps}")
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
+        for name, val in (("q_latency", q_latency), ("feature_latency", feature_latency), ("command_latency", command_latency), ("q_noise", q_noise)):
+            if not (math.isfinite(val) and val >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {val}")
+        if frame_rate is not None and not (math.isfinite(frame_rate) and frame_rate > 0):
+            raise ValueError(f"frame_rate must be finite and > 0, got {frame_rate}")
+        if frame_rate is not None and delay_steps:
+            raise ValueError("give either frame_rate (with feature_latency) or delay_steps, not both")
+        self.q_latency = float(q_latency)
+        self.feature_latency = float(feature_latency)
+        self.command_latency = float(command_latency)
+        self.frame_rate = None if frame_rate is None else float(frame_rate)
+        self.q_noise = float(q_noise)
+        self.velocity_margin = float(velocity_margin)
         self.world = world
         self.robot = world.robot
         self.camera = camera
@@ -165,6 +198,8 @@ class Plant:
         self.pid_rate_hz = float(pid_rate_hz)
         w = float(pid_omega)
         self.kp, self.kd, self.ki = w * w, 2.0 * w, w**3 / 10.0
+        if pid_gains is not None:
+            self.kp, self.ki, self.kd = (float(g) for g in pid_gains)
         self.max_point_step = float(max_point_step)
         self.min_substeps = max(1, int(min_substeps))
         self.clearance_resolution = float(clearance_resolution)
@@ -191,9 +226,13 @@ class Plant:
         camera_spec: CameraSpec | None = None,
         world: CollisionWorld | None = None,
         q0: ArrayLike | None = None,
+        execution: ExecutionSpec | None = None,
         **kw: Any,
     ) -> Plant:
-        """The cell's real robot, camera (``actual_camera`` or ``camera``) and target
+        """With ``execution`` (the realistic plant: pass ``cell.execution``) the timing, encoder
+        error, camera clock and inner loop come from it (``tracking`` is then its inner loop).
+
+        The cell's real robot, camera (``actual_camera`` or ``camera``) and target
         (``target.actual`` or ``target.estimate``); ``target_pose`` (a Pose or a (4, 4)
         bTo) and ``camera_spec`` override them. The desired image is the controller's
         (``ServoTask.from_cell(cell).desired``): what the user asked for."""
@@ -207,6 +246,15 @@ class Plant:
             target_pose = cell.target.actual or cell.target.estimate
         bTo = target_pose.matrix() if isinstance(target_pose, Pose) else np.asarray(target_pose, dtype=float)
         desired = ServoTask.from_cell(cell, world=world).desired
+        if execution is not None:
+            ex = execution
+            tracking = "pid" if ex.inner_loop == "quintic-pid" else "ideal"
+            kw = {
+                "q_latency": ex.q_latency_s, "feature_latency": ex.feature_latency_s, "command_latency": ex.command_latency_s,
+                "frame_rate": ex.frame_rate_hz, "q_noise": ex.q_noise_rad, "pid_rate_hz": ex.rate_hz,
+                "pid_gains": (ex.gains.kp, ex.gains.ki, ex.gains.kd), "accel_limit": ex.accel(world.robot.dof),
+                "velocity_margin": ex.velocity_margin, **kw,
+            }
         return cls(
             world,
             camera,
@@ -244,6 +292,11 @@ class Plant:
         self.last_truth: StepTruth | None = None
         self.last_path: tuple[Array, Array, Array] | None = None  # (times, Q, Q̇) of the last step's samples
         self._pid = _PidState(self.q.copy(), np.zeros(self.robot.dof), np.zeros(self.robot.dof))
+        self._ref: tuple = ("hold", 0.0, self.q.copy())  # the inner loop's reference segment
+        self._pending: tuple | None = None  # (t_effect, qdot, q_ref, stop) not yet in force
+        self._hist_t: collections.deque[float] = collections.deque([0.0], maxlen=4096)
+        self._hist_q: collections.deque[Array] = collections.deque([self.q.copy()], maxlen=4096)
+        self._frame_cache: dict[int, _Frame] = {}
         self._anchor: tuple[Array, Array] | None = None  # (q, body distances) of the last evaluated sample
         self.min_clearance = math.inf
         if self._has_obstacles:
@@ -284,19 +337,57 @@ class Plant:
         uv[~ok] = np.nan
         self._frames.append(_Frame(uv, self.t))
 
+    def q_at(self, t: float) -> Array:
+        """The true q at time t (the newest 1 kHz sample at or before t; t0 for earlier times)."""
+        for ts, q in zip(reversed(self._hist_t), reversed(self._hist_q)):
+            if ts <= t + 1e-9:
+                return q.copy()
+        return self._hist_q[0].copy()
+
+    def _clock_frame(self) -> _Frame:
+        k = max(0, int(math.floor((self.t - self.feature_latency) * self.frame_rate + 1e-6)))  # type: ignore[operator]
+        frame = self._frame_cache.get(k)
+        if frame is None:
+            c = k / self.frame_rate  # type: ignore[operator]
+            q = self.q_at(c)
+            Pc = self.model.points_in_camera(q)
+            uv = self.camera.project(Pc)
+            ok = self.camera.in_image(uv, 0.0, Z=Pc[:, 2])
+            n = len(uv)
+            if self.dropout > 0:
+                ok &= self.rng.random(n) >= self.dropout
+            if self.noise_px > 0:
+                uv = uv + self.rng.normal(0.0, self.noise_px, size=(n, 2))
+            uv[~ok] = np.nan
+            frame = _Frame(uv, c)
+            self._frame_cache = {kk: f for kk, f in self._frame_cache.items() if kk > k - 8}
+            self._frame_cache[k] = frame
+        return frame
+
     def measure(self) -> tuple[Array, Array, float]:
         """(q (dof,), features (n, 2) with NaN rows for untracked points, t): see the module docstring."""
-        frame = self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]
-        return self.q.copy(), frame.features.copy(), self.t
+        if self.frame_rate is not None:
+            frame = self._clock_frame()
+        else:
+            frame = self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]
+        q = self.q_at(self.t - self.q_latency) if self.q_latency > 0 else self.q.copy()
+        if self.q_noise > 0:
+            q = q + self.rng.uniform(-self.q_noise, self.q_noise, q.shape)
+        return q, frame.features.copy(), self.t
 
     @property
     def frame_time(self) -> float:
         """Capture time of the frame ``measure`` returns now."""
+        if self.frame_rate is not None:
+            return self._clock_frame().t
         return (self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]).t
 
     # ---------------------------------------------------------------- execution
-    def apply(self, qdot: ArrayLike, dt: float | None = None) -> StepTruth:
-        """Execute the joint-velocity command for dt seconds (default the cell's), record ground truth."""
+    def apply(self, qdot: ArrayLike, dt: float | None = None, q_ref: ArrayLike | None = None) -> StepTruth:
+        """Execute the command for dt seconds (default the cell's), record ground truth.
+
+        ``q_ref``: the answer's reference (pid: reached after dt from when the command takes
+        effect); None: the arm's q when it takes effect + dt·q̇, and with q̇ = 0 a brake."""
         qdot = np.asarray(qdot, dtype=float)
         dof = self.robot.dof
         if qdot.shape != (dof,):
@@ -306,17 +397,26 @@ class Plant:
         dt = self.dt if dt is None else float(dt)
         if not dt > 0:
             raise ValueError(f"dt must be > 0, got {dt}")
-        if self.tracking == "ideal":
+        ref = None if q_ref is None else np.asarray(q_ref, dtype=float)
+        if ref is not None and (ref.shape != (dof,) or not np.all(np.isfinite(ref))):
+            raise ValueError(f"q_ref must be {dof} finite values, got {ref}")
+        if self.tracking == "ideal" and self.command_latency == 0.0 and self.frame_rate is None and self.q_latency == 0.0:
             Q, V = self._ideal(qdot, dt)
         else:
-            Q, V = self._pid_segment(qdot, dt)
+            stop = ref is None and not np.any(qdot)
+            self._pending = (self.t + self.command_latency, qdot.copy(), ref, stop, dt)
+            Q, V = self._run(dt)
         truth = self._record(Q, V)
-        self.last_path = (self.t + dt * np.arange(1, len(Q) + 1) / len(Q), Q, V)
+        times = self.t + dt * np.arange(1, len(Q) + 1) / len(Q)
+        self.last_path = (times, Q, V)
+        self._hist_t.extend(times.tolist())
+        self._hist_q.extend(Q.copy())
         self.q = Q[-1].copy()
         self.qdot = V[-1].copy()
         self.t += dt
         self.steps += 1
-        self._capture()
+        if self.frame_rate is None:
+            self._capture()
         self.last_truth = truth
         return truth
 
@@ -329,29 +429,71 @@ class Plant:
         Q[-1] = self.q + dq  # exact
         return Q, np.broadcast_to(qdot, Q.shape).copy()
 
-    def _pid_segment(self, qdot: Array, dt: float) -> tuple[Array, Array]:
-        st = self._pid
+    def _install(self, q: Array, v: Array, t: float) -> None:
+        """Make the pending command the inner loop's reference, from the state (q, v) at t."""
+        assert self._pending is not None
+        _, qdot, ref, stop, T = self._pending
+        self._pending = None
+        if stop:
+            b = brake_accel(self.accel_limit, self.velocity_margin)
+            Tb = brake_time(v, b)
+            self._ref = ("brake", t, q.copy(), v.copy(), Tb) if Tb > 0 else ("hold", t, q.copy())
+        elif self.tracking == "ideal":
+            self._ref = ("line", t, q.copy(), qdot)
+        else:
+            r1 = q + T * qdot if ref is None else ref
+            self._ref = ("quintic", t, _quintic(q, v, r1, qdot, T), T, r1, qdot)
+            self._pid.r, self._pid.v = r1, qdot.copy()
+
+    def _reference(self, t: float) -> tuple[Array, Array, Array]:
+        kind = self._ref[0]
+        z = np.zeros(self.robot.dof)
+        if kind == "quintic":
+            _, t0, c, T, r1, v1 = self._ref
+            tau = t - t0
+            if tau <= T:
+                return _quintic_eval(c, tau)
+            return r1 + (tau - T) * v1, v1, z
+        if kind == "line":
+            _, t0, q0, v0 = self._ref
+            return q0 + (t - t0) * v0, v0, z
+        if kind == "brake":
+            _, t0, q0, v0, Tb = self._ref
+            sig = (t - t0) / Tb
+            p, vs = brake_fraction(sig)
+            s1 = 30.0 * sig**2 - 60.0 * sig**3 + 30.0 * sig**4 if sig < 1.0 else 0.0
+            return q0 + v0 * Tb * p, v0 * vs, -v0 * s1 / Tb
+        return self._ref[2], z, z
+
+    def _run(self, dt: float) -> tuple[Array, Array]:
+        """The inner loop for dt at ``pid_rate_hz`` (pid: PID on the reference; ideal: q = reference)."""
         n = max(1, int(round(dt * self.pid_rate_hz)))
         h = dt / n
         q, v = self.q.copy(), self.qdot.copy()
-        r1 = q + dt * qdot  # q_ref as the controller computed it from the measured q
-        c = _quintic(q, v, r1, qdot, dt)  # from the robot's actual state: no jump in e or ė
-        integ = np.zeros_like(q)  # the reference is re-anchored each period; old error means nothing
+        integ = self._pid.integral
         amax = self.accel_limit
-        R, RD, RDD = _quintic_eval(c, (np.arange(n) * h)[:, None])  # reference and state at the same instants
+        kp, kd, ki = self.kp, self.kd, self.ki
         Q = np.empty((n, q.size))
         V = np.empty((n, q.size))
-        kp, kd, ki = self.kp, self.kd, self.ki
         for i in range(n):
-            e = R[i] - q
-            u = RDD[i] + kp * e + kd * (RD[i] - v) + ki * integ
-            a = np.minimum(np.maximum(u, -amax), amax)
-            integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
-            v = v + h * a
-            q = q + h * v
+            tau = self.t + i * h
+            if self._pending is not None and tau >= self._pending[0] - 1e-9:
+                self._install(q, v, tau)
+                integ = np.zeros_like(q)  # the reference is re-anchored; old error means nothing
+            if self.tracking == "ideal":
+                r, rd, _ = self._reference(tau + h)
+                q, v = r.copy(), rd.copy()
+            else:
+                r, rd, rdd = self._reference(tau)
+                e = r - q
+                u = rdd + kp * e + kd * (rd - v) + ki * integ
+                a = np.minimum(np.maximum(u, -amax), amax)
+                integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
+                v = v + h * a
+                q = q + h * v
             Q[i], V[i] = q, v
-        st.r, st.v = r1, qdot.copy()
-        st.extra["end_error"] = q - r1
+        self._pid.integral = integ
+        self._pid.extra["end_error"] = q - self._pid.r
         return Q, V
 
     # ---------------------------------------------------------------- ground truth

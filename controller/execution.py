@@ -1,0 +1,231 @@
+"""What the arm executes for a command: the cell's execution model (``[execution]``).
+
+A step answered at the cell controller's time t is executed like this (latencies from
+the cell): q was read at t − L_q, the image captured at t − L_f; the new command takes
+effect at t_e = t + L_c and the previous one is in force until then. From t_e the inner
+loop tracks, for one period dt, a reference from the arm's state (p_0, v_0) to
+q_ref = q_e + dt·q̇ (q_e: the measured q extrapolated to t_e with the command in force)
+arriving with velocity q̇. If no new command has taken effect by ``valid_until`` = t_e + dt
+the cell controller brakes.
+
+``quintic-pid``: the reference is the quintic with zero acceleration at both ends. With
+p_1 = p_0 + v_1·T it is exactly
+
+    r(t) = p_0 + v_1·t + (v_0 − v_1)·T·h(t/T),     h(τ) = τ − 6τ³ + 8τ⁴ − 3τ⁵,
+
+so, with the constants of h on [0, 1] (computed below from the polynomial):
+
+- position: |r(t) − (p_0 + v_1·t)| <= H_POS·T·|v_0 − v_1|, H_POS = max|h| = 16/81;
+- velocity: ṙ = v_1 + (v_0 − v_1)·h'(τ) with h' ∈ [H_VEL_MIN, 1], H_VEL_MIN = −0.512, so
+  |ṙ| <= max(|v_0|, |v_1 + 0.512·(v_1 − v_0)|): the overshoot a velocity change costs;
+- acceleration: |r̈| <= H_ACC·|v_0 − v_1| / T, H_ACC = max|h''| = 3.940.
+
+A brake from velocity v_0 is ṙ = v_0·(1 − s(σ)), s = 10σ³ − 15σ⁴ + 6σ⁵, σ = t / T_b, with
+T_b = BRAKE_S1·max_j |v_0,j| / b_j (BRAKE_S1 = max s' = 1.875, so |r̈_j| <= b_j); it
+travels v_0·T_b / 2. The brake's peak deceleration is b = (1 − velocity_margin)·a, leaving
+the PID the same share of the acceleration limit a as it has of the velocity limit.
+
+``ExecutionModel.budget`` bounds the next command so the reference stays within the
+velocity limits less ``velocity_margin`` (kept for the PID's velocity error) and within
+the acceleration limits; ``Nominal`` is the commanded motion over time (lines, brakes),
+from which the certificate's polyline and the extrapolation are read.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.cell import Cell, ExecutionSpec
+from planner.transforms import Array
+
+_h = np.polynomial.Polynomial([0.0, 1.0, 0.0, -6.0, 8.0, -3.0])
+
+
+def _extreme(p: np.polynomial.Polynomial, kind: str) -> float:
+    d = p.deriv()
+    cands = [0.0, 1.0] + [float(r.real) for r in d.roots() if abs(r.imag) < 1e-12 and 0.0 <= r.real <= 1.0]
+    vals = np.array([p(x) for x in cands])
+    return float(np.max(np.abs(vals))) if kind == "abs" else float(np.min(vals))
+
+
+H_POS = _extreme(_h, "abs")  # 16/81
+H_VEL_MIN = _extreme(_h.deriv(), "min")  # −0.512
+H_ACC = _extreme(_h.deriv(2), "abs")  # 3.940
+BRAKE_S1 = 1.875
+
+
+def brake_time(v0: Array, accel: Array) -> float:
+    """T_b of a brake from v0 whose peak deceleration per joint is ``accel``."""
+    return float(BRAKE_S1 * np.max(np.abs(v0) / accel)) if np.any(v0) else 0.0
+
+
+def brake_accel(accel: Array, velocity_margin: float) -> Array:
+    """Peak deceleration of the cell's brake: (1 − velocity_margin)·a."""
+    return (1.0 - velocity_margin) * np.asarray(accel, dtype=float)
+
+
+def brake_fraction(sigma: Array | float) -> tuple[Array, Array]:
+    """(∫_0^σ (1 − s), 1 − s(σ)) for σ in [0, 1]: the brake's travelled share of v0·T_b and its velocity share."""
+    s = np.clip(sigma, 0.0, 1.0)
+    return s - (2.5 * s**4 - 3.0 * s**5 + s**6), 1.0 - (10.0 * s**3 - 15.0 * s**4 + 6.0 * s**5)
+
+
+@dataclass
+class _Piece:
+    kind: str  # "line" (constant velocity from t0), "brake" (from t0 over T), "hold"
+    t0: float
+    q0: Array
+    v0: Array
+    T: float = 0.0
+
+    def at(self, t: float) -> tuple[Array, Array]:
+        tau = t - self.t0
+        if self.kind == "line":
+            return self.q0 + tau * self.v0, self.v0
+        if self.kind == "brake" and self.T > 0:
+            p, v = brake_fraction(tau / self.T)
+            return self.q0 + self.v0 * self.T * p, self.v0 * v
+        return self.q0, np.zeros_like(self.q0)
+
+
+@dataclass
+class Nominal:
+    """The commanded motion as the cell executes it, relative to the measured q.
+
+    Pieces in time: a moving answer adds a line from t_e (velocity q̇ until valid_until)
+    followed by a brake; a stop answer adds a brake from t_e. Positions are nominal
+    (the reference's straight part); the controller reads differences, measured q plus
+    the nominal displacement since the joints were read.
+    """
+
+    accel: Array
+    pieces: list[_Piece] = field(default_factory=list)
+    keep: int = 24
+
+    def reset(self) -> None:
+        self.pieces.clear()
+
+    def _piece(self, t: float) -> _Piece | None:
+        for p in reversed(self.pieces):
+            if p.t0 <= t + 1e-12:
+                return p
+        return None
+
+    def state(self, t: float) -> tuple[Array, Array] | None:
+        p = self._piece(t)
+        return None if p is None else p.at(t)
+
+    def displacement(self, t0: float, t1: float, dof: int) -> Array:
+        a, b = self.state(t0), self.state(t1)
+        if a is None or b is None:
+            return np.zeros(dof)
+        return b[0] - a[0]
+
+    def velocity(self, t: float, dof: int) -> Array:
+        s = self.state(t)
+        return np.zeros(dof) if s is None else s[1]
+
+    def corners(self, t0: float, t1: float) -> list[float]:
+        """Times in (t0, t1) where the nominal motion changes piece."""
+        return [p.t0 for p in self.pieces if t0 < p.t0 < t1]
+
+    def move(self, t_e: float, q_e: Array, qdot: Array, dt: float) -> None:
+        self._cut(t_e)
+        self.pieces.append(_Piece("line", t_e, q_e.copy(), qdot.copy()))
+        self._brake(t_e + dt)
+
+    def stop(self, t_e: float) -> None:
+        self._brake(t_e)
+
+    def _brake(self, t: float) -> None:
+        s = self.state(t)
+        self._cut(t)
+        if s is None:
+            return
+        q, v = s
+        T = brake_time(v, self.accel)
+        self.pieces.append(_Piece("brake", t, q, v.copy(), T) if T > 0 else _Piece("hold", t, q, np.zeros_like(v)))
+        self.pieces.append(_Piece("hold", t + T, q + v * T / 2.0, np.zeros_like(v)))
+
+    def _cut(self, t: float) -> None:
+        self.pieces = [p for p in self.pieces if p.t0 < t - 1e-12][-self.keep :]
+
+
+@dataclass
+class ExecutionModel:
+    """The cell's ``[execution]`` as numbers per joint, for the MPC period ``dt``."""
+
+    dt: float
+    q_latency: float
+    feature_latency: float
+    command_latency: float
+    pid: bool
+    tolerance: Array  # (dof,) rad
+    q_noise: float
+    accel: Array  # (dof,) rad/s²
+    velocity_limit: Array  # (dof,) rad/s
+    velocity_margin: float
+
+    @classmethod
+    def from_cell(cls, cell: Cell, velocity_limit: Array, dt: float) -> ExecutionModel:
+        return cls.from_spec(cell.execution, velocity_limit, dt)
+
+    @classmethod
+    def from_spec(cls, ex: ExecutionSpec, velocity_limit: Array, dt: float) -> ExecutionModel:
+        dof = len(velocity_limit)
+        return cls(
+            float(dt), ex.q_latency_s, ex.feature_latency_s, ex.command_latency_s, ex.inner_loop == "quintic-pid",
+            ex.tolerance(dof), ex.q_noise_rad, ex.accel(dof), np.asarray(velocity_limit, dtype=float), ex.velocity_margin,
+        )
+
+    @property
+    def lead(self) -> float:
+        """From reading q to the command taking effect: L_q + L_c."""
+        return self.q_latency + self.command_latency
+
+    def budget(self, qp: Array) -> tuple[Array, Array]:
+        """Bounds (lo, hi) on the next command q̇ given the velocity in force qp, so that the
+        executed reference keeps |ṙ| <= (1 − margin)·limit and |r̈| <= (1 − margin)·a.
+
+        From the module docstring: |v_1 + κ·(v_1 − v_0)| <= v with κ = −H_VEL_MIN, i.e.
+        (−v + κ·qp)/(1 + κ) <= v_1 <= (v + κ·qp)/(1 + κ), and |v_1 − qp| <= (1 − margin)·a·dt / H_ACC.
+        qp itself is inside whenever |qp| <= v, so the bounds are never empty then."""
+        v = (1.0 - self.velocity_margin) * self.velocity_limit
+        if not self.pid:
+            return -v, v
+        k = -H_VEL_MIN
+        qp = np.clip(qp, -v, v)
+        dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
+        lo = np.maximum.reduce([-v, (-v + k * qp) / (1.0 + k), qp - dv])
+        hi = np.minimum.reduce([v, (v + k * qp) / (1.0 + k), qp + dv])
+        return lo, hi
+
+    def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
+        """The command within ``budget``: qp + s·(q̇ − qp) with the largest s in [0, 1]
+        (a blend from the velocity in force, so the direction changes smoothly), and s."""
+        lo, hi = self.budget(qp)
+        base = np.clip(qp, lo, hi)
+        d = qdot - base
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_hi = np.where(d > 0, (hi - base) / d, np.inf)
+            s_lo = np.where(d < 0, (lo - base) / d, np.inf)
+        s = float(np.clip(min(s_hi.min(), s_lo.min(), 1.0), 0.0, 1.0))
+        return base + s * d, s
+
+    def inflation(self, qp: Array, qdot: Array) -> Array:
+        """Per-joint half-width added around the nominal polyline: encoder error, tracking
+        tolerance and the quintic's blend from qp to q̇ (H_POS·dt·|qp − q̇|)."""
+        w = self.q_noise + self.tolerance
+        if self.pid:
+            w = w + H_POS * self.dt * np.abs(qp - qdot)
+        return w
+
+    @property
+    def brake_accel(self) -> Array:
+        return brake_accel(self.accel, self.velocity_margin)
+
+    def brake_travel(self, v: Array) -> Array:
+        """Nominal displacement of a brake from v."""
+        return v * brake_time(v, self.brake_accel) / 2.0
