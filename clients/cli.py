@@ -98,11 +98,15 @@ def _print_summary(summary: dict, title: str) -> None:
 
 
 @app.command()
-def demo() -> None:
+def demo(
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
+) -> None:
     """The main job on the bundled paper-experiment cell."""
     from clients.demo import run_demo
 
-    raise typer.Exit(run_demo(console))
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
+    raise typer.Exit(run_demo(console, plant=plant))
 
 
 @app.command()
@@ -114,7 +118,8 @@ def sim(
     max_steps: Annotated[Optional[int], typer.Option(min=1, help="give up after this many steps (default: 180 s simulated)")] = None,
     noise: Annotated[float, typer.Option(min=0.0, help="Gaussian pixel noise, std per coordinate [px]")] = 0.0,
     seed: Annotated[int, typer.Option(help="random seed of noise and dropout")] = 0,
-    tracking: Annotated[str, typer.Option(help="ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID)")] = "ideal",
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]) or ideal (then --tracking chooses the inner loop)")] = "realistic",
+    tracking: Annotated[str, typer.Option(help="with --plant ideal: ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID, no latency)")] = "ideal",
     delay: Annotated[int, typer.Option(min=0, help="camera frames of delay")] = 0,
     dropout: Annotated[float, typer.Option(min=0.0, max=1.0, help="probability a point is lost in a frame")] = 0.0,
     token: Annotated[Optional[str], typer.Option(help="bearer token for --url (default: $SERVOPLAN_TOKEN)")] = None,
@@ -134,6 +139,10 @@ def sim(
         token = os.environ.get("SERVOPLAN_TOKEN") or None
     if tracking not in ("ideal", "pid"):
         _fail(f"--tracking must be ideal or pid, got {tracking!r}")
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
+    if plant == "realistic" and (tracking != "ideal" or delay):
+        _fail("--tracking and --delay only apply with --plant ideal (the realistic plant takes them from the cell's [execution])")
     from sim.episode import sim_command
 
     raise typer.Exit(
@@ -146,6 +155,7 @@ def sim(
             noise_px=noise,
             seed=seed,
             tracking=tracking,
+            plant=plant,
             delay_steps=delay,
             dropout=dropout,
             url=url,
@@ -246,6 +256,7 @@ def campaign(
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,
     workers: Annotated[Optional[int], typer.Option(min=1, help="processes (default: one per core)")] = None,
     milestones: Annotated[int, typer.Option(min=50, help="roadmap size for mpc-roadmap (built once, cached)")] = 1000,
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations."""
     from rich.progress import (
@@ -260,6 +271,8 @@ def campaign(
     from sim.episode import json_safe
 
     c = _load_cell(cell)
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
     names = [x.strip() for x in controllers.split(",") if x.strip()]
     bad = [x for x in names if x not in CONTROLLERS]
     if bad or not names:
@@ -272,16 +285,17 @@ def campaign(
         err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
     with Progress(TextColumn("[bold]campaign[/] {task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err) as bar:
         task = bar.add_task(c.name, total=episodes * len(names))
-        result = run_campaign(c, episodes, seed, names, out, roadmap_path, workers=workers, progress=lambda done, total: bar.update(task, completed=done))
+        result = run_campaign(c, episodes, seed, names, out, roadmap_path, workers=workers, progress=lambda done, total: bar.update(task, completed=done), plant=plant)
     summary = result["summary"]
-    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}")
-    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "median steps", "median time", "median final error"):
+    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant")
+    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "median final error"):
         table.add_column(col)
     for name, s in summary["controllers"].items():
         v = s["violations"]
         clear = "n/a" if s["min_clearance_m"] is None else f"{s['min_clearance_m'] * 1000:.1f} mm"
         table.add_row(
             name, f"{s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %)", f"{v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']}", clear,
+            "–" if s.get("max_velocity_ratio") is None else f"{s['max_velocity_ratio']:.3f}",
             "–" if s["median_steps_to_converge"] is None else f"{s['median_steps_to_converge']:.0f}",
             "–" if s["median_time_to_converge_s"] is None else f"{s['median_time_to_converge_s']:.1f} s",
             "–" if s["median_final_error_px"] is None else f"{s['median_final_error_px']:.2f} px",

@@ -108,10 +108,12 @@ class ServoClient:
     def roadmaps(self) -> list[dict[str, Any]]:
         return self._request("GET", "/v1/roadmaps").json()["roadmaps"]
 
-    def create_session(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None) -> str:
-        return self.create_session_full(cell, roadmap, q0, mpc)["id"]
+    def create_session(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None,
+                       execution: dict[str, Any] | None = None) -> str:
+        return self.create_session_full(cell, roadmap, q0, mpc, execution)["id"]
 
-    def create_session_full(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None) -> dict[str, Any]:
+    def create_session_full(self, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None,
+                            execution: dict[str, Any] | None = None) -> dict[str, Any]:
         """Like ``create_session`` but returns the whole 201 body (dof, n_points, dt, goal_q, ...)."""
         body: dict[str, Any] = {"cell": _cell_payload(cell)}
         if roadmap is not None:
@@ -120,6 +122,8 @@ class ServoClient:
             body["q0"] = [float(x) for x in np.asarray(q0, dtype=float).ravel()]
         if mpc:
             body["mpc"] = mpc
+        if execution:
+            body["execution"] = execution
         return self._request("POST", "/v1/sessions", body=body, ok=(201,)).json()
 
     def step(self, session_id: str, q: Any, features: Any, t: float) -> dict[str, Any]:
@@ -177,6 +181,9 @@ def step_result_from_json(d: dict[str, Any]) -> StepResult:
         certified_fraction=float(d.get("certified_fraction", math.nan)),
         timings=dict(d.get("timings_ms", {})),
         extra={"detail": d.get("detail", ""), "step": d.get("step")},
+        boxes=None if not d.get("boxes") else (arr([b["lo"] for b in d["boxes"]]), arr([b["hi"] for b in d["boxes"]])),
+        valid_until=None if d.get("valid_until") is None else float(d["valid_until"]),
+        q_start=None if d.get("q_start") is None else arr(d["q_start"]),
     )
 
 
@@ -187,8 +194,10 @@ class RemoteServo:
     and creates a fresh one; ``close()`` deletes it. ``session_id`` is the live (or last)
     session's id."""
 
-    def __init__(self, client: ServoClient, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None, name: str = "mpc") -> None:
+    def __init__(self, client: ServoClient, cell: Any, roadmap: str | None = None, q0: Any = None, mpc: dict[str, Any] | None = None, name: str = "mpc",
+                 execution: dict[str, Any] | None = None) -> None:
         self.client = client
+        self.execution = execution
         self.cell = cell
         self.roadmap = roadmap
         self.q0 = q0
@@ -200,7 +209,7 @@ class RemoteServo:
 
     def reset(self) -> None:
         self.close()
-        self.created = self.client.create_session_full(self.cell, self.roadmap, self.q0, self.mpc)
+        self.created = self.client.create_session_full(self.cell, self.roadmap, self.q0, self.mpc, self.execution)
         self.session_id = self.created["id"]
         self._live = True
 

@@ -24,11 +24,11 @@ from clients.roadmap_cache import cached_roadmap
 CELL = "paper-experiment"
 
 
-def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 2500) -> int:
+def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 2500, plant: str = "realistic") -> int:
     from clients.client import RemoteServo, ServiceError, ServoClient
     from planner.cell import load_cell
     from sim.episode import episode_ok, run_episode
-    from sim.plant import Plant
+    from sim.plant import controller_cell, make_plant
 
     out_dir = out_dir or Path("out") / "demo"
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -54,11 +54,12 @@ def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 250
         if roadmap_id is None:
             console.print("[red]the service did not load the roadmap[/]")
             return 1
-        remote = RemoteServo(client, CELL, roadmap=roadmap_id)
-        plant = Plant.from_cell(cell)
+        execution = None if plant == "realistic" else controller_cell(cell, plant).execution.model_dump(mode="json")
+        remote = RemoteServo(client, CELL, roadmap=roadmap_id, execution=execution)
+        sim_plant = make_plant(cell, plant)
         t1 = time.perf_counter()
         try:
-            res = run_episode(remote, plant, max_steps=max_steps)
+            res = run_episode(remote, sim_plant, max_steps=max_steps)
         except ServiceError as exc:
             console.print(f"[red]the service failed the episode:[/] {exc}")
             return 1

@@ -33,7 +33,7 @@ class Metrics:
         solve = sum(v for k, v in timings_ms.items() if k.startswith("solve") and isinstance(v, (int, float)))
         if solve > 0:
             self.solve_time.observe(solve / 1e3)
-        if status != "moving":
+        if status not in ("moving", "recovering"):
             self.stops.labels(reason or status).inc()
 
     def render(self) -> bytes:

@@ -40,6 +40,38 @@ class MpcOverrides(_Strict):
         return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
+class GainsOverride(_Strict):
+    kp: Finite | None = Field(None, description="proportional gain [1/s²]")
+    ki: Finite | None = Field(None, description="integral gain [1/s³]")
+    kd: Finite | None = Field(None, description="derivative gain [1/s]")
+
+
+class ExecutionOverrides(_Strict):
+    """Overrides of the cell's ``[execution]`` for this session: how the cell executes a
+    command (latencies, inner loop, the tracking tolerance it guarantees). Ranges are the
+    cell schema's; the certificate of every ``moving`` answer covers exactly this model."""
+
+    q_latency_s: Finite | None = Field(None, description="age of the measured q at the step's t [s], 0-0.5")
+    feature_latency_s: Finite | None = Field(None, description="age of the features at t [s], 0-1")
+    command_latency_s: Finite | None = Field(None, description="from t until the command takes effect [s], 0-0.5")
+    frame_rate_hz: Finite | None = Field(None, description="camera frame rate [Hz] (what the simulated cell uses)")
+    inner_loop: Literal["ideal", "quintic-pid"] | None = None
+    rate_hz: Finite | None = Field(None, description="inner loop rate [Hz]")
+    gains: GainsOverride | None = None
+    accel_limit_rad_s2: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | None = Field(None, description="per joint [rad/s²]")
+    tracking_tolerance_rad: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | Finite | None = Field(
+        None, description="per joint or one for all [rad]: the inner loop's guaranteed deviation from the nominal motion"
+    )
+    q_noise_rad: Finite | None = Field(None, description="bound on the encoder error [rad]")
+    velocity_margin: Finite | None = Field(None, description="share of the velocity limit kept for the PID, [0, 0.5)")
+
+    def overrides(self) -> dict[str, Any]:
+        out = {k: v for k, v in self.model_dump().items() if v is not None}
+        if "gains" in out:
+            out["gains"] = {k: v for k, v in out["gains"].items() if v is not None}
+        return out
+
+
 class SessionCreate(_Strict):
     """Create a servo session."""
 
@@ -52,6 +84,7 @@ class SessionCreate(_Strict):
         None, description="where the robot is now [rad]; the goal configuration is chosen near it (default: the cell's start)"
     )
     mpc: MpcOverrides | None = None
+    execution: ExecutionOverrides | None = None
     controller: Literal["mpc"] = Field("mpc", description="the controller: only the DCC-certified MPC is served")
 
     model_config = ConfigDict(
@@ -77,6 +110,7 @@ class SessionCreated(BaseModel):
     recording: bool
     watchdog_s: float
     mpc: dict[str, Any]
+    execution: dict[str, Any] | None = Field(None, description="the execution model every certificate of this session covers")
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -131,7 +165,13 @@ class StepRequest(_Strict):
 class Region(BaseModel):
     lo: list[float]
     hi: list[float]
-    source: str = Field(description="roadmap, clearance, bisection or certified-path")
+    source: str = Field(description="the certified box around q the MPC planned in: roadmap, clearance, bisection, certified-path (a DCC box of "
+                        "the certified prediction) or execution")
+
+
+class Box(BaseModel):
+    lo: list[float]
+    hi: list[float]
 
 
 class Prediction(BaseModel):
@@ -143,7 +183,9 @@ class StepResponse(BaseModel):
     """The command, or a stop (qdot = 0) with a machine-readable reason."""
 
     step: int = Field(description="index of this step in the session, from 0")
-    status: Literal["moving", "converged", "stopped"]
+    status: Literal["moving", "recovering", "converged", "stopped"] = Field(
+        description="moving; recovering (a certified retreat: back inside the joint limits, or out of the safety margin); converged; stopped"
+    )
     reason: str = Field(description="why stopped (lost_features, infeasible, not_certified, no_region, out_of_limits, halted, converged) or why shortened (shortened_to_certified); empty otherwise")
     detail: str = Field(description="a sentence for people")
     qdot: list[float] = Field(description="joint velocities [rad/s] to hold for dt")
@@ -153,6 +195,15 @@ class StepResponse(BaseModel):
     prediction: Prediction | None
     certified_fraction: float
     timings_ms: dict[str, float]
+    boxes: list[Box] | None = Field(
+        None, description="moving/recovering: certified joint-space boxes whose union contains every configuration the arm occupies from the "
+        "measured q until valid_until and while it brakes after it (latency, tracking tolerance and the inner loop's blend included)"
+    )
+    valid_until: float | None = Field(
+        None, description="in the step's clock t: the command holds until then; the cell controller must stop the arm if no new answer "
+        "has taken effect by valid_until"
+    )
+    q_start: list[float] | None = Field(None, description="the measured q extrapolated to when the command takes effect; q_ref = q_start + dt·qdot")
 
     model_config = ConfigDict(
         json_schema_extra={

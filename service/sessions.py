@@ -44,7 +44,7 @@ import numpy as np
 
 from controller.mpc import MpcSettings
 from controller.mpc_servo import MpcServo
-from controller.step import StepResult
+from controller.step import MOVING, StepResult
 from controller.task import ServoTask
 from planner.cell import BUNDLED_CELLS, Cell, CellError, load_cell, parse_cell
 from planner.dcc import Dcc
@@ -226,6 +226,8 @@ class SessionManager:
                 loaded.roadmap.check_cell(cell, loaded.id)
             except RoadmapError as exc:
                 raise ApiError(409, "roadmap_mismatch", f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
+        if body.execution is not None:
+            cell = self._with_execution(cell, body.execution.overrides())
         task = ServoTask.from_cell(cell)
         q0 = cell.q0 if body.q0 is None else self._check_q(task, body.q0, "q0")
         overrides = body.mpc.overrides() if body.mpc is not None else {}
@@ -275,6 +277,30 @@ class SessionManager:
         )
         return session
 
+    @staticmethod
+    def _with_execution(cell: Cell, overrides: dict[str, Any]) -> Cell:
+        """The cell with its ``[execution]`` overridden, validated like a cell file's."""
+        from pydantic import ValidationError
+
+        from planner.cell import ExecutionSpec
+
+        merged = cell.execution.model_dump()
+        for k, v in overrides.items():
+            merged[k] = {**merged[k], **v} if k == "gains" else v
+        try:
+            ex = ExecutionSpec.model_validate(merged)
+        except ValidationError as err:
+            parts = [f"execution.{'.'.join(str(x) for x in e['loc'])}: {e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
+            raise validation("; ".join(parts)) from None
+        dof = len(cell.q0)
+        for name in ("accel_limit_rad_s2", "tracking_tolerance_rad"):
+            vals = getattr(ex, name)
+            if isinstance(vals, list) and len(vals) != dof:
+                raise validation(f"execution.{name}: the robot has {dof} joints, got {len(vals)} values")
+        if ex.inner_loop == "quintic-pid" and cell.mpc.dt * ex.rate_hz < 2.0 - 1e-9:
+            raise validation(f"execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {cell.mpc.dt} s)")
+        return cell.model_copy(update={"execution": ex})
+
     def _too_many(self) -> ApiError:
         n = self.settings.max_sessions
         return ApiError(429, "too_many_sessions", f"the service already runs {n} live sessions (its limit); DELETE finished sessions or retry later", headers={"Retry-After": "1"})
@@ -286,12 +312,13 @@ class SessionManager:
             "cell_hash": s.cell.content_hash(),
             "dof": s.dof,
             "n_points": s.n_points,
-            "dt": s.task.dt,
+            "dt": s.servo.dt if s.servo is not None else s.mpc.dt,
             "roadmap": s.roadmap_id,
             "goal_q": None if s.goal_q is None else s.goal_q.tolist(),
             "recording": s.recorder is not None,
             "watchdog_s": self.settings.watchdog_s,
             "mpc": s.mpc_dict(),
+            "execution": s.cell.execution.model_dump(mode="json"),
         }
 
     # -------------------------------------------------------------------- step
@@ -350,7 +377,7 @@ class SessionManager:
                     defer.append(lambda: rec.log_step(index, t, q, feats, result))
             s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
             key = (result.status, result.reason)
-            if key != s.last_key and result.status != "moving":
+            if key != s.last_key and result.status not in MOVING:
                 log_event("session.stopped" if result.status == "stopped" else "session.converged", session=sid, step=index, status=result.status,
                           reason=result.reason, detail=str(result.extra.get("detail", "")), error_px=_num(result.error_px))
             s.last_key = key
@@ -381,8 +408,11 @@ class SessionManager:
             "error_px": _num(r.error_px),
             "region": region,
             "prediction": prediction,
-            "certified_fraction": float(r.certified_fraction) if r.status == "moving" else 0.0,
+            "certified_fraction": float(r.certified_fraction) if r.status in MOVING else 0.0,
             "timings_ms": timings,
+            "boxes": None if r.boxes is None else [{"lo": _floats(lo), "hi": _floats(hi)} for lo, hi in zip(*r.boxes)],
+            "valid_until": None if r.valid_until is None else float(r.valid_until),
+            "q_start": None if r.q_start is None else _floats(r.q_start),
         }
 
     # ---------------------------------------------------------------- watchdog

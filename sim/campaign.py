@@ -9,6 +9,11 @@ Each episode draws, from the campaign seed and its index:
   principal point off by up to ±10 px;
 - pixel noise (0.3 px) and occasional feature dropout (1 % per point and frame).
 
+The plant is the realistic one by default (``plant="realistic"``: the cell's
+``[execution]``, latency, encoder error, 30 fps camera with one frame of delay,
+quintic-PID at 1 kHz; ground truth on the executed 1 kHz motion); ``plant="ideal"``
+executes q += dt·q̇ and tells the controller so.
+
 Every controller runs the same episodes (``mpc``: online DCC; ``mpc-roadmap``: with the
 cell's roadmap and its corridor; ``ibvs``: the baseline). Ground truth comes from the
 simulated plant: convergence, steps, final error, smallest clearance (dense FCL) and
@@ -100,7 +105,7 @@ def _init(cell_source: str, roadmap_path: str | None) -> None:
     _W["roadmap"] = Roadmap.load(roadmap_path, cell) if roadmap_path else None
 
 
-def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float) -> dict[str, Any]:
+def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float, plant_kind: str = "realistic") -> dict[str, Any]:
     from controller.ibvs import IbvsController
     from controller.mpc_servo import MpcServo
     from controller.task import ServoTask
@@ -108,12 +113,13 @@ def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropo
     from planner.ik import goal_configuration
     from planner.regions import Regions
     from sim.episode import run_episode
-    from sim.plant import Plant
+    from sim.plant import controller_cell, make_plant
 
     cell: Cell = _W["cell"]
     world = _W["world"]
     target = cell.target.model_copy(update={"estimate": ep.estimate, "actual": cell.target.actual or cell.target.estimate})
     believed = cell.model_copy(update={"camera": ep.camera, "target": target, "actual_camera": cell.actual_camera or cell.camera})
+    believed = controller_cell(believed, plant_kind)
     task = ServoTask.from_cell(believed, world)
     if controller == "ibvs":
         ctrl: Any = IbvsController(task)
@@ -126,7 +132,7 @@ def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropo
             except ValueError:
                 goal = None
         ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap), goal_q=goal)
-    plant = Plant.from_cell(believed, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
+    plant = make_plant(believed, plant_kind, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
     res = run_episode(ctrl, plant, max_steps=max_steps)
     res.pop("history", None)
     v = res["violations"]
@@ -147,9 +153,13 @@ def run_campaign(
     noise_px: float = 0.3,
     dropout: float = 0.01,
     progress: Any = None,
+    plant: str = "realistic",
 ) -> dict[str, Any]:
     from planner.collision import CollisionWorld
+    from sim.plant import PLANTS
 
+    if plant not in PLANTS:
+        raise ValueError(f"unknown plant {plant!r}; choose from {', '.join(PLANTS)}")
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ValueError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLERS)}")
@@ -160,14 +170,14 @@ def run_campaign(
     rows: list[dict[str, Any]] = []
     jobs = [(ep, c) for ep in eps for c in controllers]
     with ProcessPoolExecutor(max_workers=workers, initializer=_init, initargs=(source, str(roadmap_path) if roadmap_path else None)) as pool:
-        futures = [pool.submit(run_one, ep, c, max_steps, noise_px, dropout) for ep, c in jobs]
+        futures = [pool.submit(run_one, ep, c, max_steps, noise_px, dropout, plant) for ep, c in jobs]
         for fut in as_completed(futures):
             rows.append(fut.result())
             if progress is not None:
                 progress(len(rows), len(jobs))
     rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
     summary = summarize(rows, controllers)
-    summary.update(cell=cell.name, episodes=episodes, seed=seed)
+    summary.update(cell=cell.name, episodes=episodes, seed=seed, plant=rows[0]["plant"] if rows else {"kind": plant})
     if out_dir is not None:
         write_outputs(rows, summary, out_dir)
     return {"summary": summary, "rows": rows}
@@ -187,6 +197,7 @@ def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, A
             "episodes_with_violations": sum(1 for r in mine if any(r["violations"].values())),
             "violations": viol,
             "min_clearance_m": min(clear) if clear else None,
+            "max_velocity_ratio": max((r["max_velocity_ratio"] for r in mine), default=None),
             "median_steps_to_converge": float(np.median([r["steps"] for r in ok])) if ok else None,
             "median_time_to_converge_s": float(np.median([r["time_s"] for r in ok])) if ok else None,
             "median_final_error_px": float(np.median([r["final_error_px"] for r in mine])) if mine else None,

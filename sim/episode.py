@@ -168,6 +168,7 @@ def sim_command(
     noise_px: float = 0.0,
     seed: int = 0,
     tracking: str = "ideal",
+    plant: str = "realistic",
     delay_steps: int = 0,
     dropout: float = 0.0,
     url: str | None = None,
@@ -186,18 +187,20 @@ def sim_command(
 
     from controller.task import ServoTask
     from planner.cell import CellError, load_cell
+    from sim.plant import controller_cell, make_plant
 
     try:
-        cell = load_cell(cell_name)
-    except CellError as exc:
+        cell = controller_cell(load_cell(cell_name), plant)
+    except (CellError, ValueError) as exc:
         console.print(f"[bold red]error:[/] {exc}")
         return 2
+    plant_kind = plant
     remote = None
     if url is not None:
         from clients.client import ServiceError
 
         try:
-            ctrl = remote = remote_controller(cell, cell_name, url, token, roadmap)
+            ctrl = remote = remote_controller(cell, cell_name, url, token, roadmap, execution=None if plant_kind == "realistic" else cell.execution.model_dump(mode="json"))
         except ServiceError as exc:
             console.print(f"[bold red]error:[/] {exc}")
             return 2
@@ -209,7 +212,10 @@ def sim_command(
             console.print(f"[bold red]error:[/] {exc}")
             return 2
     try:
-        plant = Plant.from_cell(cell, noise_px=noise_px, seed=seed, tracking=tracking, delay_steps=delay_steps, dropout=dropout)
+        if plant_kind == "realistic":
+            plant = make_plant(cell, "realistic", noise_px=noise_px, seed=seed, dropout=dropout)
+        else:
+            plant = Plant.from_cell(cell, noise_px=noise_px, seed=seed, tracking=tracking, delay_steps=delay_steps, dropout=dropout)
     except ValueError as exc:
         console.print(f"[bold red]error:[/] {exc}")
         return 2
@@ -242,7 +248,7 @@ def sim_command(
     ok = episode_ok(summary)
 
     where = f" · session {summary['session_id']} at {url}" if remote is not None else ""
-    table = Table(title=f"sim {cell.name} · {summary['controller']} · tracking {tracking}{where}", show_header=False)
+    table = Table(title=f"sim {cell.name} · {summary['controller']} · {plant_kind} plant · tracking {plant.tracking}{where}", show_header=False)
     verdict = "[bold green]yes[/]" if summary["converged"] else "[bold red]no[/]"
     table.add_row("converged", f"{verdict} ({summary['reason']})")
     table.add_row("steps", f"{summary['steps']}  ({summary['time_s']:.2f} s simulated, {wall:.2f} s wall)")
@@ -272,7 +278,7 @@ def sim_command(
     return 0 if ok else 1
 
 
-def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, roadmap: str | None = None) -> Any:
+def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, roadmap: str | None = None, execution: dict[str, Any] | None = None) -> Any:
     """A ``RemoteServo`` on the service at ``url`` for ``cell``; its session is created by
     ``run_episode``'s ``reset()``. Raises ``ServiceError`` when the service is unreachable
     or refuses."""
@@ -291,4 +297,4 @@ def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, ro
         client.close()
         raise
     payload = cell_name if cell_name in BUNDLED_CELLS else cell
-    return RemoteServo(client, payload, roadmap=roadmap, q0=cell.q0, name="mpc")
+    return RemoteServo(client, payload, roadmap=roadmap, q0=cell.q0, name="mpc", execution=execution)

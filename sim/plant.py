@@ -552,6 +552,17 @@ class Plant:
             "path_length_rad": float(self.path_length_rad),
             "max_velocity_ratio": float(self.max_velocity_ratio),
             "tracking": self.tracking,
+            "plant": self.describe(),
+        }
+
+    def describe(self) -> dict[str, Any]:
+        """The plant's execution parameters (the JSON's ``plant``)."""
+        return {
+            "kind": "ideal" if self.tracking == "ideal" and not (self.q_latency or self.command_latency or self.frame_rate) else "realistic",
+            "tracking": self.tracking, "q_latency_s": self.q_latency, "feature_latency_s": self.feature_latency,
+            "command_latency_s": self.command_latency, "frame_rate_hz": self.frame_rate, "q_noise_rad": self.q_noise,
+            "rate_hz": self.pid_rate_hz if self.tracking == "pid" else None, "noise_px": self.noise_px, "dropout": self.dropout,
+            "delay_steps": self.delay_steps,
         }
 
 
@@ -570,3 +581,22 @@ def _quintic_eval(c: Array, t: float) -> tuple[Array, Array, Array]:
     v = c[1] + t * (2 * c[2] + t * (3 * c[3] + t * (4 * c[4] + t * 5 * c[5])))
     a = 2 * c[2] + t * (6 * c[3] + t * (12 * c[4] + t * 20 * c[5]))
     return p, v, a
+
+
+def controller_cell(cell: Cell, plant: str) -> Cell:
+    """The cell as the controller should see it for ``plant``: the realistic plant executes
+    the cell's ``[execution]``; with ``"ideal"`` the controller is told so (no latency, exact
+    execution), which reproduces the segment-certified controller of before."""
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
+    return cell if plant == "realistic" else cell.model_copy(update={"execution": ExecutionSpec.ideal()})
+
+
+def make_plant(cell: Cell, plant: str = "realistic", **kw: Any) -> Plant:
+    """``"realistic"``: ``Plant.from_cell(cell, execution=cell.execution)`` (latency, encoder
+    error, 30 fps camera with one frame of delay, quintic-PID at 1 kHz); ``"ideal"``: q += dt·q̇."""
+    if plant not in PLANTS:
+        raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
+    if plant == "ideal":
+        return Plant.from_cell(cell, **kw)
+    return Plant.from_cell(cell, execution=cell.execution, **kw)
