@@ -214,7 +214,7 @@ class ExecutionSpec(_Strict):
         0.002, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
     )
     q_noise_rad: float = Field(1e-4, ge=0.0, le=0.05, allow_inf_nan=False, description="bound on the encoder error of the measured q [rad]")
-    velocity_margin: float = Field(0.05, ge=0.0, lt=0.5, allow_inf_nan=False, description="share of each velocity limit kept for the PID's velocity error")
+    velocity_margin: float = Field(0.1, ge=0.0, lt=0.5, allow_inf_nan=False, description="share of each velocity limit kept for the PID's velocity error")
 
     @classmethod
     def ideal(cls) -> ExecutionSpec:

@@ -31,6 +31,15 @@ Latency and the camera clock (the realistic plant, ``Plant.from_cell(..., execut
     previous reference continues. ``apply(q̇, dt, q_ref)`` takes the answer's q_ref; a
     stop (q̇ = 0 and no q_ref) brakes: ṙ = v_0·(1 − s(σ)), the min-jerk ramp of
     ``controller.execution`` with peak deceleration (1 − velocity_margin)·a_max.
+    ``friction`` (rad/s², realistic default ``REALISTIC_FRICTION``): an unmodelled
+    Coulomb-like deceleration f·tanh(q̇ / 0.01) on every joint that the PID's feed-forward
+    does not know, and ``coupling`` (realistic default ``REALISTIC_COUPLING``): each joint's
+    acceleration is disturbed by that share of the mean acceleration of the others
+    (unmodelled inertial coupling); ``vibration`` = (A, f) (realistic default
+    ``REALISTIC_VIBRATION``): a disturbance acceleration A·sin(2πft + jπ/3) on joint j
+    (gear ripple, a flexible link). They make the tracking error real: friction and
+    coupling mostly show as lag along the motion, the vibration moves joints off it, so a
+    too-small tracking tolerance is caught by the containment test.
 
 Execution (``tracking``)
     ``"ideal"``: q += dt·q̇ exactly, joint velocity = q̇ during the step.
@@ -85,7 +94,10 @@ from planner.dcc import Dcc
 from planner.transforms import Array, inv_transform
 
 TRACKING_MODES = ("ideal", "pid")
-PLANTS = ("realistic", "ideal")  # the cell's [execution] (latency, encoder error, 30 fps, quintic-PID), or q += dt·q̇
+PLANTS = ("realistic", "ideal")
+REALISTIC_FRICTION = 1.0  # rad/s²
+REALISTIC_COUPLING = 0.2
+REALISTIC_VIBRATION = (1.0, 5.0)  # rad/s², Hz  # the cell's [execution] (latency, encoder error, 30 fps, quintic-PID), or q += dt·q̇
 VIOLATION_KINDS = ("joint", "velocity", "fov", "collision")
 A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², REFERENCE.md
 JOINT_TOL = 1e-9  # rad
@@ -157,6 +169,9 @@ class Plant:
         q_noise: float = 0.0,
         pid_gains: tuple[float, float, float] | None = None,
         velocity_margin: float = 0.0,
+        friction: float = 0.0,
+        coupling: float = 0.0,
+        vibration: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         if tracking not in TRACKING_MODES:
             raise ValueError(f"tracking must be one of {TRACKING_MODES}, got {tracking!r}")
@@ -181,6 +196,15 @@ class Plant:
         self.frame_rate = None if frame_rate is None else float(frame_rate)
         self.q_noise = float(q_noise)
         self.velocity_margin = float(velocity_margin)
+        if not (math.isfinite(friction) and friction >= 0):
+            raise ValueError(f"friction must be finite and >= 0, got {friction}")
+        self.friction = float(friction)
+        if not (math.isfinite(coupling) and abs(coupling) < 1.0):
+            raise ValueError(f"coupling must be finite with |coupling| < 1, got {coupling}")
+        self.coupling = float(coupling)
+        if not all(math.isfinite(x) and x >= 0 for x in vibration):
+            raise ValueError(f"vibration must be (amplitude rad/s², frequency Hz), finite and >= 0, got {vibration}")
+        self.vibration = (float(vibration[0]), float(vibration[1]))
         self.world = world
         self.robot = world.robot
         self.camera = camera
@@ -489,6 +513,12 @@ class Plant:
                 u = rdd + kp * e + kd * (rd - v) + ki * integ
                 a = np.minimum(np.maximum(u, -amax), amax)
                 integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
+                if self.coupling:
+                    a = a + self.coupling * (a.sum() - a) / max(a.size - 1, 1)
+                if self.friction:
+                    a = a - self.friction * np.tanh(v / 1e-2)
+                if self.vibration[0]:
+                    a = a + self.vibration[0] * np.sin(2 * np.pi * self.vibration[1] * tau + np.arange(a.size) * np.pi / 3)
                 v = v + h * a
                 q = q + h * v
             Q[i], V[i] = q, v
@@ -560,7 +590,7 @@ class Plant:
         return {
             "kind": "ideal" if self.tracking == "ideal" and not (self.q_latency or self.command_latency or self.frame_rate) else "realistic",
             "tracking": self.tracking, "q_latency_s": self.q_latency, "feature_latency_s": self.feature_latency,
-            "command_latency_s": self.command_latency, "frame_rate_hz": self.frame_rate, "q_noise_rad": self.q_noise,
+            "command_latency_s": self.command_latency, "frame_rate_hz": self.frame_rate, "q_noise_rad": self.q_noise, "friction_rad_s2": self.friction, "coupling": self.coupling, "vibration": list(self.vibration),
             "rate_hz": self.pid_rate_hz if self.tracking == "pid" else None, "noise_px": self.noise_px, "dropout": self.dropout,
             "delay_steps": self.delay_steps,
         }
@@ -599,4 +629,7 @@ def make_plant(cell: Cell, plant: str = "realistic", **kw: Any) -> Plant:
         raise ValueError(f"plant must be one of {', '.join(PLANTS)}, got {plant!r}")
     if plant == "ideal":
         return Plant.from_cell(cell, **kw)
+    kw.setdefault("friction", REALISTIC_FRICTION)
+    kw.setdefault("coupling", REALISTIC_COUPLING)
+    kw.setdefault("vibration", REALISTIC_VIBRATION)
     return Plant.from_cell(cell, execution=cell.execution, **kw)
