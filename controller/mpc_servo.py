@@ -8,8 +8,8 @@ q read at t − L_q, image captured at t − L_f, the command effective at t_e =
    of t − L_f);
 2. recovery: a q past a joint limit by at most ``recovery_limit`` (0.05 rad), or with a
    body inside the margin, gets a certified retreat (status ``recovering``, see
-   ``_recover``); farther out: stop ``out_of_limits``. Stop on too few features, or when
-   converged. Stops answer the measured q (never clipped) and q̇ = 0;
+   ``_recover``; it needs no features); farther out: stop ``out_of_limits``. Stop on too
+   few features, or when converged. Stops answer the measured q (never clipped) and q̇ = 0;
 3. plan: solve the MPC from q_e with the first input inside the execution budget
    (velocity and acceleration the quintic-PID loop can follow). If DCC certifies the
    predicted motion (the polyline q_0 → q_1 → … → q_Nc → q_H: the inputs change at
@@ -257,7 +257,7 @@ class MpcServo:
         floor = np.where(inside, np.maximum(eta_q - tau, -(self.dcc.margin - 1e-3)), 0.0)
         floor = np.minimum(floor, 0.0)
         queries = 0
-        for lam in (1.0, 0.5, 0.25, 0.125, 0.0625):
+        for lam in (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125):
             got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False)
             if got is None:
                 continue
@@ -296,13 +296,13 @@ class MpcServo:
         over = float(np.max(np.maximum(robot.lower - q, q - robot.upper)))
         if over > self.recovery_limit:
             return self._stop(q, t_e, "out_of_limits", f"measured joints {over:.3g} rad outside the joint limits (recovery up to {self.recovery_limit:g} rad)", error)
+        eta_q = self.dcc.eta(q)
+        if over > 0.0 or np.any(eta_q <= 0.0):  # recovery needs no features
+            return self._recover(q, pre, q_e, qp, t_e, error, eta_q, over > 0.0, timings, t0)
         if tracked.sum() < self.min_features:
             return self._stop(q, t_e, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
         if error < task.cell.mpc.converged_px:
             return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
-        eta_q = self.dcc.eta(q)
-        if over > 0.0 or np.any(eta_q <= 0.0):
-            return self._recover(q, pre, q_e, qp, t_e, error, eta_q, over > 0.0, timings, t0)
         desired, goal_kind = self._subgoal(q_e, error)
 
         feats = features

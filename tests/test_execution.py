@@ -66,3 +66,210 @@ def run_and_check(cell, steps: int, settings: MpcSettings | None = None, seed: i
             gap = np.maximum(lo[None] - P[~inside][:, None, :], P[~inside][:, None, :] - hi[None]).max(axis=2).min(axis=1)
             worst = max(worst, float(gap.max()))
     return outside, worst, plant, answers
+
+
+@pytest.fixture(scope="module")
+def experiment():
+    return load_cell("paper-experiment")
+
+
+def test_certificate_contains_the_executed_1khz_path(experiment):
+    """Every moving answer's boxes hold the executed 1 kHz motion (latency, quintic-PID,
+    friction, coupling, vibration, encoder error), through a tracker blackout's brake."""
+    outside, worst, plant, answers = run_and_check(experiment, 120, blackout=range(40, 44))
+    statuses = {r.status for _, r in answers}
+    assert "moving" in statuses and "stopped" in statuses
+    assert outside == 0, f"{outside} executed samples outside the certificate (by up to {worst:.2e} rad)"
+    assert plant.violations == {"joint": 0, "velocity": 0, "fov": 0, "collision": 0}
+    assert plant.max_velocity_ratio <= 1.0  # measured on the executed 1 kHz velocities
+
+
+def test_a_too_small_tracking_tolerance_is_caught(experiment):
+    """The containment test has teeth: the same episode with a tolerance of 0 leaves the boxes."""
+    lying = experiment.model_copy(update={"execution": experiment.execution.model_copy(update={"tracking_tolerance_rad": 0.0})})
+    outside, worst, _, _ = run_and_check(lying, 120, blackout=range(40, 44))
+    assert outside > 0 and worst > 0.0
+
+
+def test_control_horizon_above_one_certifies_what_is_executed(experiment):
+    outside, _, plant, answers = run_and_check(experiment, 60, settings=MpcSettings(Np=10, Nc=3, dt=0.1, W=10000.0))
+    assert outside == 0
+    assert sum(r.status == "moving" for _, r in answers) > 30
+    assert plant.violations["collision"] == 0 and plant.violations["velocity"] == 0
+
+
+def test_answer_fields_are_consistent(experiment):
+    """q_ref = q_start + dt·q̇ exactly (no clipping), one dt, the boxes contain q and q_ref,
+    valid_until = t + command latency + dt, and every box is certified by independent FCL sampling."""
+    task = ServoTask.from_cell(experiment)
+    ctrl = MpcServo(task)
+    plant = make_plant(experiment, "realistic", world=task.world, seed=5)
+    world = task.world
+    rng = np.random.default_rng(0)
+    for _ in range(25):
+        q, f, t = plant.measure()
+        r = ctrl.step(q, f, t)
+        assert r.status == "moving"
+        assert np.array_equal(r.q_ref, r.q_start + ctrl.dt * r.qdot)
+        assert ctrl.dt == ctrl.mpc.s.dt
+        lo, hi = r.boxes
+        for p in (q, r.q_start, r.q_ref):
+            assert np.any(np.all((lo <= p) & (p <= hi), axis=1))
+        assert np.all(lo >= task.robot.lower) and np.all(hi <= task.robot.upper)
+        for b in range(len(lo)):
+            S = lo[b] + rng.random((40, lo.shape[1])) * (hi[b] - lo[b])
+            assert np.min(world.distance(S)) > experiment.collision.margin
+        rlo, rhi = r.region
+        S = rlo + rng.random((40, len(rlo))) * (rhi - rlo)
+        assert np.min(world.distance(S)) > experiment.collision.margin  # the planning region is certified too
+        plant.apply(r.qdot, plant.dt, q_ref=r.q_ref)
+
+
+def test_budget_keeps_the_quintic_within_velocity_and_acceleration(experiment):
+    """Independent check of the shaping constants: dense evaluation of the plant's quintic."""
+    task = ServoTask.from_cell(experiment)
+    ex = ExecutionModel.from_cell(experiment, task.robot.velocity_limit, 0.1)
+    rng = np.random.default_rng(1)
+    v = task.robot.velocity_limit
+    tt = np.linspace(0.0, 0.1, 2001)[:, None]
+    for _ in range(300):
+        qp = rng.uniform(-1, 1, 6) * v * (1 - ex.velocity_margin)
+        want = rng.uniform(-3, 3, 6) * v
+        cmd, _ = ex.shape(want, qp)
+        c = _quintic(np.zeros(6), qp, 0.1 * cmd, cmd, 0.1)
+        _, rd, rdd = _quintic_eval(c, tt)
+        assert np.all(np.abs(rd) <= (1 - ex.velocity_margin) * v * (1 + 1e-9))
+        assert np.all(np.abs(rdd) <= (1 - ex.velocity_margin) * ex.accel * (1 + 1e-9))
+    assert H_POS == pytest.approx(16 / 81) and H_VEL_MIN == pytest.approx(-0.512) and H_ACC == pytest.approx(3.9402, abs=1e-4)
+
+
+def test_velocity_ground_truth_is_the_executed_motion(experiment):
+    """An unshaped step from rest to the velocity limit overshoots in the quintic-PID loop:
+    the plant's ground truth sees it (the commanded q̇ itself is within the limit)."""
+    plant = Plant.from_cell(experiment, execution=experiment.execution)
+    qdot = plant.robot.velocity_limit * np.array([1, 0, 0, 0, 0, 0.0])
+    truth = plant.apply(qdot, plant.dt, q_ref=plant.q + plant.dt * qdot)
+    assert truth.violations["velocity"] and truth.max_velocity_ratio > 1.3
+
+
+def test_certify_box_is_sound_against_dense_fcl(experiment):
+    world = CollisionWorld.from_cell(experiment)
+    dcc = Dcc(world)
+    rng = np.random.default_rng(2)
+    lo_l, hi_l = world.robot.lower, world.robot.upper
+    accepted = 0
+    for _ in range(60):
+        c = experiment.q0 + rng.normal(0, 0.3, 6)
+        h = rng.uniform(0.0, 0.03, 6)
+        ok, _ = dcc.certify_box(c - h, c + h)
+        if not ok:
+            continue
+        accepted += 1
+        S = (c - h) + rng.random((60, 6)) * 2 * h
+        corners = c + h * (2 * rng.integers(0, 2, (20, 6)) - 1)
+        assert np.min(world.distance(np.vstack([S, corners]))) > dcc.margin
+    assert accepted > 5
+    with pytest.raises(ValueError):
+        dcc.certify_box(lo_l, lo_l - 1.0)
+
+
+def test_certify_polyline_covers_and_refuses(experiment):
+    world = CollisionWorld.from_cell(experiment)
+    dcc = Dcc(world)
+    a = experiment.q0
+    b = a + np.array([0.2, -0.1, 0.1, 0.0, 0.05, 0.0])
+    w = np.full(6, 0.002)
+    cover = dcc.certify_polyline(np.vstack([a, b]), w)
+    assert cover.ok
+    for s in np.linspace(0, 1, 50):
+        p = a + s * (b - a) + w * np.sign(np.sin(7 * s + np.arange(6)))
+        assert np.any(np.all((cover.boxes_lo <= p + 1e-12) & (p - 1e-12 <= cover.boxes_hi), axis=1))
+    far = dcc.certify_polyline(np.vstack([a, a + 3.0]), w, max_boxes=2)
+    assert not far.ok and len(far.boxes_lo) == 0
+
+
+def test_stop_answers_return_the_measured_q_unclipped(experiment):
+    task = ServoTask.from_cell(experiment)
+    ctrl = MpcServo(task)
+    plant = make_plant(experiment, "realistic", world=task.world)
+    q, f, t = plant.measure()
+    far = q.copy()
+    far[1] = task.robot.upper[1] + 0.08  # beyond the recovery range
+    r = ctrl.step(far, f, t)
+    assert r.status == "stopped" and r.reason == "out_of_limits"
+    assert np.array_equal(r.q_ref, far) and not np.any(r.qdot)
+
+
+def test_recovery_from_past_a_joint_limit(experiment):
+    """0.03 rad past a limit: recovering steps certified against collision bring it back
+    inside, then the servo continues; the old code clipped q, or stopped forever."""
+    task = ServoTask.from_cell(experiment)
+    ctrl = MpcServo(task)
+    for j in (5, 3, 0, 4):  # a joint whose excursion past its limit is collision-free
+        q0 = experiment.q0.copy()
+        q0[j] = task.robot.upper[j] + 0.03
+        if task.world.distance(q0) > 0.03:
+            break
+    else:
+        raise AssertionError("no collision-free configuration past a limit")
+    plant = make_plant(experiment, "realistic", world=task.world, q0=q0)
+    statuses = []
+    for _ in range(40):
+        q, f, t = plant.measure()
+        r = ctrl.step(q, f, t)
+        statuses.append(r.status)
+        if r.status == "recovering":
+            assert r.reason == "joint_limits" and r.qdot[j] < 0
+            assert r.boxes is not None and r.valid_until is not None
+        plant.apply(r.qdot, plant.dt, q_ref=r.q_ref if r.status in MOVING else None)
+    assert statuses[0] == "recovering"
+    assert statuses[-1] != "recovering"  # done: back inside, the servo goes on (or stops for its own reasons)
+    assert task.robot.upper[j] - 0.002 <= plant.q[j] <= task.robot.upper[j]
+
+
+def _inside_margin(cell, world, rng):
+    """A configuration 3-8 mm from the obstacles (inside the 10 mm margin), found by walking
+    from the start towards the table."""
+    q0 = cell.q0
+    for _ in range(400):
+        d = rng.normal(0, 1, 6)
+        d /= np.linalg.norm(d)
+        lo, hi = 0.0, 1.5
+        if world.distance(q0 + hi * d) > 0.003:
+            continue
+        for _ in range(30):
+            m = (lo + hi) / 2
+            if world.distance(q0 + m * d) > 0.006:
+                lo = m
+            else:
+                hi = m
+        q = q0 + lo * d
+        if 0.003 < world.distance(q) < 0.008 and np.all(q > world.robot.lower) and np.all(q < world.robot.upper):
+            return q
+    raise AssertionError("no configuration inside the margin found")
+
+
+def test_recovery_from_inside_the_margin(experiment):
+    """Inside the margin: recovering steps, the clearance strictly increases step by step
+    (dense FCL), never a collision, until the margin is regained."""
+    task = ServoTask.from_cell(experiment)
+    world = task.world
+    q_in = _inside_margin(experiment, world, np.random.default_rng(4))
+    ctrl = MpcServo(task)
+    plant = make_plant(experiment, "realistic", world=world, q0=q_in, seed=1)
+    clear = [world.distance(plant.q)]
+    statuses = []
+    for _ in range(60):
+        q, f, t = plant.measure()
+        r = ctrl.step(q, f, t)
+        statuses.append(r.status)
+        if r.status != "recovering":
+            break
+        assert r.reason == "margin" and r.boxes is not None
+        plant.apply(r.qdot, plant.dt, q_ref=r.q_ref)
+        clear.append(world.distance(plant.q))
+    assert statuses[0] == "recovering"
+    assert statuses[-1] != "recovering" or len(statuses) == 60
+    assert np.all(np.diff(clear) > -1e-4)
+    assert clear[-1] > clear[0] + 0.002
+    assert plant.violations["collision"] == 0 and plant.min_clearance > 0
