@@ -227,8 +227,8 @@ class MpcServo:
         min_k η_k(q_ref) > min_k η_k(q) (the clearance strictly increases over the step).
 
         Either way the execution cover is certified with ``Dcc.certify_box`` against a floor:
-        a body outside the margin keeps it; a body inside it stays farther from the obstacles
-        than its present distance less τ_k = Σ_j R[j, k]·2·w_j + ``recovery_tolerance``
+        a body outside the margin (by more than τ_k) keeps it; a body inside it, or within
+        τ_k of it, stays farther from the obstacles than its present distance less τ_k = Σ_j R[j, k]·2·w_j + ``recovery_tolerance``
         (w: the execution inflation, which no certificate can beat) and never closer than
         1 mm. Shorter retreats are tried (λ = 1, ½, …, 1/16); none certified: stop
         (``out_of_limits`` or ``no_region``).
@@ -254,6 +254,7 @@ class MpcServo:
             kind = "margin"
         w = ex.inflation(qp, want)
         tau = self.dcc.motion(2.0 * w) + self.recovery_tolerance
+        inside = inside | (eta_q < tau)  # bodies so near the margin that no certificate can keep it
         floor = np.where(inside, np.maximum(eta_q - tau, -(self.dcc.margin - 1e-3)), 0.0)
         floor = np.minimum(floor, 0.0)
         queries = 0
@@ -338,6 +339,8 @@ class MpcServo:
         got = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True)
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
         if got is None:
+            if float(np.min(eta_q)) < float(np.max(self.dcc.motion(2.0 * ex.inflation(qp, res.qdot)))) + self.recovery_tolerance:
+                return self._recover(q, pre, q_e, qp, t_e, error, eta_q, False, timings, t0)  # too near the margin to certify any motion
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
         cmd, cover, lam, n = got
         queries += n

@@ -71,18 +71,24 @@ def check_invariant(task: ServoTask, q: np.ndarray, features: np.ndarray, ans: d
     """Independent re-check of one answer (DESIGN.md, the safety invariant)."""
     robot, world = task.robot, task.world
     qdot = np.asarray(ans["qdot"], dtype=float)
-    if ans["status"] != "moving":
+    if ans["status"] not in ("moving", "recovering"):
         assert np.all(qdot == 0.0), ans
         assert ans["reason"], ans
+        assert np.array_equal(np.asarray(ans["q_ref"]), q), "a stop answers the measured q"
         return
     q1 = np.asarray(ans["q_ref"], dtype=float)
+    qs = np.asarray(ans["q_start"], dtype=float)  # q extrapolated over the latency with the command in force
     assert np.all(np.abs(qdot) <= robot.velocity_limit * (1 + 1e-9)), "velocity limit"
-    np.testing.assert_allclose(q1, q + task.dt * qdot, atol=1e-9)
+    np.testing.assert_allclose(q1, qs + task.dt * qdot, atol=1e-9)
     assert np.all(q1 >= robot.lower - 1e-12) and np.all(q1 <= robot.upper + 1e-12), "joint limits"
-    # dense FCL sampling of q -> q1: 2e-4 rad apart at most (with a 1.5 m reach, under 0.3 mm of motion)
-    n = max(20, int(np.ceil(np.abs(q1 - q).max() / 2e-4)))
-    Q = q + np.linspace(0.0, 1.0, n + 1)[:, None] * (q1 - q)
-    assert not np.any(world.collides(Q)), "the commanded segment collides"
+    lo, hi = np.array([b["lo"] for b in ans["boxes"]]), np.array([b["hi"] for b in ans["boxes"]])
+    for p in (q, qs, q1):
+        assert np.any(np.all((lo <= p) & (p <= hi), axis=1)), "the certified boxes miss q, q_start or q_ref"
+    # dense FCL sampling of q -> q_start -> q1: 2e-4 rad apart at most (with a 1.5 m reach, under 0.3 mm of motion)
+    for a, b in ((q, qs), (qs, q1)):
+        n = max(20, int(np.ceil(np.abs(b - a).max() / 2e-4)))
+        Q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+        assert not np.any(world.collides(Q)), "the commanded motion collides"
     assert world.distance(q1) > 0.0, "q_ref touches an obstacle"
     tracked = np.all(np.isfinite(features), axis=1)
     uv = task.model.features(q1) + np.where(tracked[:, None], features - task.model.features(q), 0.0)
@@ -205,11 +211,15 @@ def test_every_bad_step_is_a_4xx_and_leaves_the_session_alone(url: str, client: 
     assert r.status_code == 404 and "no session" in r.json()["message"]
     after = client.state(sid)
     assert after["steps"] == before["steps"] and after["last"] == before["last"]
-    # within the tolerance but outside the limits: an answer, a stop with its reason
+    # within the tolerance but outside the limits: an answer, a certified retreat or a stop with its reason
     q_edge = q.copy()
     q_edge[1] = task.robot.upper[1] + 0.03
     ans = client.step(sid, q_edge, np.asarray(f), 0.1)
-    assert ans["status"] == "stopped" and ans["reason"] == "out_of_limits" and all(v == 0 for v in ans["qdot"])
+    if ans["status"] == "recovering":
+        assert ans["reason"] == "joint_limits" and ans["qdot"][1] < 0 and ans["boxes"] and ans["valid_until"] is not None
+    else:
+        assert ans["status"] == "stopped" and ans["reason"] == "out_of_limits" and all(v == 0 for v in ans["qdot"])
+        assert ans["q_ref"] == q_edge.tolist()  # the measured q, not clipped
     # and the session still steps fine; a lost point is null
     lost = np.asarray(f)
     lost[3] = np.nan
@@ -254,6 +264,12 @@ def test_bad_session_requests(url: str, client: ServoClient, cell: Cell) -> None
     assert r.status_code == 422 and "Nc=4" in r.json()["message"]
     r = create({"cell": "paper-experiment", "controller": "ibvs"})
     assert r.status_code == 422 and "controller" in r.json()["message"]
+    r = create({"cell": "paper-experiment", "execution": {"q_latency_s": 2.0}})
+    assert r.status_code == 422 and "execution.q_latency_s" in r.json()["message"], r.text
+    r = create({"cell": "paper-experiment", "execution": {"tracking_tolerance_rad": [0.001, 0.001]}})
+    assert r.status_code == 422 and "execution.tracking_tolerance_rad" in r.json()["message"] and "6 joints" in r.json()["message"], r.text
+    r = create({"cell": "paper-experiment", "execution": {"inner_loop": "magic"}})
+    assert r.status_code == 422 and "execution.inner_loop" in r.json()["message"], r.text
     r = create({"cel": "paper-experiment"})
     assert r.status_code == 422 and "cel: unknown field" in r.json()["message"] and "cell: required field missing" in r.json()["message"]
     # a good inline cell works, and MPC overrides are applied
@@ -333,8 +349,8 @@ def test_concurrent_sessions_do_not_interfere(url: str, task: ServoTask, cell: C
         assert not isinstance(out[i], Exception), out[i]
         goal = goal_configuration(cell, task.robot, task.world, prefer=starts[i])
         ref = MpcServo(ServoTask.from_cell(cell), goal_q=goal.q)
-        for q, f, ans in out[i]:
-            local = ref.step(q, f, 0.0)
+        for k, (q, f, ans) in enumerate(out[i]):
+            local = ref.step(q, f, 0.1 * k)
             assert local.status == ans["status"]
             np.testing.assert_allclose(ans["qdot"], local.qdot, atol=1e-9)
         assert len(out[i]) >= 30
@@ -462,7 +478,7 @@ def test_safety_invariant_on_hundreds_of_rest_steps(tmp_path: Path, cell: Cell, 
                 ans = c.step(sid, q, f, 0.1 * k)
                 check_invariant(task, q, f, ans)
                 steps += 1
-                if ans["status"] != "moving":
+                if ans["status"] not in ("moving", "recovering"):
                     reasons[ans["reason"]] = reasons.get(ans["reason"], 0) + 1
                     break
                 moving += 1
@@ -620,3 +636,23 @@ def test_recorder_never_shares_the_controllers_collision_world(tmp_path: Path) -
     assert rec.task is not s.task and rec.task.world is not s.task.world and rec.task.robot is not s.task.robot
     mgr.close_all()
     assert rec.closed
+
+
+def test_step_answer_carries_the_execution_certificate(client: ServoClient, task: ServoTask) -> None:
+    """boxes, valid_until and q_start in the answer; a session's [execution] override is used."""
+    created = client.create_session_full("paper-experiment", execution={"command_latency_s": 0.02, "tracking_tolerance_rad": 0.001})
+    assert created["execution"]["command_latency_s"] == 0.02 and created["execution"]["tracking_tolerance_rad"] == 0.001
+    sid = created["id"]
+    q = task.cell.q0
+    ans = client.step(sid, q, np.asarray(_features(task, q)), 1.0)
+    StepResponse.model_validate(ans)
+    assert ans["status"] == "moving"
+    assert ans["valid_until"] == pytest.approx(1.0 + 0.02 + created["dt"])
+    lo, hi = np.array([b["lo"] for b in ans["boxes"]]), np.array([b["hi"] for b in ans["boxes"]])
+    q_start, q_ref, qdot = np.array(ans["q_start"]), np.array(ans["q_ref"]), np.array(ans["qdot"])
+    assert np.allclose(q_ref, q_start + created["dt"] * qdot, atol=1e-12)
+    for p in (q, q_ref):
+        assert np.any(np.all((lo <= p) & (p <= hi), axis=1))
+    r = step_result_from_json(ans)
+    assert r.boxes is not None and r.valid_until == ans["valid_until"] and r.q_start is not None
+    client.delete(sid)
