@@ -22,7 +22,7 @@ from rich.table import Table
 
 from bench.section import SECTIONS, BenchContext, Figure
 
-SECTION_MODULES = ("bench.dcc", "bench.roadmap", "bench.regions", "bench.mpc", "bench.converge", "bench.rest", "bench.load")
+SECTION_MODULES = ("bench.dcc", "bench.roadmap", "bench.regions", "bench.mpc", "bench.servo", "bench.converge", "bench.rest", "bench.load")
 
 
 def load_sections() -> None:
