@@ -133,26 +133,31 @@ class Tally:
         self.moving = 0
         self.stops: dict[str, int] = {}
 
-    def check(self, q: Any, features: Any, status: str, reason: str, qdot: Any, q_ref: Any) -> None:
+    def check(self, q: Any, features: Any, status: str, reason: str, qdot: Any, q_ref: Any, q_start: Any = None, boxes: Any = None) -> None:
         q = np.asarray(q, dtype=float)
         features = np.asarray(features, dtype=float)
         qdot = np.asarray(qdot, dtype=float)
         q_ref = np.asarray(q_ref, dtype=float)
         assert reason != "internal_error", "the controller raised on this input"
-        if status != "moving":
+        if status not in ("moving", "recovering"):
             assert np.all(qdot == 0.0), (status, reason, qdot)
             assert reason, status
             self.stops[reason] = self.stops.get(reason, 0) + 1
             return
         self.moving += 1
         assert np.all(np.abs(qdot) <= ROBOT.velocity_limit * (1 + 1e-9)), "velocity limit"
-        assert np.all(q_ref >= ROBOT.lower - 1e-12) and np.all(q_ref <= ROBOT.upper + 1e-12), "joint limits"
-        q0 = np.clip(q, ROBOT.lower, ROBOT.upper)
-        np.testing.assert_allclose(q_ref, q0 + TASK.dt * qdot, atol=1e-9, err_msg="q_ref is not q + dt·qdot from the measured q")
-        # dense FCL sampling: consecutive samples at most 1 mm of motion apart for any point of the robot
-        n = max(2, int(np.ceil(float(DCC.motion(q_ref - q0).max()) / 1e-3)))
-        Q = q0 + np.linspace(0.0, 1.0, n + 1)[:, None] * (q_ref - q0)
-        assert not np.any(WORLD.collides(Q)), "the commanded segment collides"
+        if status == "moving":
+            assert np.all(q_ref >= ROBOT.lower - 1e-12) and np.all(q_ref <= ROBOT.upper + 1e-12), "joint limits"
+        q0 = np.asarray(q_start, dtype=float)  # the measured q (unclipped) extrapolated over the latency
+        np.testing.assert_allclose(q_ref, q0 + TASK.dt * qdot, atol=1e-9, err_msg="q_ref is not q_start + dt·qdot")
+        lo, hi = boxes
+        for p in (q, q0, q_ref):
+            assert np.any(np.all((lo <= p) & (p <= hi), axis=1)), "the certified boxes miss q, q_start or q_ref"
+        # dense FCL sampling of q -> q_start -> q_ref: consecutive samples at most 1 mm of motion apart for any point of the robot
+        for a, b in ((q, q0), (q0, q_ref)):
+            n = max(2, int(np.ceil(float(DCC.motion(b - a).max()) / 1e-3)))
+            Q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+            assert not np.any(WORLD.collides(Q)), "the commanded motion collides"
         assert WORLD.distance(q_ref) > 0.0, "q_ref touches an obstacle"
         tracked = np.all(np.isfinite(features), axis=1)
         uv = MODEL.features(q_ref) + np.where(tracked[:, None], features - MODEL.features(q0), 0.0)
@@ -161,7 +166,8 @@ class Tally:
         assert np.all(inside[tracked]), "a tracked feature is predicted outside the image"
 
     def answer(self, q: Any, features: Any, ans: dict[str, Any]) -> dict[str, Any]:
-        self.check(q, features, ans["status"], ans["reason"], ans["qdot"], ans["q_ref"])
+        boxes = None if not ans.get("boxes") else (np.array([b["lo"] for b in ans["boxes"]]), np.array([b["hi"] for b in ans["boxes"]]))
+        self.check(q, features, ans["status"], ans["reason"], ans["qdot"], ans["q_ref"], ans.get("q_start"), boxes)
         return ans
 
 
@@ -258,7 +264,7 @@ def test_features_vanish_mid_run_and_come_back(url: str) -> None:
         def on_step(k: int, r: Any, p: FlakyCamera) -> None:
             assert p.sent is not None
             q, f = p.sent
-            tally.check(q, f, r.status, r.reason, r.qdot, r.q_ref)
+            tally.check(q, f, r.status, r.reason, r.qdot, r.q_ref, r.q_start, r.boxes)
             tracked = int(np.all(np.isfinite(f), axis=1).sum())
             key = f"{r.status}:{r.reason}"
             bucket = by_kept.setdefault("<3" if tracked < MIN_FEATURES else ">=3", {})

@@ -209,18 +209,24 @@ def flatmap_case(ctx: Any, case: Any) -> st.SearchStrategy[Any]:
 # ------------------------------------------------------------------ the invariant
 def check_moving(q: np.ndarray, features: list[Any], ans: dict[str, Any]) -> None:
     """A moving answer to a fuzzed measurement obeys the safety invariant: velocity and joint
-    limits, q_ref = q + dt·qdot from the (clipped) measured q, a segment that dense FCL
-    sampling (at most 1 mm of point motion apart) finds collision-free, tracked features
-    predicted in view."""
+    limits, q_ref = q_start + dt·qdot (q_start: the measured q, unclipped, extrapolated over
+    the latency), q, q_start and q_ref inside the certified boxes, a motion q → q_start →
+    q_ref that dense FCL sampling (at most 1 mm of point motion apart) finds collision-free,
+    tracked features predicted in view."""
     qdot = np.asarray(ans["qdot"], dtype=float)
     q_ref = np.asarray(ans["q_ref"], dtype=float)
     assert np.all(np.abs(qdot) <= ROBOT.velocity_limit * (1 + 1e-9)), ans
-    assert np.all(q_ref >= ROBOT.lower - 1e-12) and np.all(q_ref <= ROBOT.upper + 1e-12), ans
-    q0 = np.clip(q, ROBOT.lower, ROBOT.upper)
+    if ans["status"] == "moving":  # a retreat from past a limit may still end outside it
+        assert np.all(q_ref >= ROBOT.lower - 1e-12) and np.all(q_ref <= ROBOT.upper + 1e-12), ans
+    q0 = np.asarray(ans["q_start"], dtype=float)
     np.testing.assert_allclose(q_ref, q0 + TASK.dt * qdot, atol=1e-9)
-    n = max(10, int(np.ceil(float(DCC.motion(q_ref - q0).max()) / 1e-3)))
-    Q = q0 + np.linspace(0.0, 1.0, n + 1)[:, None] * (q_ref - q0)
-    assert not np.any(WORLD.collides(Q)), ("the commanded segment collides", ans)
+    lo, hi = np.array([b["lo"] for b in ans["boxes"]]), np.array([b["hi"] for b in ans["boxes"]])
+    for p in (q, q0, q_ref):
+        assert np.any(np.all((lo <= p) & (p <= hi), axis=1)), ("the certified boxes miss q, q_start or q_ref", ans)
+    for a, b in ((q, q0), (q0, q_ref)):
+        n = max(10, int(np.ceil(float(DCC.motion(b - a).max()) / 1e-3)))
+        Q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
+        assert not np.any(WORLD.collides(Q)), ("the commanded motion collides", ans)
     f = np.array([[np.nan, np.nan] if p is None else p for p in features], dtype=float)
     tracked = np.all(np.isfinite(f), axis=1)
     model = TASK.model
@@ -273,7 +279,7 @@ def test_api_fuzz(case: Any, live: Live) -> None:
         key = f"{ans['status']}:{ans['reason']}"
         live.outcomes[key] = live.outcomes.get(key, 0) + 1
         assert ans["reason"] != "internal_error", ans
-        if ans["status"] == "moving":
+        if ans["status"] in ("moving", "recovering"):
             check_moving(np.asarray(case.body["q"], dtype=float), case.body["features"], ans)
             live.moving += 1
         else:
