@@ -273,3 +273,24 @@ def test_recovery_from_inside_the_margin(experiment):
     assert np.all(np.diff(clear) > -1e-4)
     assert clear[-1] > clear[0] + 0.002
     assert plant.violations["collision"] == 0 and plant.min_clearance > 0
+
+
+def test_realistic_plant_timing(experiment):
+    """q is read q_latency late with bounded encoder error, the newest frame is one frame
+    (1/30 s) old at every 0.1 s step, and a command takes effect command_latency after t."""
+    ex = experiment.execution
+    plant = make_plant(experiment, "realistic", seed=2)
+    qdot = 0.5 * plant.robot.velocity_limit
+    for k in range(1, 6):
+        plant.apply(qdot, plant.dt, q_ref=plant.q + plant.dt * qdot)
+        q, _, t = plant.measure()
+        assert t == pytest.approx(0.1 * k)
+        assert np.all(np.abs(q - plant.q_at(t - ex.q_latency_s)) <= ex.q_noise_rad)
+        assert not np.allclose(plant.q_at(t - ex.q_latency_s), plant.q)  # really late
+        assert plant.frame_time == pytest.approx(t - 1.0 / 30.0)
+    v_before = plant.qdot.copy()
+    plant.apply(np.zeros(6), plant.dt)  # a stop: brake, from t + command latency
+    times, _, V = plant.last_path
+    early = times <= plant.t - plant.dt + ex.command_latency_s - 1e-9
+    assert np.allclose(V[early], v_before, atol=0.05 * np.abs(v_before).max())  # the previous command still runs
+    assert np.abs(V[-1]).max() < 0.1 * np.abs(v_before).max()  # braked within the period (the vibration remains)
