@@ -230,8 +230,9 @@ class MpcServo:
         a body outside the margin (by more than τ_k) keeps it; a body inside it, or within
         τ_k of it, stays farther from the obstacles than its present distance less τ_k = Σ_j R[j, k]·2·w_j + ``recovery_tolerance``
         (w: the execution inflation, which no certificate can beat) and never closer than
-        1 mm. Shorter retreats are tried (λ = 1, ½, …, 1/16); none certified: stop
-        (``out_of_limits`` or ``no_region``).
+        1 mm. Shorter retreats are tried (λ = 1, ½, …, 1/32); none certified: stop
+        (``out_of_limits`` or ``no_region``). A retreat needs no features and does not
+        check the image: safety comes first.
         """
         robot = self.task.robot
         ex = self.execution

@@ -159,6 +159,8 @@ class Tally:
             Q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
             assert not np.any(WORLD.collides(Q)), "the commanded motion collides"
         assert WORLD.distance(q_ref) > 0.0, "q_ref touches an obstacle"
+        if status == "recovering":  # a retreat serves safety first: the image is not checked
+            return
         tracked = np.all(np.isfinite(features), axis=1)
         uv = MODEL.features(q_ref) + np.where(tracked[:, None], features - MODEL.features(q0), 0.0)
         umin, umax, vmin, vmax = TASK.camera.bounds

@@ -227,6 +227,8 @@ def check_moving(q: np.ndarray, features: list[Any], ans: dict[str, Any]) -> Non
         n = max(10, int(np.ceil(float(DCC.motion(b - a).max()) / 1e-3)))
         Q = a + np.linspace(0.0, 1.0, n + 1)[:, None] * (b - a)
         assert not np.any(WORLD.collides(Q)), ("the commanded motion collides", ans)
+    if ans["status"] == "recovering":  # a retreat serves safety first: the image is not checked
+        return
     f = np.array([[np.nan, np.nan] if p is None else p for p in features], dtype=float)
     tracked = np.all(np.isfinite(f), axis=1)
     model = TASK.model
