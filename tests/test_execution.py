@@ -294,3 +294,27 @@ def test_realistic_plant_timing(experiment):
     early = times <= plant.t - plant.dt + ex.command_latency_s - 1e-9
     assert np.allclose(V[early], v_before, atol=0.05 * np.abs(v_before).max())  # the previous command still runs
     assert np.abs(V[-1]).max() < 0.1 * np.abs(v_before).max()  # braked within the period (the vibration remains)
+
+
+def test_execution_section_is_validated():
+    import tomllib
+    from importlib import resources
+
+    from planner.cell import CellError, parse_cell
+
+    data = tomllib.loads(resources.files("planner.cells").joinpath("paper_experiment.toml").read_text())
+    for patch, needle in (
+        ({"q_latency_s": float("nan")}, "execution.q_latency_s"),
+        ({"command_latency_s": -0.001}, "execution.command_latency_s"),
+        ({"tracking_tolerance_rad": [0.001] * 5}, "execution.tracking_tolerance_rad"),
+        ({"accel_limit_rad_s2": [0.0] * 6}, "execution.accel_limit_rad_s2"),
+        ({"inner_loop": "pd"}, "execution.inner_loop"),
+        ({"rate_hz": 15.0}, "execution.rate_hz"),
+        ({"velocity_margin": 0.7}, "execution.velocity_margin"),
+        ({"latency": 0.1}, "execution.latency"),
+    ):
+        bad = {**data, "execution": {**data["execution"], **patch}}
+        with pytest.raises(CellError) as exc:
+            parse_cell(bad, "cell.toml")
+        assert needle in str(exc.value) and "cell.toml" in str(exc.value), (patch, str(exc.value))
+    assert parse_cell({k: v for k, v in data.items() if k != "execution"}).execution == ExecutionSpec()
