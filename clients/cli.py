@@ -126,11 +126,15 @@ def _print_summary(summary: dict, title: str) -> None:
 
 
 @app.command()
-def demo() -> None:
+def demo(
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
+) -> None:
     """The main job on the bundled paper-experiment cell."""
     from clients.demo import run_demo
 
-    raise typer.Exit(run_demo(console))
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
+    raise typer.Exit(run_demo(console, plant=plant))
 
 
 @app.command()
@@ -142,7 +146,8 @@ def sim(
     max_steps: Annotated[Optional[int], typer.Option(min=1, help="give up after this many steps (default: 180 s simulated)")] = None,
     noise: Annotated[float, typer.Option(min=0.0, help="Gaussian pixel noise, std per coordinate [px]")] = 0.0,
     seed: Annotated[int, typer.Option(help="random seed of noise and dropout")] = 0,
-    tracking: Annotated[str, typer.Option(help="ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID)")] = "ideal",
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]) or ideal (then --tracking chooses the inner loop)")] = "realistic",
+    tracking: Annotated[str, typer.Option(help="with --plant ideal: ideal (q += dt·q̇) or pid (quintic reference, 1 kHz PID, no latency)")] = "ideal",
     delay: Annotated[int, typer.Option(min=0, help="camera frames of delay")] = 0,
     dropout: Annotated[float, typer.Option(min=0.0, max=1.0, help="probability a point is lost in a frame")] = 0.0,
     token: Annotated[Optional[str], typer.Option(help="bearer token for --url (default: $SERVOPLAN_TOKEN)")] = None,
@@ -162,6 +167,10 @@ def sim(
         token = os.environ.get("SERVOPLAN_TOKEN") or None
     if tracking not in ("ideal", "pid"):
         _fail(f"--tracking must be ideal or pid, got {tracking!r}")
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
+    if plant == "realistic" and (tracking != "ideal" or delay):
+        _fail("--tracking and --delay only apply with --plant ideal (the realistic plant takes them from the cell's [execution])")
     from sim.episode import sim_command
 
     raise typer.Exit(
@@ -174,6 +183,7 @@ def sim(
             noise_px=noise,
             seed=seed,
             tracking=tracking,
+            plant=plant,
             delay_steps=delay,
             dropout=dropout,
             url=url,
@@ -317,12 +327,15 @@ def campaign(
     milestones: Annotated[int, typer.Option(min=50, help="roadmap size for mpc-roadmap (built once, cached)")] = 1000,
     scheduler: Annotated[Optional[str], typer.Option(help="address of an existing Dask scheduler (tcp://host:port); default: a local cluster of this machine's cores")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="run the episodes in this process, no cluster")] = False,
+    plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations; the episodes run on Dask."""
     from sim.campaign import CONTROLLERS, run_campaign
     from sim.episode import json_safe
 
     c = _load_cell(cell)
+    if plant not in ("realistic", "ideal"):
+        _fail(f"--plant must be realistic or ideal, got {plant!r}")
     names = [x.strip() for x in controllers.split(",") if x.strip()]
     bad = [x for x in names if x not in CONTROLLERS]
     if bad or not names:
@@ -336,16 +349,17 @@ def campaign(
             err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
         with _progress("campaign") as bar:
             task = bar.add_task(c.name, total=episodes * len(names))
-            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done))
+            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done), plant=plant)
     summary = result["summary"]
-    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}")
-    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "median steps", "median time", "median final error"):
+    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant")
+    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "median final error"):
         table.add_column(col)
     for name, s in summary["controllers"].items():
         v = s["violations"]
         clear = "n/a" if s["min_clearance_m"] is None else f"{s['min_clearance_m'] * 1000:.1f} mm"
         table.add_row(
             name, f"{s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %)", f"{v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']}", clear,
+            "–" if s.get("max_velocity_ratio") is None else f"{s['max_velocity_ratio']:.3f}",
             "–" if s["median_steps_to_converge"] is None else f"{s['median_steps_to_converge']:.0f}",
             "–" if s["median_time_to_converge_s"] is None else f"{s['median_time_to_converge_s']:.1f} s",
             "–" if s["median_final_error_px"] is None else f"{s['median_final_error_px']:.2f} px",
