@@ -1,9 +1,9 @@
 """The service's optional parts stay optional.
 
-The service never needs OMPL (roadmaps are built by the CLI, the service only loads them),
-matplotlib (figures are the simulation's) or trimesh (mesh geometry, not in the bundled
-robot). Importing ``service.app``, creating an app, and creating and stepping a session
-must not import them. rerun is loaded when a session records, and when it is missing the
+The service never needs OMPL (roadmaps are built by the CLI, the service only loads them)
+or matplotlib (figures are the simulation's). Importing ``service.app``, creating an app,
+and creating and stepping a session must not import them. (trimesh is no longer optional:
+the URDF reader is yourdfpy, which imports it; importing ``service.app`` still must not.) rerun is loaded when a session records, and when it is missing the
 service still runs: it records nothing and says so.
 
 Each check runs in a fresh interpreter, so what this test process has imported does not
@@ -19,7 +19,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-OPTIONAL = ("ompl", "matplotlib", "trimesh")
+OPTIONAL = ("ompl", "matplotlib")
+NOT_AT_IMPORT = ("ompl", "matplotlib", "trimesh")
 
 # Creates an app without a roadmap and without recording, creates a session on the bundled
 # cell and steps it with the plant's measurement; prints the optional modules imported.
@@ -37,7 +38,7 @@ after_import = sorted({m.split(".")[0] for m in sys.modules} & set(OPTIONAL))
 import os
 roadmaps = Path(os.environ.get("ROADMAPS") or tempfile.mkdtemp())
 app = create_app(Settings().with_(roadmaps_dir=roadmaps, recordings_dir=None), recorder_factory=None)
-with TestClient(app) as c:
+with TestClient(app, base_url="http://127.0.0.1") as c:  # the app answers loopback only without a token
     body = {"cell": "paper-experiment"}
     if os.environ.get("ROADMAPS"):
         body["roadmap"] = "exp30"
@@ -82,7 +83,7 @@ from service.settings import Settings
 
 tmp = Path(tempfile.mkdtemp())
 app = create_app(Settings().with_(roadmaps_dir=tmp / "roadmaps", recordings_dir=tmp / "recordings"))
-with TestClient(app) as c:
+with TestClient(app, base_url="http://127.0.0.1") as c:  # the app answers loopback only without a token
     r = c.post("/v1/sessions", json={"cell": "paper-experiment"})
     assert r.status_code == 201, r.text
     sid = r.json()["id"]
@@ -109,7 +110,7 @@ def test_service_import_time_modules() -> None:
     assert out.returncode == 0, out.stderr[-2000:]
     imported = {line.rsplit("|", 1)[-1].strip().split(".")[0] for line in out.stderr.splitlines() if line.startswith("import time:")}
     assert "fastapi" in imported  # the listing is real
-    assert not imported & set(OPTIONAL), sorted(imported & set(OPTIONAL))
+    assert not imported & set(NOT_AT_IMPORT), sorted(imported & set(NOT_AT_IMPORT))
 
 
 def test_service_session_without_optional_packages() -> None:
