@@ -1,40 +1,65 @@
-"""The collision world: the robot's bodies against the cell's obstacles, in FCL.
+"""The collision world: the robot's bodies against the cell's obstacles, exact distances.
 
-Two measured FCL pitfalls shape this module (tests/test_collision.py checks both):
+The robot gets swept-sphere shapes only (spheres and capsules; any other shape is
+replaced by the capsule that bounds it, ``Shape.swept_sphere``): conservative, never
+optimistic. Obstacles are boxes, cylinders, spheres and capsules. Every distance is the
+exact closed form of ``planner.distance`` (a segment against a box, a cylinder, a point or
+a segment, minus the radii), at most ``DISTANCE_TOLERANCE`` above the truth at every range.
+FCL is not used: its capsule-box distance was measured up to 9 mm too large far from
+contact (tests/test_collision.py::test_fcl_over_estimates_capsule_box_far_from_contact).
 
-- Between two flat-faced shapes (box, cylinder, mesh) with parallel faces or edges,
-  FCL's distance can be centimetres too large. The robot therefore gets swept-sphere
-  shapes only (spheres and capsules; any other shape is replaced by the capsule that
-  bounds it, ``Shape.swept_sphere``): conservative, never optimistic.
-- For a capsule and a box FCL is accurate to about 1e-4 m when called as
-  (capsule, box), but up to 1.1 cm too large as (box, capsule), the order in which its
-  broad-phase manager may call it. So pairs are sent to FCL directly, robot shape first,
-  and the broad phase is done here: each robot shape is covered by a few spheres, each
-  obstacle by its oriented bounding box, which gives cheap lower bounds; a pair goes to
-  FCL only when its bound could still lower the body's minimum.
+``distance`` is signed: negative means overlapping (minus the deepest point's depth of a
+capsule's segment, minus the radii). ``distance_tolerance`` is what a distance may exceed
+the truth by; DCC subtracts it.
 
-``distance`` is signed (negative: penetration depth). ``distance_tolerance`` is what
-FCL's distance may exceed the truth by; DCC subtracts it. Self-collision between bodies
-that are neither adjacent nor listed as ignored is an option.
+Self-collision (option): every pair of shapes on bodies that are neither the same nor
+adjacent, and whose links are not in ``ignore_pairs`` (the cell's list plus the robot's
+allowed-collision file beside its URDF, ``planner.acm``), is checked. A self pair's
+distance counts for the body farther down the chain only: body b's pose relative to body
+a < b depends on joints a+1..b alone, and a point of body b moves relative to body a by at
+most Σ_{j>a} R[j, b]·|Δq_j| <= ℓ_b, so DCC's per-body test ℓ_b < η_b(qa) + η_b(qb)
+certifies that pair too (``planner.bounds``). The fixed base is body −1, like an obstacle.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import fcl
+import numba
 import numpy as np
 
+from planner import distance as kernels
 from planner.cell import Cell
 from planner.robot import BodyShape, Robot
 from planner.shapes import Shape
 from planner.transforms import Array
 
-DISTANCE_TOLERANCE = 2e-4  # m: twice the worst over-estimate measured for (capsule, box)
+DISTANCE_TOLERANCE = kernels.ERROR_BOUND  # m: the exact kernels' error bound (rounding, cylinder bracket)
 
 
 def _obstacle_shapes(cell: Cell) -> list[Shape]:
     return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
+
+
+def _segment(shape: Shape) -> tuple[Array, Array, float]:
+    """A swept sphere's segment ends (in the carrying frame) and radius."""
+    half = shape.size[1] / 2.0 if shape.kind == "capsule" else 0.0
+    z = shape.origin[:3, 2] * half
+    return shape.origin[:3, 3] - z, shape.origin[:3, 3] + z, float(shape.size[0])
+
+
+def _obstacle_core(shape: Shape) -> tuple[int, Array, float]:
+    """(kernel kind, parameters (3,), inflation radius) of an obstacle."""
+    size = shape.size
+    if shape.kind == "box":
+        return kernels.KIND_BOX, np.asarray(size, dtype=float) / 2.0, 0.0
+    if shape.kind == "cylinder":
+        return kernels.KIND_CYLINDER, np.array([size[0], size[1] / 2.0, 0.0]), 0.0
+    if shape.kind == "sphere":
+        return kernels.KIND_SEGMENT, np.zeros(3), float(size[0])
+    if shape.kind == "capsule":
+        return kernels.KIND_SEGMENT, np.array([0.0, size[1] / 2.0, 0.0]), float(size[0])
+    raise ValueError(f"obstacle {shape.name!r}: unsupported shape kind {shape.kind!r} (box, cylinder, sphere, capsule)")
 
 
 class CollisionWorld:
@@ -51,28 +76,24 @@ class CollisionWorld:
         self.margin = float(margin)
         self.distance_tolerance = float(distance_tolerance)
         self.obstacles = list(obstacles)
-        self._obstacle_objs = [fcl.CollisionObject(s.fcl_geometry(), _fcl_tf(s.origin)) for s in self.obstacles]
         moving = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body >= 0]
+        moving.sort(key=lambda bs: bs.body)
         self.shapes = moving
-        self._objs = [fcl.CollisionObject(bs.shape.fcl_geometry(), fcl.Transform()) for bs in moving]
-        self._shape_body = np.array([bs.body for bs in moving], dtype=int)
-        self._offsets = np.array([bs.shape.origin for bs in moving]).reshape(-1, 4, 4)
-        self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
-        self._creq = fcl.CollisionRequest()
-        spheres = [(i, c, r) for i, bs in enumerate(moving) for c, r in _cover_spheres(bs.shape)]
-        self._sphere_shape = np.array([i for i, _, _ in spheres], dtype=int)
-        self._sphere_centre = np.array([c for _, c, _ in spheres]).reshape(-1, 3)
-        self._rho = np.array([r for _, _, r in spheres])
-        self._sphere_start = np.searchsorted(self._sphere_shape, np.arange(len(moving)))
-        obb = [_obstacle_obb(o) for o in self.obstacles]
-        self._ob_R = np.array([R for R, _, _ in obb]).reshape(-1, 3, 3)
-        self._ob_t = np.array([t for _, t, _ in obb]).reshape(-1, 3)
-        self._ob_h = np.array([h for _, _, h in obb]).reshape(-1, 3)
-        self._bodies_with_shapes = np.unique(self._shape_body)
-        self.self_collision = self_collision
-        self._self_pairs: list[tuple[int, int]] = []
         base = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body < 0]
-        self._base_objs = [fcl.CollisionObject(bs.shape.fcl_geometry(), _fcl_tf(bs.shape.origin)) for bs in base]
+        self.base_shapes = base
+        self._shape_body = np.array([bs.body for bs in moving], dtype=np.int64)
+        segs = [_segment(bs.shape) for bs in moving + base]
+        self._ends = np.array([np.stack([a, b]) for a, b, _ in segs]).reshape(-1, 2, 3)  # carrying frame
+        self._rad = np.array([r for _, _, r in segs], dtype=float)
+        self._offsets = np.array([bs.shape.origin for bs in moving]).reshape(-1, 4, 4)
+        cores = [_obstacle_core(o) for o in self.obstacles]
+        self._kind = np.array([k for k, _, _ in cores], dtype=np.int64)
+        self._opar = np.array([p for _, p, _ in cores], dtype=float).reshape(-1, 3)
+        self._orad = np.array([r for _, _, r in cores], dtype=float)
+        self._oR = np.array([o.origin[:3, :3] for o in self.obstacles], dtype=float).reshape(-1, 3, 3)
+        self._ot = np.array([o.origin[:3, 3] for o in self.obstacles], dtype=float).reshape(-1, 3)
+        self.self_collision = bool(self_collision)
+        self._self_pairs: list[tuple[int, int]] = []
         if self_collision:
             ignored = {frozenset(p) for p in ignore_pairs}
             all_shapes = moving + base
@@ -82,12 +103,23 @@ class CollisionWorld:
                     if abs(sa.body - sb.body) <= 1 or frozenset((sa.link, sb.link)) in ignored:
                         continue
                     self._self_pairs.append((a, b))
+        all_body = np.concatenate([self._shape_body, np.full(len(base), -1, dtype=np.int64)])
+        self._pa = np.array([a for a, _ in self._self_pairs], dtype=np.int64)
+        self._pb = np.array([b for _, b in self._self_pairs], dtype=np.int64)
+        self._pbody = np.maximum(all_body[self._pa], all_body[self._pb]) if self._self_pairs else np.zeros(0, dtype=np.int64)
 
     @classmethod
     def from_cell(cls, cell: Cell, robot: Robot | None = None) -> CollisionWorld:
+        """The cell's world; with self-collision on, the pairs ignored are the cell's
+        ``collision.ignore_pairs`` and those of the robot's allowed-collision file."""
+        from planner.acm import robot_ignore_pairs
+
         robot = robot or Robot.from_cell(cell)
         c = cell.collision
-        return cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, c.ignore_pairs)
+        ignore = [list(p) for p in c.ignore_pairs]
+        if c.self_collision:
+            ignore += robot_ignore_pairs(cell.urdf_path())
+        return cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, ignore)
 
     @property
     def n_bodies(self) -> int:
@@ -97,71 +129,49 @@ class CollisionWorld:
     def shape_body(self) -> Array:
         return self._shape_body
 
+    @property
+    def self_pairs(self) -> list[tuple[str, str]]:
+        """The checked self-collision pairs, as (link, link), one per shape pair."""
+        names = [bs.link for bs in self.shapes + self.base_shapes]
+        return [(names[a], names[b]) for a, b in self._self_pairs]
+
     # -------------------------------------------------------------------- posing
     def shape_poses(self, Q: Array) -> Array:
         """World poses of every moving shape: (n_shapes, 4, 4) for q, (M, n_shapes, 4, 4) for Q."""
         Tb = self.robot.body_transforms(Q)
         return Tb[..., self._shape_body, :, :] @ self._offsets
 
-    def _pose_one(self, s: int, T: Array) -> None:
-        self._objs[s].setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
-
-    def lower_bounds(self, shape_poses: Array) -> Array:
-        """(n_shapes, n_obstacles) lower bounds on each shape-obstacle distance.
-
-        Each shape is covered by spheres (c_i, ρ_i) (``_cover_spheres``), and
-        dist(shape, obstacle) >= min_i dist(c_i, OBB(obstacle)) − ρ_i, with OBB the
-        obstacle's oriented bounding box.
-        """
-        Ts = shape_poses[..., self._sphere_shape, :, :]
-        c = (Ts[..., :3, :3] @ self._sphere_centre[:, :, None])[..., 0] + Ts[..., :3, 3]
-        rel = c[..., :, None, :] - self._ob_t
-        local = (rel[..., None, :] @ self._ob_R)[..., 0, :]
-        excess = np.maximum(np.abs(local) - self._ob_h, 0.0)
-        per_sphere = np.sqrt((excess * excess).sum(axis=-1)) - self._rho[:, None]
-        return np.minimum.reduceat(per_sphere, self._sphere_start, axis=-2)
+    def segments(self, q: Array) -> tuple[Array, Array]:
+        """World segment ends (P0, P1), each (n_shapes + n_base, 3), of every swept sphere at q
+        (the forward kinematics of ``Robot.body_transforms``, compiled)."""
+        r = self.robot
+        return _segments(np.ascontiguousarray(q, dtype=float), r._O, r._OK, r._OK2, self._shape_body, self._ends)
 
     # ------------------------------------------------------------------- queries
-    def body_distances(self, q: Array) -> Array:
-        """Per moving body, its smallest signed distance to any obstacle (inf for bodies
-        without shapes, or with no obstacles): exactly the minimum of FCL's pair distances,
-        with pairs whose lower bound cannot beat the body's best left out. A penetrating
-        body gets a negative value, not necessarily its deepest penetration. With
-        self-collision on, each self pair's distance counts for both bodies."""
-        out = np.full(self.n_bodies, np.inf)
-        poses = self.shape_poses(q)
-        n_ob = len(self._obstacle_objs)
-        if n_ob:
-            lbs = self.lower_bounds(poses).ravel()
-            body = self._shape_body
-            posed = [False] * len(self._objs)
-            worst = np.inf
-            for idx in np.argsort(lbs).tolist():
-                bound = lbs[idx]
-                if bound >= worst:
-                    break
-                s, o = divmod(idx, n_ob)
-                b = body[s]
-                if bound >= out[b]:
-                    continue
-                if not posed[s]:
-                    self._pose_one(s, poses[s])
-                    posed[s] = True
-                d = fcl.distance(self._objs[s], self._obstacle_objs[o], self._dreq, fcl.DistanceResult())
-                if d < out[b]:
-                    out[b] = d
-                    worst = out[self._bodies_with_shapes].max()
-        if self._self_pairs:
-            for s in range(len(self._objs)):
-                self._pose_one(s, poses[s])
-            objs = self._objs + self._base_objs
-            nb = len(self._objs)
-            for a, b in self._self_pairs:
-                dist = fcl.distance(objs[a], objs[b], self._dreq, fcl.DistanceResult())
-                out[self._shape_body[a]] = min(out[self._shape_body[a]], dist)
-                if b < nb:
-                    out[self._shape_body[b]] = min(out[self._shape_body[b]], dist)
-        return out
+    def pair_distances(self, q: Array) -> Array:
+        """(n_shapes, n_obstacles) signed distance of every robot shape to every obstacle."""
+        P0, P1 = self.segments(q)
+        n = len(self.shapes)
+        return kernels.pair_matrix(P0[:n], P1[:n], self._rad[:n], self._kind, self._oR, self._ot, self._opar, self._orad)
+
+    def self_pair_distances(self, q: Array) -> Array:
+        """Signed distance of every checked self pair (``self_pairs`` order)."""
+        P0, P1 = self.segments(q)
+        return kernels.segment_segment(P0[self._pa], P1[self._pa], P0[self._pb], P1[self._pb]) - self._rad[self._pa] - self._rad[self._pb]
+
+    def body_distances(self, q: Array, exhaustive: bool = False) -> Array:
+        """Per moving body, its smallest signed distance to any obstacle and (with
+        self-collision) to the bodies before it in the chain and the base; inf for bodies
+        without shapes or with nothing to meet. Pairs whose cheap lower bound cannot beat
+        the body's best are skipped unless ``exhaustive``; the minimum is the same."""
+        q = np.asarray(q, dtype=float)
+        P0, P1 = self.segments(q)
+        n = len(self.shapes)
+        return kernels.body_minima(
+            P0, P1, self._rad, self._shape_body, self.n_bodies,
+            self._kind, self._oR, self._ot, self._opar, self._orad,
+            self._pa, self._pb, self._pbody, not exhaustive,
+        ) if n else np.full(self.n_bodies, np.inf)
 
     def distance(self, q: Array) -> float | Array:
         """Smallest robot-obstacle (and, if enabled, self) distance [m]; negative when overlapping.
@@ -174,77 +184,41 @@ class CollisionWorld:
         return float(self.body_distances(q).min())
 
     def collides(self, q: Array, exhaustive: bool = False) -> bool | Array:
-        """True where the robot touches an obstacle (or itself, if enabled). Q (M, dof) gives (M,).
-
-        Pairs whose lower bound is positive cannot touch and are skipped, unless
-        ``exhaustive``: then every robot-shape/obstacle pair goes to FCL's collision test.
-        """
+        """True where the robot touches an obstacle (or itself, if enabled): distance <= 0.
+        Q (M, dof) gives (M,)."""
         q = np.asarray(q, dtype=float)
         if q.ndim == 2:
-            poses_all = self.shape_poses(q)
-            if exhaustive or self._self_pairs or not len(self._obstacle_objs):
-                return np.array([self._collides_posed(p, exhaustive) for p in poses_all], dtype=bool)
-            lbs = self.lower_bounds(poses_all)
-            out = np.zeros(len(q), dtype=bool)
-            for i in np.nonzero((lbs <= 0.0).any(axis=(1, 2)))[0]:
-                out[i] = self._collides_posed(poses_all[i], False, lbs[i])
-            return out
-        return self._collides_posed(self.shape_poses(q), exhaustive)
-
-    def _collides_posed(self, poses: Array, exhaustive: bool, lb: Array | None = None) -> bool:
-        n_ob = len(self._obstacle_objs)
-        if n_ob:
-            if exhaustive:
-                pairs = [(s, o) for s in range(len(self._objs)) for o in range(n_ob)]
-            else:
-                pairs = np.argwhere((self.lower_bounds(poses) if lb is None else lb) <= 0.0).tolist()
-            posed = set()
-            for s, o in pairs:
-                if s not in posed:
-                    self._pose_one(s, poses[s])
-                    posed.add(s)
-                if fcl.collide(self._objs[s], self._obstacle_objs[o], self._creq, fcl.CollisionResult()):
-                    return True
-        if self._self_pairs:
-            for s in range(len(self._objs)):
-                self._pose_one(s, poses[s])
-            objs = self._objs + self._base_objs
-            for a, b in self._self_pairs:
-                if fcl.collide(objs[a], objs[b], self._creq, fcl.CollisionResult()):
-                    return True
-        return False
+            return np.array([bool(self.body_distances(x, exhaustive).min() <= 0.0) for x in q], dtype=bool)
+        return bool(self.body_distances(q, exhaustive).min() <= 0.0)
 
 
-def _fcl_tf(T: Array) -> fcl.Transform:
-    return fcl.Transform(T[:3, :3], T[:3, 3])
-
-
-def _cover_spheres(shape: Shape, per_radius: float = 2.0) -> list[tuple[Array, float]]:
-    """Spheres (centre in the shape's own frame, radius) whose union covers a sphere or
-    capsule: m centres along its z axis, each of radius r + L / (2m)."""
-    r = shape.size[0]
-    if shape.kind == "sphere":
-        return [(np.zeros(3), r)]
-    length = shape.size[1]
-    m = max(1, int(np.ceil(length / (per_radius * r))))
-    zs = (np.arange(m) + 0.5) / m * length - length / 2.0
-    return [(np.array([0.0, 0.0, z]), r + length / (2.0 * m)) for z in zs]
-
-
-def _obstacle_obb(shape: Shape) -> tuple[Array, Array, Array]:
-    """(R, t, half extents) of an oriented box that contains the obstacle."""
-    if shape.kind == "box":
-        h = np.asarray(shape.size, dtype=float) / 2.0
-    elif shape.kind == "sphere":
-        h = np.full(3, shape.size[0])
-    elif shape.kind == "cylinder":
-        h = np.array([shape.size[0], shape.size[0], shape.size[1] / 2.0])
-    elif shape.kind == "capsule":
-        h = np.array([shape.size[0], shape.size[0], shape.size[1] / 2.0 + shape.size[0]])
-    else:
-        P = shape.local_support_points()
-        centre = (P.max(axis=0) + P.min(axis=0)) / 2.0
-        T = shape.origin.copy()
-        T[:3, 3] = T[:3, :3] @ centre + T[:3, 3]
-        return T[:3, :3], T[:3, 3], (P.max(axis=0) - P.min(axis=0)) / 2.0
-    return shape.origin[:3, :3], shape.origin[:3, 3], h
+@numba.njit(cache=True, nogil=True)
+def _segments(q: Array, O: Array, OK: Array, OK2: Array, body: Array, ends: Array) -> tuple[Array, Array]:
+    """T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²); moving ends posed by
+    their body's frame, the base's (rows past ``len(body)``) as they are."""
+    dof = q.shape[0]
+    T = np.empty((dof, 4, 4))
+    A = np.eye(4)
+    L = np.empty((4, 4))
+    for k in range(dof):
+        s, c1 = np.sin(q[k]), 1.0 - np.cos(q[k])
+        for r in range(4):
+            for c in range(4):
+                L[r, c] = O[k, r, c] + s * OK[k, r, c] + c1 * OK2[k, r, c]
+        for r in range(4):
+            for c in range(4):
+                T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]
+        A = T[k]
+    n_all = ends.shape[0]
+    P0 = np.empty((n_all, 3))
+    P1 = np.empty((n_all, 3))
+    for i in range(n_all):
+        if i < body.shape[0]:
+            M = T[body[i]]
+            for r in range(3):
+                P0[i, r] = M[r, 0] * ends[i, 0, 0] + M[r, 1] * ends[i, 0, 1] + M[r, 2] * ends[i, 0, 2] + M[r, 3]
+                P1[i, r] = M[r, 0] * ends[i, 1, 0] + M[r, 1] * ends[i, 1, 1] + M[r, 2] * ends[i, 1, 2] + M[r, 3]
+        else:
+            P0[i] = ends[i, 0]
+            P1[i] = ends[i, 1]
+    return P0, P1

@@ -142,10 +142,11 @@ def test_self_collision_option(experiment_cell, rng: np.random.Generator) -> Non
 
 
 def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray, size: np.ndarray) -> float:
-    """Exact capsule-box distance: the segment-to-box distance is convex along the segment."""
+    """An achieved capsule-box distance (two actual points, so >= the truth; equal to it up
+    to scipy's tolerance, the segment-to-box distance being convex along the segment)."""
     from scipy.optimize import minimize_scalar
 
-    h = size / 2.0
+    h = np.asarray(size) / 2.0
 
     def seg(t: float) -> float:
         p = T[:3, 3] + t * T[:3, 2]
@@ -157,53 +158,102 @@ def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray
     return min(res.fun, seg(-half), seg(half)) - r
 
 
-def test_fcl_capsule_box_is_accurate_robot_first(rng: np.random.Generator) -> None:
-    """The order the world calls FCL in is accurate to its distance tolerance; the other is not."""
-    import fcl
-    from scipy.spatial.transform import Rotation
-
-    from planner.collision import DISTANCE_TOLERANCE
-
-    req = fcl.DistanceRequest(enable_signed_distance=True)
-    worst_first, worst_second, tried = 0.0, 0.0, 0
-    for i in range(1500):
-        size = rng.uniform(0.02, 0.4, 3)
-        box_T = make_transform(Rotation.random(random_state=i).as_matrix() if i % 2 else np.eye(3), [0, 0, 0])
-        r, length = rng.uniform(0.01, 0.08), rng.uniform(0.0, 0.35)
-        T = make_transform(Rotation.random(random_state=5000 + i).as_matrix() if i % 3 else np.eye(3), rng.uniform(-0.4, 0.4, 3))
-        truth = _capsule_box_truth(T, r, length, box_T, size)
-        if truth <= 1e-3:
-            continue
-        cap = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(T[:3, :3], T[:3, 3]))
-        box = fcl.CollisionObject(fcl.Box(*size), fcl.Transform(box_T[:3, :3], box_T[:3, 3]))
-        worst_first = max(worst_first, fcl.distance(cap, box, req, fcl.DistanceResult()) - truth)
-        worst_second = max(worst_second, fcl.distance(box, cap, req, fcl.DistanceResult()) - truth)
-        tried += 1
-    print(f"capsule-box: {tried} pairs, worst over-estimate capsule-first {worst_first:.2e} m, box-first {worst_second:.2e} m")
-    assert tried > 1000 and worst_first <= DISTANCE_TOLERANCE
+def _achieved_body_distances(world: CollisionWorld, q: np.ndarray) -> np.ndarray:
+    """Per body, the smallest achieved capsule-box distance (independent of the kernels:
+    numpy forward kinematics, scipy along each capsule's axis)."""
+    out = np.full(world.n_bodies, np.inf)
+    poses = world.shape_poses(q)
+    for s, bs in enumerate(world.shapes):
+        length = bs.shape.size[1] if bs.shape.kind == "capsule" else 0.0
+        for ob in world.obstacles:
+            out[bs.body] = min(out[bs.body], _capsule_box_truth(poses[s], bs.shape.size[0], length, ob.origin, np.asarray(ob.size)))
+    return out
 
 
-def test_world_matches_exhaustive_fcl(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
-    """The pruned broad phase gives FCL's minimum over all pairs, and the same collisions."""
+def test_world_distances_never_exceed_the_truth(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    """Over random configurations of the paper's cell (distances 0 to ~0.9 m), every body's
+    distance is at most ε above an achieved capsule-box distance (so above the truth), and
+    pruning changes nothing. The old FCL-based world failed this by up to 9 mm."""
+    w = experiment_world
+    robot = w.robot
+    worst, seen = -np.inf, []
+    for q in rng.uniform(robot.lower, robot.upper, size=(250, robot.dof)):
+        got = w.body_distances(q)
+        np.testing.assert_array_equal(got, w.body_distances(q, exhaustive=True))
+        truth = _achieved_body_distances(w, q)
+        apart = truth > 0
+        assert np.all(got[~apart] <= 0)
+        worst = max(worst, float(np.max(got[apart] - truth[apart])))
+        seen.append(truth[apart].max())
+    assert worst <= 1e-6, worst  # the old FCL world: > 1e-5 here
+    assert max(seen) > 0.5
+
+
+def test_fcl_over_estimates_capsule_box_far_from_contact(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    """Why the world does not use FCL: on random configurations, FCL's capsule-box distance
+    (capsule first, as the old world called it) exceeds the achieved truth by millimetres
+    far from contact; the exact kernel does not, on the same pairs."""
     import fcl
 
     w = experiment_world
     req = fcl.DistanceRequest(enable_signed_distance=True)
-    robot = w.robot
-    for q in rng.uniform(robot.lower, robot.upper, size=(300, robot.dof)):
+    obs = [fcl.CollisionObject(fcl.Box(*o.size), fcl.Transform(o.origin[:3, :3], o.origin[:3, 3])) for o in w.obstacles]
+    caps = [fcl.CollisionObject(fcl.Capsule(bs.shape.size[0], bs.shape.size[1]), fcl.Transform()) for bs in w.shapes]
+    gaps = []  # (FCL - exact, q, shape, obstacle)
+    for q in rng.uniform(w.robot.lower, w.robot.upper, size=(1000, w.robot.dof)):
         poses = w.shape_poses(q)
-        full = np.full(robot.dof, np.inf)
-        for s, bs in enumerate(w.shapes):
-            w._pose_one(s, poses[s])
-            for ob in w._obstacle_objs:
-                full[bs.body] = min(full[bs.body], fcl.distance(w._objs[s], ob, req, fcl.DistanceResult()))
-        got = w.body_distances(q)
-        apart = full > 0
-        np.testing.assert_allclose(got[apart], full[apart], atol=1e-12)
-        assert np.all(got[~apart] <= 0)
-        assert w.collides(q) == w.collides(q, exhaustive=True) == bool((full <= 0).any())
-        lb = w.lower_bounds(poses)
-        for s in range(len(w.shapes)):
-            for o, ob in enumerate(w._obstacle_objs):
-                d = fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())
-                assert lb[s, o] <= max(d, 0.0) + 1e-9
+        exact = w.pair_distances(q)
+        for s in range(len(caps)):
+            caps[s].setTransform(fcl.Transform(poses[s][:3, :3], poses[s][:3, 3]))
+            for o in range(len(obs)):
+                if exact[s, o] > 0.1:
+                    gaps.append((fcl.distance(caps[s], obs[o], req, fcl.DistanceResult()) - exact[s, o], q, s, o))
+    gaps.sort(key=lambda g: -g[0])
+    worst_fcl = 0.0
+    for _, q, s, o in gaps[:20]:
+        bs, ob = w.shapes[s], w.obstacles[o]
+        T = w.shape_poses(q)[s]
+        truth = _capsule_box_truth(T, bs.shape.size[0], bs.shape.size[1], ob.origin, np.asarray(ob.size))
+        caps[s].setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
+        worst_fcl = max(worst_fcl, fcl.distance(caps[s], obs[o], req, fcl.DistanceResult()) - truth)
+        assert w.pair_distances(q)[s, o] <= truth + 1e-6
+    print(f"FCL over-estimate beyond 10 cm: {worst_fcl * 1e3:.2f} mm")
+    assert worst_fcl > 5e-4, "FCL fixed this; it could be a baseline again"  # the old world assumed <= 2e-4
+
+
+def test_world_other_obstacle_kinds(tmp_path: Path, rng: np.random.Generator) -> None:
+    """Cylinder, sphere and capsule obstacles against a capsule arm: never above an
+    achieved distance (dense points of both solids), and within 2 mm of it."""
+    from scipy.spatial import cKDTree
+
+    robot = one_link(tmp_path, '<capsule radius="0.04" length="0.3"/>', x=0.3, rpy="0 1.5707963267948966 0")
+    obstacles = [
+        Shape("cylinder", (0.08, 0.25), make_transform(rot_z(0.3) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.2, 0.45, 0.0])),
+        Shape("sphere", (0.06,), make_transform(np.eye(3), [-0.4, 0.1, 0.1])),
+        Shape("capsule", (0.03, 0.2), make_transform(rot_z(1.0), [0.0, -0.5, 0.05])),
+    ]
+    for ob in obstacles:
+        w = CollisionWorld(robot, [ob])
+        cap = w.shapes[0].shape
+        ob_pts = _solid_points(ob, rng, 40000)
+        for q in np.linspace(-3.0, 3.0, 13):
+            got = w.distance(np.array([q]))
+            T = w.shape_poses(np.array([q]))[0]
+            arm = _solid_points(Shape("capsule", cap.size, T), rng, 40000)
+            achieved = float(cKDTree(ob_pts).query(arm)[0].min())
+            assert got <= achieved + w.distance_tolerance
+            if got > 0:
+                assert achieved - got < 2e-3
+            else:  # overlapping solids: their surfaces meet, up to the samples' spacing
+                assert achieved < 5e-3
+
+
+def _solid_points(shape: Shape, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Points of the solid (on its surface), in the world (the shape's own sampler)."""
+    return shape.sample_surface(rng, n)
+
+
+def test_world_rejects_unknown_obstacle_kind(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<sphere radius="0.1"/>')
+    with pytest.raises(ValueError, match="unsupported shape kind"):
+        CollisionWorld(robot, [Shape("mesh", (1.0, 1.0, 1.0), np.eye(4), "scan")])
