@@ -5,7 +5,11 @@ held after Nc. Prediction (eq. 9): q_i = q_0 + dt·Σ_{k<i} q̇_k, i = 1..H, H =
 Error (eq. 10-11, REFERENCE sign): ε_i = P(q_i) − p* + d with d = p_measured − P(q_0),
 so the corrected prediction equals the measurement at i = 0. Cost (eq. 12):
 
-    C(u) = ½ Σ_{i=1..H} ( ε_iᵀ Q ε_i + q̇_iᵀ W q̇_i )
+    C(u) = ½ Σ_{i=1..H} ( ε_iᵀ Q ε_i + q̇_{i−1}ᵀ W q̇_{i−1} )
+
+with q̇_{i−1} = u_{min(i−1, Nc−1)} the velocity that moves the prediction from step i−1 to
+step i: each predicted step's velocity is weighted once (the paper writes the velocity
+term with the same index as the error it drives; for Nc = 1 every reading gives H·W).
 
 over the tracked features only (lost ones drop out of cost and constraints). Constraints
 are pieces (``controller.constraints``): joint limits, velocity limits, field of view,
@@ -81,14 +85,17 @@ class Mpc:
         self.H = max(1, s.Np - 1)
         self.nu = dof * s.Nc
         B = np.zeros((self.H, dof, self.nu))
-        reps = np.zeros(s.Nc)
         for i in range(1, self.H + 1):
             for k in range(i):
                 blk = min(k, s.Nc - 1)
                 B[i - 1, :, blk * dof : (blk + 1) * dof] += s.dt * np.eye(dof)
-                reps[blk] += 1
         self.B = B
-        self.w_diag = np.repeat(s.W * reps, dof)  # input k weighted by how often it is applied
+        # eq. 12 weights the velocity of each predicted step i = 1..H once: step i runs
+        # u_{min(i-1, Nc-1)}, so u_k (k < Nc-1) counts once and the held u_{Nc-1} H-Nc+1 times
+        # (with Nc = Np the last input drives no predicted step; weight 1 keeps it at 0)
+        reps = np.ones(s.Nc)
+        reps[-1] = max(self.H - s.Nc + 1, 1)
+        self.w_diag = np.repeat(s.W * reps, dof)
         self.joint = JointLimits(task.robot.lower, task.robot.upper, s.Nc)
         self.velocity = VelocityLimits(task.robot.velocity_limit, s.Nc)
 

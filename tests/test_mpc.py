@@ -41,6 +41,43 @@ def test_cost_gradient_matches_finite_differences(task: ServoTask, nc: int, rng:
         np.testing.assert_allclose(J, num_J, rtol=1e-5, atol=1e-4)
 
 
+def _eq12(task: ServoTask, u: np.ndarray, q0: np.ndarray, d: np.ndarray, tracked: np.ndarray, Np: int, Nc: int, dt: float, Q: float, W: float) -> float:
+    """Eq. 12 as the paper writes it, one predicted step at a time: the velocity held over
+    step i - 1 -> i is u_{min(i-1, Nc-1)} (inputs held after the control horizon, eq. 9),
+    ε_i = P(q_i) - p* + d (eq. 10-11), and C = ½ Σ_{i=1}^{Np-1} (ε_iᵀQε_i + q̇ᵀWq̇)."""
+    dof = len(q0)
+    inputs = u.reshape(Nc, dof)
+    q = q0.copy()
+    total = 0.0
+    for i in range(1, Np):
+        qdot = inputs[min(i - 1, Nc - 1)]
+        q = q + dt * qdot
+        eps = (task.model.features(q) + d - task.desired)[tracked].ravel()
+        total += Q * eps @ eps + W * qdot @ qdot
+    return 0.5 * total
+
+
+@pytest.mark.parametrize("nc", [1, 2, 3, 9])
+def test_cost_is_eq12(task: ServoTask, nc: int, rng: np.random.Generator) -> None:
+    """The code's cost against eq. 12 evaluated straight from the paper (a plain loop over
+    the horizon). The old weighting counted every (step, earlier input) pair: 45·W instead of
+    9·W for Nc = 1."""
+    s = MpcSettings.from_task(task, Nc=nc)
+    mpc = Mpc(task, s)
+    q, meas = _start(task)
+    tracked = np.ones(task.n_points, bool)
+    tracked[2] = False
+    d = np.where(tracked[:, None], meas - task.model.features(q), 0.0)
+    for _ in range(4):
+        u = rng.uniform(-1, 1, mpc.nu) * np.tile(task.robot.velocity_limit, nc)
+        want = _eq12(task, u, q, d, tracked, s.Np, nc, s.dt, s.Q, s.W)
+        assert mpc.cost(mpc.iterate(u, q, d, tracked), task.desired) == pytest.approx(want, rel=1e-9)
+    # and the weights themselves: [1, ..., 1, H - Nc + 1]·W
+    H = s.Np - 1
+    expect = [1.0] * (nc - 1) + [H - nc + 1.0]
+    np.testing.assert_allclose(mpc.w_diag.reshape(nc, -1)[:, 0], np.array(expect) * s.W)
+
+
 def test_sqp_agrees_with_slsqp(task: ServoTask) -> None:
     q, meas = _start(task)
     a = Mpc(task, MpcSettings.from_task(task, solver="sqp")).solve(q, meas)
