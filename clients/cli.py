@@ -15,6 +15,8 @@ from rich.table import Table
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Constraint-aware visual servoing: roadmaps, service, simulation, benchmarks.")
 roadmap_app = typer.Typer(no_args_is_help=True, help="Build and inspect collision-free roadmaps.")
 app.add_typer(roadmap_app, name="roadmap")
+robot_app = typer.Typer(no_args_is_help=True, help="Robot model tools.")
+app.add_typer(robot_app, name="robot")
 console = Console()
 err = Console(stderr=True)
 
@@ -31,6 +33,42 @@ def _load_cell(cell: str):  # noqa: ANN202
         return load_cell(cell)
     except CellError as exc:
         _fail(str(exc))
+
+
+@robot_app.command("acm")
+def robot_acm(
+    urdf: Annotated[str, typer.Argument(help="URDF file, or a bundled robot's file name (crs_a465.urdf)")],
+    samples: Annotated[int, typer.Option(min=10, max=1_000_000, help="random configurations to sample")] = 2000,
+    seed: Annotated[int, typer.Option(help="random seed: same seed, same file")] = 0,
+    clearance: Annotated[float, typer.Option(min=0.0, max=0.2, help="[m] pairs closer than this in >= 95% of the samples are disabled; at least the cells' margin")] = 0.02,
+    out: Annotated[Optional[Path], typer.Option("--out", "-o", help="file to write (default: <robot>.acm.toml beside the URDF)")] = None,
+) -> None:
+    """Derive the allowed-collision matrix by sampling: link pairs always closer than the
+    clearance are not checked for self-collision; the file records every pair's rates."""
+    from importlib import resources
+
+    from planner import acm
+    from planner.urdf import UrdfError
+
+    path = Path(urdf)
+    if not path.is_file():
+        bundled = Path(str(resources.files("planner.robots").joinpath(urdf)))
+        if not bundled.is_file():
+            _fail(f"{urdf}: no such URDF file, and not a bundled robot")
+        path = bundled
+    try:
+        result = acm.generate(path, samples=samples, seed=seed, clearance=clearance)
+    except (UrdfError, ValueError) as exc:
+        _fail(f"{path.name}: {exc}")
+    target = out or acm.acm_path(path)
+    target.write_text(result.to_toml(path.name), encoding="utf-8")
+    table = Table(title=f"{path.name}: {samples} samples")
+    for col in ("links", "reason", "in contact", f"within {clearance * 1e3:g} mm", "min distance [mm]"):
+        table.add_column(col)
+    for p in sorted(result.pairs, key=lambda p: (p.reason, p.links)):
+        table.add_row(" / ".join(p.links), p.reason, f"{p.collided:.1%}", f"{p.within:.1%}", f"{p.min_distance * 1e3:.1f}")
+    console.print(table)
+    console.print(f"{len(result.disabled)} pairs disabled; wrote {target}")
 
 
 @roadmap_app.command("build")

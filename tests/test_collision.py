@@ -131,14 +131,91 @@ def test_batched_queries_match(experiment_world: CollisionWorld, rng: np.random.
 
 
 def test_self_collision_option(experiment_cell, rng: np.random.Generator) -> None:
-    free = CollisionWorld.from_cell(experiment_cell)
+    """Self-collision only ever lowers distances; ignored pairs drop out; a pair counts for
+    the body farther down the chain (planner/collision.py says why that is sound)."""
+    free = CollisionWorld(Robot.from_cell(experiment_cell), _obstacles(experiment_cell))
     selfw = CollisionWorld(free.robot, free.obstacles, self_collision=True)
-    hits = [selfw.collides(x) for x in rng.uniform(free.robot.lower, free.robot.upper, size=(300, 6))]
-    assert any(hits)
     for x in rng.uniform(free.robot.lower, free.robot.upper, size=(50, 6)):
         assert selfw.distance(x) <= free.distance(x) + 1e-12
+        # the first body is before every other in the chain (the base is adjacent to it)
+        assert selfw.body_distances(x)[0] == free.body_distances(x)[0]
     ignored = CollisionWorld(free.robot, free.obstacles, self_collision=True, ignore_pairs=[["link2", "gripper"]])
-    assert len(ignored._self_pairs) < len(selfw._self_pairs)
+    assert len(ignored.self_pairs) < len(selfw.self_pairs) and ("link2", "gripper") not in ignored.self_pairs
+
+
+def _obstacles(cell) -> list[Shape]:
+    return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
+
+
+@pytest.mark.parametrize("cell_name", ["paper-experiment", "paper-simulation"])
+def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
+    """The bundled cells check self-collision, their start is clear of it by more than the
+    margin, and 400 random configurations are not all colliding (with every non-adjacent
+    pair checked, all 400 were)."""
+    from planner.cell import load_cell
+
+    cell = load_cell(cell_name)
+    world = CollisionWorld.from_cell(cell)
+    assert world.self_collision and world.self_pairs
+    assert world.self_pair_distances(cell.q0).min() > cell.collision.margin
+    Q = rng.uniform(world.robot.lower, world.robot.upper, size=(400, world.robot.dof))
+    hits = world.collides(Q)
+    assert 0 < hits.sum() < 0.2 * len(Q)
+    everything = CollisionWorld(world.robot, world.obstacles, self_collision=True)
+    assert everything.collides(Q).all()
+
+
+def test_a_folded_arm_truly_self_collides(simulation_cell) -> None:
+    """Shoulder back, elbow and wrist folded: the gripper is pushed into the base column.
+    Checked on the URDF's own shapes (the gripper's box inside the base cylinder), not only
+    on their bounding capsules."""
+    world = CollisionWorld.from_cell(simulation_cell)  # no obstacles: only self-collision
+    q = np.radians([0.0, -90.0, -110.0, 0.0, -70.0, 0.0])
+    assert world.robot.within_limits(q)
+    assert world.collides(q) and world.distance(q) < -0.05
+    d = dict(zip(world.self_pairs, world.self_pair_distances(q)))
+    assert min(v for k, v in d.items() if set(k) == {"gripper", "base_link"}) < -0.05
+    robot = world.robot
+    base = next(bs.shape for bs in robot.shapes if bs.link == "base_link")
+    grip = next(bs for bs in robot.shapes if bs.link == "gripper" and bs.shape.kind == "box")
+    T = robot.body_transforms(q)[grip.body]
+    rng = np.random.default_rng(0)
+    pts = grip.shape.sample_surface(rng, 20000) @ T[:3, :3].T + T[:3, 3]
+    local = (pts - base.origin[:3, 3]) @ base.origin[:3, :3]
+    inside = (np.hypot(local[:, 0], local[:, 1]) < base.size[0]) & (np.abs(local[:, 2]) < base.size[1] / 2)
+    assert inside.mean() > 0.05
+    assert not CollisionWorld(robot, [], self_collision=False).collides(q)
+
+
+def test_allowed_collision_file_is_current_and_regenerates(tmp_path: Path) -> None:
+    """The bundled robot's file matches its URDF, the CLI regenerates it identically, and a
+    file made for another URDF is refused with a message that says how to regenerate."""
+    import shutil
+    import subprocess
+    import sys
+
+    from planner import acm
+
+    urdf = Path(acm.__file__).parent / "robots" / "crs_a465.urdf"
+    bundled = acm.load(acm.acm_path(urdf), urdf)
+    disabled = {frozenset(p) for p in bundled.disabled}
+    assert frozenset(("base_link", "link2")) in disabled and frozenset(("gripper", "link4")) in disabled
+    assert not any(p.reason == "always" and p.collided == 0 and p.within < acm.ALWAYS for p in bundled.pairs)
+    out = tmp_path / "a465.acm.toml"
+    exe = Path(sys.executable).parent / "servoplan"
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "clients.cli"]
+    run = subprocess.run([*cmd, "robot", "acm", str(urdf), "--samples", str(bundled.samples), "--seed", str(bundled.seed), "-o", str(out)], capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert {frozenset(p) for p in acm.load(out, urdf).disabled} == disabled
+    other = tmp_path / "crs_a465.urdf"
+    shutil.copy(urdf, other)
+    other.write_text(other.read_text() + "<!-- changed -->\n")
+    shutil.copy(out, acm.acm_path(other))
+    with pytest.raises(acm.AcmError, match="regenerate it with `servoplan robot acm crs_a465.urdf`"):
+        acm.robot_ignore_pairs(other)
+    acm.acm_path(other).write_text("urdf_sha256 = 3\n")
+    with pytest.raises(acm.AcmError, match="crs_a465.acm.toml: missing field 'samples'"):
+        acm.robot_ignore_pairs(other)
 
 
 def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray, size: np.ndarray) -> float:

@@ -45,7 +45,7 @@ def _random_free(world: CollisionWorld, rng: np.random.Generator, n: int, lo: fl
 
 
 def _dense_collision(world: CollisionWorld, dcc: Dcc, a: np.ndarray, b: np.ndarray, step_m: float = 0.001) -> bool:
-    """Ground truth: FCL at a resolution where no robot point moves more than step_m."""
+    """Ground truth: the world at a resolution where no robot point moves more than step_m."""
     n = int(np.ceil(dcc.motion(b - a).max() / step_m)) + 1
     t = np.linspace(0.0, 1.0, n + 1)
     return bool(world.collides(a + t[:, None] * (b - a)).any())
@@ -140,3 +140,44 @@ def test_margin_is_respected(experiment_cell, rng: np.random.Generator, margin: 
         if res.free:
             for t in np.linspace(0, 1, 25):
                 assert world.distance(a + t * (b - a)) > margin - 1e-4
+
+
+def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Generator) -> None:
+    """No obstacles, self-collision only: segments between configurations 1-4 cm from
+    self-contact and random steps from them. Along every certified segment (densely, no
+    point moving more than 1 mm) and in its boxes, every checked self pair stays beyond the
+    margin. Both bodies of a pair move; the bound that certifies it is the later body's
+    (counting a pair for the earlier body fails here: wrist-only motions then look free)."""
+    world = CollisionWorld.from_cell(simulation_cell)
+    assert not world.obstacles and world.self_pairs
+    dcc = Dcc(world)
+    robot = world.robot
+    delta = world.margin
+
+    def self_min(Q: np.ndarray) -> np.ndarray:
+        return np.array([world.self_pair_distances(q).min() for q in np.atleast_2d(Q)])
+
+    starts = []
+    while len(starts) < 120:
+        q = rng.uniform(robot.lower, robot.upper)
+        if delta < self_min(q)[0] < delta + 0.03:
+            starts.append(q)
+    free = tried = 0
+    for a in starts:
+        wrist_only = a.copy()  # moves the tool against the forearm, which stays still
+        wrist_only[3:] += rng.normal(0.0, 1.0, 3)
+        for b in [a + rng.normal(0.0, scale, robot.dof) for scale in (0.1, 0.5, 1.5)] + [wrist_only]:
+            b = np.clip(b, robot.lower, robot.upper)
+            res = dcc.check(a, b)
+            tried += 1
+            if not res.free:
+                continue
+            free += 1
+            n = int(np.ceil(dcc.motion(b - a).max() / 0.001)) + 1
+            t = np.linspace(0.0, 1.0, n + 1)
+            assert self_min(a + t[:, None] * (b - a)).min() > delta - 1e-9, "DCC certified a segment into self-contact"
+            for lo, hi in zip(res.boxes_lo, res.boxes_hi):
+                corners = np.where(rng.random((4, robot.dof)) < 0.5, lo, hi)
+                assert self_min(corners).min() > delta - 1e-9, "a certified box reaches into self-contact"
+    print(f"DCC self-collision: {tried} segments, {free} certified")
+    assert free > 60 and tried - free > 30
