@@ -1,4 +1,6 @@
-"""The roadmap cache: a cell's roadmap built once and reused, keyed by its content hash."""
+"""The roadmap cache: a cell's roadmap built once and reused, keyed by its content hash and
+the certificate version this code gives it (so a change of bounds, distances or shapes
+builds a new one)."""
 
 from __future__ import annotations
 
@@ -14,12 +16,12 @@ def cache_dir() -> Path:
 
 
 def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None):  # noqa: ANN201
-    """The cell's roadmap from the cache (keyed by its content hash), built if missing:
-    (roadmap, path, reused)."""
-    from planner.roadmap import Roadmap, RoadmapError, build_roadmap
+    """The cell's roadmap from the cache (keyed by its content hash and certificate
+    version), built if missing: (roadmap, path, reused)."""
+    from planner.roadmap import Roadmap, RoadmapError, build_roadmap, certificate_version
 
     directory = directory or cache_dir() / "roadmaps"
-    path = directory / f"{cell.name}-{cell.content_hash()[:16]}-{milestones}-{seed}.npz"
+    path = directory / f"{cell.name}-{cell.content_hash()[:16]}-{certificate_version(cell)[:12]}-{milestones}-{seed}.npz"
     if path.is_file():
         try:
             return Roadmap.load(path, cell), path, True

@@ -23,7 +23,9 @@ r_j = max_k R[j, k] and d = min_k d_k, which they imply.
 
 from __future__ import annotations
 
+import hashlib
 import heapq
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +33,9 @@ import numpy as np
 from planner.bounds import motion_bounds, paper_radii
 from planner.collision import CollisionWorld
 from planner.transforms import Array
+
+
+DCC_VERSION = 2  # bump when what a certificate means changes (2: exact distances, self pairs for the later body)
 
 
 @dataclass
@@ -59,6 +64,26 @@ class Dcc:
         self.queries = 0
         self._cache: dict[bytes, Array] = {}
         self.cache_limit = 200_000
+
+    def certificate_version(self) -> str:
+        """SHA-256 of everything a certificate rests on: the motion bounds R, the distance
+        tolerance ε, the margin δ, the robot's collision shapes (moving and base, as the
+        world models them), the self pairs checked, and ``DCC_VERSION``. Roadmaps store it;
+        a stored box is only as good as the bounds and distances it was certified with."""
+        w = self.world
+        shapes = [
+            [bs.body, bs.link, bs.shape.kind, [float(x) for x in bs.shape.size], np.round(bs.shape.origin, 12).tolist()]
+            for bs in w.shapes + w.base_shapes
+        ]
+        payload = {
+            "dcc_version": DCC_VERSION,
+            "R": np.round(self.R, 12).tolist(),
+            "epsilon": w.distance_tolerance,
+            "delta": self.margin,
+            "shapes": shapes,
+            "self_pairs": sorted(sorted(p) for p in w.self_pairs),
+        }
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:

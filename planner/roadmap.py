@@ -4,9 +4,12 @@ and the certified boxes of every edge, stored in one file.
 File format: an uncompressed ``.npz`` (so it loads in milliseconds) with the arrays
 ``milestones`` (V, dof), ``clearance`` (V, dof) per-body obstacle distances, ``edges``
 (E, 2), ``boxes_lo``/``boxes_hi`` (B, dof), ``box_edge`` (B,), and ``meta``: UTF-8 JSON
-with the format version, the code version, the cell's name and hashes, the build
-parameters, counts and timings, and a SHA-256 over the arrays. ``Roadmap.load`` checks all
-of it and raises ``RoadmapError`` naming the file and the problem.
+with the format version, the code version, the cell's name and hashes, the certificate
+version (``Dcc.certificate_version``: motion bounds, ε, δ, collision shapes, self pairs,
+DCC version), the build parameters, counts and timings, and a SHA-256 over the arrays.
+``Roadmap.load`` checks all of it (the certificate version against the cell when one is
+given, the DCC version always) and raises ``RoadmapError`` naming the file, the problem
+and, for a stale certificate, the command that rebuilds it.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ import numpy as np
 
 from planner.cell import Cell
 from planner.collision import CollisionWorld
-from planner.dcc import Dcc
+from planner.dcc import DCC_VERSION, Dcc
 from planner.transforms import Array
 
 FORMAT = "servoplan-roadmap"
@@ -35,6 +38,16 @@ ARRAYS = ("milestones", "clearance", "edges", "boxes_lo", "boxes_hi", "box_edge"
 
 class RoadmapError(ValueError):
     """A roadmap file that cannot be used, with the file and the reason."""
+
+
+def certificate_version(cell: Cell, world: CollisionWorld | None = None) -> str:
+    """The certificate version a roadmap of ``cell`` built by this code carries
+    (``Dcc.certificate_version``)."""
+    return Dcc(world or CollisionWorld.from_cell(cell)).certificate_version()
+
+
+def _rebuild(path: Path | str, cell: str | None) -> str:
+    return f"rebuild it: servoplan roadmap build {cell or '<cell>'} --out {Path(str(path)).name}"
 
 
 def code_version() -> str:
@@ -121,6 +134,11 @@ class Roadmap:
             raise RoadmapError(f"{path}: roadmap format version {meta.get('format_version')}, this code reads {FORMAT_VERSION}; rebuild it")
         if meta.get("checksum") != _checksum(arrays):
             raise RoadmapError(f"{path}: checksum mismatch: the file is corrupt")
+        if meta.get("dcc_version") != DCC_VERSION:
+            raise RoadmapError(
+                f"{path}: its boxes were certified by DCC version {meta.get('dcc_version', 'unknown')}, this code is version "
+                f"{DCC_VERSION} (distances or bounds changed); {_rebuild(path, meta.get('cell'))}"
+            )
         rm = cls(**arrays, meta=meta)
         rm._validate(path)
         if cell is not None:
@@ -151,8 +169,9 @@ class Roadmap:
         if problems:
             raise RoadmapError(f"{path}: inconsistent roadmap: {'; '.join(problems)}")
 
-    def check_cell(self, cell: Cell, path: Path | str = "<roadmap>") -> None:
-        """Raise RoadmapError unless this roadmap was built for ``cell``'s robot and scene."""
+    def check_cell(self, cell: Cell, path: Path | str = "<roadmap>", world: CollisionWorld | None = None) -> None:
+        """Raise RoadmapError unless this roadmap was built for ``cell``'s robot and scene,
+        with the certificate version this code gives the cell (``world``: the cell's, if built)."""
         if self.meta.get("robot_hash") != cell.robot_hash():
             raise RoadmapError(
                 f"{path}: built for another robot or other joint limits (cell {self.meta.get('cell')!r}), not for cell {cell.name!r}"
@@ -160,6 +179,13 @@ class Roadmap:
         if self.meta.get("cell_hash") != cell.content_hash():
             raise RoadmapError(
                 f"{path}: built for another scene (cell {self.meta.get('cell')!r}); the obstacles or safety margin of {cell.name!r} differ"
+            )
+        want = certificate_version(cell, world)
+        if self.meta.get("certificate_version") != want:
+            raise RoadmapError(
+                f"{path}: certificate version {str(self.meta.get('certificate_version', 'none'))[:12]} does not match this code's "
+                f"{want[:12]} for cell {cell.name!r} (motion bounds, distance tolerance, margin, collision shapes or "
+                f"self-collision pairs changed); {_rebuild(path, cell.name)}"
             )
 
     def summary(self) -> dict[str, Any]:
@@ -169,6 +195,7 @@ class Roadmap:
             "cell": m.get("cell"),
             "cell_hash": str(m.get("cell_hash", ""))[:12],
             "code_version": m.get("code_version"),
+            "certificate_version": str(m.get("certificate_version", ""))[:12],
             "dof": self.dof,
             "milestones": int(len(self.milestones)),
             "edges": int(len(self.edges)),
@@ -292,6 +319,8 @@ def build_roadmap(
         "upper": robot.upper.tolist(),
         "margin": dcc.margin,
         "code_version": code_version(),
+        "dcc_version": DCC_VERSION,
+        "certificate_version": dcc.certificate_version(),
         "ompl_planner": "PRM",
         "milestones_requested": int(milestones),
         "seed": int(seed),

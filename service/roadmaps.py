@@ -34,6 +34,7 @@ class LoadedRoadmap:
             "boxes": int(len(rm.boxes_lo)),
             "created": m.get("created"),
             "code_version": m.get("code_version"),
+            "certificate_version": m.get("certificate_version"),
         }
 
 
@@ -54,7 +55,7 @@ class RoadmapRegistry:
             try:
                 rm = Roadmap.load(path)
             except RoadmapError as exc:
-                self.skipped.append({"file": path.name, "reason": str(exc)})
+                self.skipped.append({"file": path.name, "reason": str(exc).replace(str(path), path.name)})
                 log_event("roadmap.skipped", level="warning", file=str(path), reason=str(exc))
                 continue
             except Exception as exc:  # noqa: BLE001 - a file must never take the service down

@@ -230,6 +230,7 @@ class RoadmapInfo(BaseModel):
     boxes: int
     created: Any = None
     code_version: str | None = None
+    certificate_version: str | None = None
 
 
 class RoadmapList(BaseModel):

@@ -217,16 +217,16 @@ class SessionManager:
             raise self._too_many()
         cell, cell_ref = self._resolve_cell(body.cell)
         loaded = None
+        task = ServoTask.from_cell(cell)
         if body.roadmap is not None:
             loaded = self.roadmaps.get(body.roadmap)
             if loaded is None:
                 known = ", ".join(self.roadmaps.items) or "none"
                 raise validation(f"roadmap: {body.roadmap!r} is not loaded (loaded: {known}; GET /v1/roadmaps)")
             try:
-                loaded.roadmap.check_cell(cell, loaded.id)
+                loaded.roadmap.check_cell(cell, loaded.id, task.world)
             except RoadmapError as exc:
                 raise ApiError(409, "roadmap_mismatch", f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
-        task = ServoTask.from_cell(cell)
         q0 = cell.q0 if body.q0 is None else self._check_q(task, body.q0, "q0")
         overrides = body.mpc.overrides() if body.mpc is not None else {}
         mpc = MpcSettings.from_task(task, **overrides)

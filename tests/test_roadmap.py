@@ -137,6 +137,48 @@ def test_mismatched_cell(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) ->
         Roadmap.load(path, load_cell(moved))
 
 
+def _resaved(rm: Roadmap, path: Path, **meta: object) -> Path:
+    """The same roadmap saved with some meta fields changed (as an older build wrote them)."""
+    Roadmap(rm.milestones, rm.clearance, rm.edges, rm.boxes_lo, rm.boxes_hi, rm.box_edge, {**rm.meta, **meta}).save(path)
+    return path
+
+
+def test_certificate_version_ages_with_the_code(small_roadmap: tuple[Roadmap, Path], experiment_cell, tmp_path: Path) -> None:
+    """A roadmap certified by other bounds, tolerance, margin, shapes or DCC code is refused
+    with the command that rebuilds it; the version covers each of those."""
+    from planner.collision import CollisionWorld
+    from planner.dcc import DCC_VERSION, Dcc
+    from planner.roadmap import certificate_version
+
+    rm, path = small_roadmap
+    assert rm.meta["certificate_version"] == certificate_version(experiment_cell) and rm.meta["dcc_version"] == DCC_VERSION
+    Roadmap.load(path, experiment_cell)
+    rebuild = "rebuild it: servoplan roadmap build paper-experiment --out "
+    old = _resaved(rm, tmp_path / "old.npz", dcc_version=DCC_VERSION - 1)
+    with pytest.raises(RoadmapError, match=f"DCC version {DCC_VERSION - 1}.*{rebuild}old.npz"):
+        Roadmap.load(old)  # no cell needed: the service refuses it at start-up
+    other = _resaved(rm, tmp_path / "other.npz", certificate_version="0" * 64)
+    Roadmap.load(other)
+    with pytest.raises(RoadmapError, match=f"certificate version 000000000000 does not match.*{rebuild}other.npz"):
+        Roadmap.load(other, experiment_cell)
+    missing = tmp_path / "missing.npz"
+    meta = dict(rm.meta)
+    del meta["certificate_version"]
+    Roadmap(rm.milestones, rm.clearance, rm.edges, rm.boxes_lo, rm.boxes_hi, rm.box_edge, meta).save(missing)
+    with pytest.raises(RoadmapError, match="certificate version none"):
+        Roadmap.load(missing, experiment_cell)
+    world = CollisionWorld.from_cell(experiment_cell)
+    base = Dcc(world).certificate_version()
+    variants = [
+        CollisionWorld(world.robot, world.obstacles, world.margin, True, [], world.distance_tolerance),  # other self pairs
+        CollisionWorld(world.robot, world.obstacles, world.margin, True, [["base_link", "link2"], ["link4", "gripper"], ["link4", "camera"], ["link4", "flange"], ["link2", "link4"]], 2e-4),  # other ε
+    ]
+    versions = {base, Dcc(world, margin=0.02).certificate_version(), *(Dcc(w).certificate_version() for w in variants)}
+    assert len(versions) == 4
+    with pytest.raises(RoadmapError, match="certificate version"):
+        rm.check_cell(experiment_cell, path, variants[1])
+
+
 def test_box_index_matches_brute_force(small_roadmap: tuple[Roadmap, Path], rng: np.random.Generator) -> None:
     rm, _ = small_roadmap
     idx = BoxIndex(rm.boxes_lo, rm.boxes_hi)

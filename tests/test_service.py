@@ -411,6 +411,30 @@ def test_restart_with_the_same_roadmap_directory(tmp_path: Path, cell: Cell) -> 
     assert listings[0] == listings[1]
 
 
+def test_service_refuses_stale_certificates(tmp_path: Path, cell: Cell) -> None:
+    """A roadmap certified by older DCC code is skipped at start-up, one whose certificate
+    version does not match the cell is refused at session creation (409); both messages say
+    how to rebuild, and name no server path."""
+    from planner.dcc import DCC_VERSION
+    from planner.roadmap import Roadmap, build_roadmap
+
+    rdir = tmp_path / "roadmaps"
+    rm = build_roadmap(cell, milestones=30)
+    rm.save(rdir / "good.npz")
+    for name, meta in (("old", {"dcc_version": DCC_VERSION - 1}), ("recert", {"certificate_version": "f" * 64})):
+        Roadmap(rm.milestones, rm.clearance, rm.edges, rm.boxes_lo, rm.boxes_hi, rm.box_edge, {**rm.meta, **meta}).save(rdir / f"{name}.npz")
+    with running(roadmaps_dir=rdir) as u, ServoClient(u) as c:
+        listing = httpx.get(u + "/v1/roadmaps").json()
+        assert {r["id"] for r in listing["roadmaps"]} == {"good", "recert"}
+        (skipped,) = listing["skipped"]
+        assert skipped["file"] == "old.npz" and "rebuild it: servoplan roadmap build paper-experiment --out old.npz" in skipped["reason"]
+        assert str(tmp_path) not in json.dumps(listing)
+        c.create_session("paper-experiment", roadmap="good")
+        with pytest.raises(ServiceError) as exc:
+            c.create_session("paper-experiment", roadmap="recert")
+        assert exc.value.status == 409 and "rebuild it: servoplan roadmap build paper-experiment" in exc.value.message
+
+
 # ================================================================ the invariant
 def _hard_starts(task: ServoTask, cell: Cell, n: int, lo: float = 0.01, hi: float = 0.04) -> list[np.ndarray]:
     rng = np.random.default_rng(2024)
