@@ -290,7 +290,7 @@ def _edges(world, rng: np.random.Generator, n: int, status: Callable[[str], None
 
 
 def _ground_truth(world, dcc, a: np.ndarray, b: np.ndarray, step_m: float = 0.001) -> bool:
-    """True when the straight motion a -> b collides: FCL at configurations so dense that no
+    """True when the straight motion a -> b collides: exact distances at configurations so dense that no
     robot point moves more than ``step_m`` between two of them."""
     n = max(1, int(np.ceil(dcc.motion(b - a).max() / step_m)))
     t = np.linspace(0.0, 1.0, n + 1)
@@ -392,7 +392,7 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
     truth = {}
     for k, e in enumerate(truth_idx):
         if k % 10 == 0:
-            ctx.status(f"ground truth (dense FCL, 1 mm) {k}/{len(truth_idx)}")
+            ctx.status(f"ground truth (dense exact distances, 1 mm) {k}/{len(truth_idx)}")
         a, b = edges[e]
         truth[e] = _ground_truth(world, dcc, a, b)
     T = np.array(truth_idx, dtype=np.int64)
@@ -407,7 +407,7 @@ def bench_dcc(ctx: BenchContext, quick: bool) -> list[Figure]:
     n_near = int(near.sum())
     edges_d = f"{n} edges ({n_near} from starts 1-5 cm from obstacles, {n - n_near} farther; Gaussian steps 0.1-0.5 rad)"
     truth_d = (
-        f"ground truth by dense FCL (no point moves > 1 mm) on {min(n_truth, n)} random edges"
+        f"ground truth by dense exact distances (no point moves > 1 mm) on {min(n_truth, n)} random edges"
         f" + {len(truth_idx) - min(n_truth, n)} where the methods disagree; {int(collides.sum())} of {len(T)} collide"
     )
     res_step = resolution * space.getMaximumExtent()

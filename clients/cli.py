@@ -79,7 +79,7 @@ def roadmap_build(
     seed: Annotated[int, typer.Option(help="OMPL random seed: same seed, same roadmap")] = 0,
     neighbors: Annotated[int, typer.Option(min=1, max=100, help="PRM nearest neighbours tried per milestone")] = 10,
 ) -> None:
-    """Build an OMPL PRM over the joint limits with FCL validity and DCC-certified edges."""
+    """Build an OMPL PRM over the joint limits with clearance validity and DCC-certified edges."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from planner.roadmap import build_roadmap

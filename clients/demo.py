@@ -81,7 +81,7 @@ def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 250
     table.add_row("result", "[green]converged, no violation[/]" if ok else f"[red]not a clean success ({res['reason']})[/]")
     table.add_row("steps", f"{res['steps']} ({res['time_s']:.1f} s simulated, {wall:.1f} s wall, {1e3 * wall / max(res['steps'], 1):.1f} ms per REST step)")
     table.add_row("final pixel error", f"{res['final_error_px']:.2f} px (true, noise-free)")
-    table.add_row("smallest clearance", f"{1e3 * res['min_clearance_m']:.1f} mm (dense FCL along the executed motion; margin {1e3 * cell.collision.margin:.0f} mm)")
+    table.add_row("smallest clearance", f"{1e3 * res['min_clearance_m']:.1f} mm (dense exact distances along the executed motion; margin {1e3 * cell.collision.margin:.0f} mm)")
     table.add_row("violations", f"joint {v['joint']}, velocity {v['velocity']}, field of view {v['fov']}, collision {v['collision']}")
     table.add_row("roadmap", f"{rm_path}")
     if rec_path is not None:

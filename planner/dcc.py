@@ -87,8 +87,8 @@ class Dcc:
 
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:
-        """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is FCL's
-        distance tolerance (``CollisionWorld.distance_tolerance``)."""
+        """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is what a
+        distance may exceed the truth by (``CollisionWorld.distance_tolerance``)."""
         key = np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:

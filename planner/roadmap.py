@@ -1,4 +1,4 @@
-"""The offline roadmap: an OMPL PRM over the joint limits, FCL state validity, DCC edges,
+"""The offline roadmap: an OMPL PRM over the joint limits, clearance as state validity, DCC edges,
 and the certified boxes of every edge, stored in one file.
 
 File format: an uncompressed ``.npz`` (so it loads in milliseconds) with the arrays

@@ -50,12 +50,11 @@ class Shape:
     def swept_sphere(self) -> Shape:
         """This shape if it is a sphere or capsule, else the capsule that bounds it.
 
-        FCL's GJK over-estimates the distance between two flat-faced shapes (box, cylinder,
-        mesh) whose faces or edges are parallel, by centimetres (see
-        tests/test_collision.py::test_fcl_flat_pair_degeneracy), which would let DCC
-        certify a colliding motion. Against sphere and capsule shapes it is accurate, so
-        the collision world gives the robot swept-sphere shapes only: the bound is
-        conservative, never optimistic.
+        The collision world gives the robot swept-sphere shapes only, whose distances to
+        boxes, cylinders, spheres and capsules have exact closed forms (``planner.distance``);
+        the bounding capsule is conservative, never optimistic. (FCL's GJK, used before,
+        over-estimates flat-faced pairs by centimetres: tests/test_collision.py::
+        test_fcl_flat_pair_degeneracy.)
 
         For half extents a >= b >= c (box) the capsule runs along a with radius
         sqrt(b² + c²) and cylindrical part 2a, which covers every corner.

@@ -1,4 +1,4 @@
-"""OMPL adapters: the joint box as a state space, FCL clearance as state validity, DCC as
+"""OMPL adapters: the joint box as a state space, exact clearance as state validity, DCC as
 the motion validator, and OMPL's own fixed-resolution checking for comparison.
 
 OMPL separates state space, validity checker, motion validator and planner; DCC is a
