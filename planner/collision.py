@@ -107,6 +107,18 @@ class CollisionWorld:
         self._pa = np.array([a for a, _ in self._self_pairs], dtype=np.int64)
         self._pb = np.array([b for _, b in self._self_pairs], dtype=np.int64)
         self._pbody = np.maximum(all_body[self._pa], all_body[self._pb]) if self._self_pairs else np.zeros(0, dtype=np.int64)
+        # channels for DCC: pairs with the base count like obstacles; pairs of two moving
+        # bodies a < b are grouped by (a, b), each group one channel
+        lo_body = np.minimum(all_body[self._pa], all_body[self._pb]) if self._self_pairs else np.zeros(0, dtype=np.int64)
+        with_base = lo_body < 0
+        self._base_sel = np.nonzero(with_base)[0]
+        moving_sel = np.nonzero(~with_base)[0]
+        keys = [(int(lo_body[i]), int(self._pbody[i])) for i in moving_sel]
+        self.body_pairs: list[tuple[int, int]] = sorted(set(keys))
+        order = sorted(range(len(moving_sel)), key=lambda k: self.body_pairs.index(keys[k]))
+        self._moving_sel = moving_sel[order] if len(moving_sel) else moving_sel
+        group = np.array([self.body_pairs.index(keys[k]) for k in order], dtype=np.int64)
+        self._group_start = np.searchsorted(group, np.arange(len(self.body_pairs))) if len(group) else np.zeros(0, dtype=np.int64)
 
     @classmethod
     def from_cell(cls, cell: Cell, robot: Robot | None = None) -> CollisionWorld:
@@ -172,6 +184,26 @@ class CollisionWorld:
             self._kind, self._oR, self._ot, self._opar, self._orad,
             self._pa, self._pb, self._pbody, not exhaustive,
         ) if n else np.full(self.n_bodies, np.inf)
+
+    def distance_channels(self, q: Array) -> tuple[Array, Array]:
+        """(per body: obstacles and the base, (n_bodies,); per moving body pair in
+        ``body_pairs``: their smallest distance, (P,)). ``body_distances`` is the first with
+        each pair folded into its later body; DCC keeps pairs apart, to bound their motion by
+        the joints between the two bodies only."""
+        q = np.asarray(q, dtype=float)
+        P0, P1 = self.segments(q)
+        b = self._base_sel
+        per_body = kernels.body_minima(
+            P0, P1, self._rad, self._shape_body, self.n_bodies,
+            self._kind, self._oR, self._ot, self._opar, self._orad,
+            self._pa[b], self._pb[b], self._pbody[b], True,
+        )
+        if not self.body_pairs:
+            return per_body, np.zeros(0)
+        m = self._moving_sel
+        pa, pb = self._pa[m], self._pb[m]
+        d = kernels.segment_segment(P0[pa], P1[pa], P0[pb], P1[pb]) - self._rad[pa] - self._rad[pb]
+        return per_body, np.minimum.reduceat(d, self._group_start)
 
     def distance(self, q: Array) -> float | Array:
         """Smallest robot-obstacle (and, if enabled, self) distance [m]; negative when overlapping.

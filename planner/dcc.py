@@ -19,6 +19,13 @@ eq. 20); e_j is taken proportional to 1 / r_j and clipped to the joint limits.
 
 Per-body bounds are strictly less conservative than the paper's single inequality with
 r_j = max_k R[j, k] and d = min_k d_k, which they imply.
+
+Self-collision: a pair of moving bodies a < b is its own channel. Body b's pose relative to
+body a depends on joints a+1..b only, and a point of b moves relative to a by at most
+Σ_{j>a} R[j, b]·|Δq_j|, so the channel's column of ``Rx`` is R[:, b] without rows 0..a
+(the joints that move both bodies rigidly cannot bring them closer). Pairs with the fixed
+base are obstacles of the moving body. ``eta`` and ``R`` stay per body for callers: there a
+pair counts for its later body, which is sound too (Σ_{j<=b} R[j, b]·|Δq_j| is larger).
 """
 
 from __future__ import annotations
@@ -61,6 +68,15 @@ class Dcc:
         self.inflate = inflate
         self.R = motion_bounds(self.robot, world.shapes)
         self.r = paper_radii(self.R)
+        # the constraint channels check() and box_at() certify: one per body (obstacles and
+        # the base), then one per pair of moving bodies a < b, whose distance depends on
+        # joints a+1..b only: its motion bound is column b of R without rows 0..a
+        pairs = list(getattr(world, "body_pairs", []))
+        Rp = np.zeros((self.robot.dof, len(pairs)))
+        for i, (a, b) in enumerate(pairs):
+            Rp[a + 1 :, i] = self.R[a + 1 :, b]
+        self.Rx = np.hstack([self.R, Rp])
+        self._pair_body = np.array([b for _, b in pairs], dtype=int)
         self.queries = 0
         self._cache: dict[bytes, Array] = {}
         self.cache_limit = 200_000
@@ -77,7 +93,7 @@ class Dcc:
         ]
         payload = {
             "dcc_version": DCC_VERSION,
-            "R": np.round(self.R, 12).tolist(),
+            "R": np.round(self.Rx, 12).tolist(),
             "epsilon": w.distance_tolerance,
             "delta": self.margin,
             "shapes": shapes,
@@ -88,11 +104,28 @@ class Dcc:
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:
         """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is what a
-        distance may exceed the truth by (``CollisionWorld.distance_tolerance``)."""
+        distance may exceed the truth by (``CollisionWorld.distance_tolerance``). d_k counts
+        self pairs for the later body (``CollisionWorld.body_distances``), which
+        Σ_j R[j, k]·|Δq_j| also bounds."""
         key = np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:
-            e = self.world.body_distances(q) - self.margin - self.world.distance_tolerance
+            x = self.eta_channels(q)
+            n = self.robot.dof
+            e = x[:n].copy()
+            np.minimum.at(e, self._pair_body, x[n:])
+            if len(self._cache) >= self.cache_limit:
+                self._cache.clear()
+            self._cache[key] = e
+        return e
+
+    def eta_channels(self, q: Array) -> Array:
+        """η per channel (bodies, then body pairs; columns of ``Rx``), cached."""
+        key = b"x" + np.ascontiguousarray(q, dtype=float).tobytes()
+        e = self._cache.get(key)
+        if e is None:
+            per_body, pairs = self.world.distance_channels(q) if hasattr(self.world, "distance_channels") else (self.world.body_distances(q), np.zeros(0))
+            e = np.concatenate([per_body, pairs]) - self.margin - self.world.distance_tolerance
             self.queries += 1
             if len(self._cache) >= self.cache_limit:
                 self._cache.clear()
@@ -107,6 +140,10 @@ class Dcc:
         """ℓ_k bound per body for a joint displacement dq."""
         return np.abs(dq) @ self.R
 
+    def motion_channels(self, dq: Array) -> Array:
+        """The motion bound per channel (``Rx``): bodies, then each body pair's relative motion."""
+        return np.abs(dq) @ self.Rx
+
     # ------------------------------------------------------------------ checks
     def check(self, qa: Array, qb: Array, prefix: bool = False) -> DccResult:
         """Certify the segment qa → qb.
@@ -119,12 +156,12 @@ class Dcc:
         qb = np.asarray(qb, dtype=float)
         q0 = self.queries
         dq = qb - qa
-        ea, eb = self.eta(qa), self.eta(qb)
+        ea, eb = self.eta_channels(qa), self.eta_channels(qb)
         if np.any(ea <= 0):
             return self._result(False, [], q0, "endpoint", 0.0, 0.0)
         if not prefix and np.any(eb <= 0):
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
-        lam = self.motion(dq)
+        lam = self.motion_channels(dq)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
         heap: list = []
         counter = 0
@@ -148,7 +185,7 @@ class Dcc:
             if np.max(lk) < self.min_motion:
                 return self._fail(qa, dq, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
             tm = (t0 + t1) / 2.0
-            em = self.eta(qa + tm * dq)
+            em = self.eta_channels(qa + tm * dq)
             if np.any(em <= 0):
                 return self._fail(qa, dq, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
             half = lk / 2.0
@@ -157,9 +194,10 @@ class Dcc:
         return self._finish(qa, dq, done, q0)
 
     def box_at(self, q: Array) -> tuple[Array, Array] | None:
-        """The box around q from its clearance alone: Σ_j R[j, k]·e_j <= η_k(q), e_j ∝ 1 / r_j."""
+        """The box around q from its clearance alone: Σ_j Rx[j, c]·e_j <= η_c(q) for every
+        channel c, e_j ∝ 1 / r_j."""
         q = np.asarray(q, dtype=float)
-        e = self.eta(q)
+        e = self.eta_channels(q)
         if np.any(e <= 0):
             return None
         grow = self._grow(2.0 * e)
@@ -167,9 +205,9 @@ class Dcc:
 
     # ----------------------------------------------------------------- helpers
     def _grow(self, slack: Array) -> Array:
-        """e_j = c / r_j with the largest c such that 2·Σ_j R[j, k]·e_j <= slack_k for every body."""
+        """e_j = c / r_j with the largest c such that 2·Σ_j Rx[j, c]·e_j <= slack_c for every channel."""
         w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
-        load = 2.0 * (w @ self.R)
+        load = 2.0 * (w @ self.Rx)
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(load > 0, slack / load, np.inf)
         cmin = float(np.min(c)) if np.isfinite(np.min(c)) else 0.0

@@ -57,7 +57,7 @@ def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generato
     dcc = Dcc(world)
     robot = world.robot
     near = _random_free(world, rng, 200, world.margin, 0.04)
-    far = _random_free(world, rng, 200, 0.1, np.inf)
+    far = _random_free(world, rng, 200, 0.05, np.inf)  # with self-collision every configuration has a pair within 8 cm
     starts = np.vstack([near, far])
     segments = []
     for a in starts:
@@ -147,7 +147,8 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     self-contact and random steps from them. Along every certified segment (densely, no
     point moving more than 1 mm) and in its boxes, every checked self pair stays beyond the
     margin. Both bodies of a pair move; the bound that certifies it is the later body's
-    (counting a pair for the earlier body fails here: wrist-only motions then look free)."""
+    (counting a pair for the earlier body, or leaving the first joint between the two out of
+    the pair's bound, fails here: wrist-only and one-joint motions then look free)."""
     world = CollisionWorld.from_cell(simulation_cell)
     assert not world.obstacles and world.self_pairs
     dcc = Dcc(world)
@@ -166,7 +167,9 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     for a in starts:
         wrist_only = a.copy()  # moves the tool against the forearm, which stays still
         wrist_only[3:] += rng.normal(0.0, 1.0, 3)
-        for b in [a + rng.normal(0.0, scale, robot.dof) for scale in (0.1, 0.5, 1.5)] + [wrist_only]:
+        one_joint = a.copy()  # one joint between the two bodies of a pair, the others still
+        one_joint[rng.integers(1, robot.dof)] += rng.normal(0.0, 1.5)
+        for b in [a + rng.normal(0.0, scale, robot.dof) for scale in (0.1, 0.5, 1.5)] + [wrist_only, one_joint]:
             b = np.clip(b, robot.lower, robot.upper)
             res = dcc.check(a, b)
             tried += 1
