@@ -147,8 +147,8 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     self-contact and random steps from them. Along every certified segment (densely, no
     point moving more than 1 mm) and in its boxes, every checked self pair stays beyond the
     margin. Both bodies of a pair move; the bound that certifies it is the later body's
-    (counting a pair for the earlier body, or leaving the first joint between the two out of
-    the pair's bound, fails here: wrist-only and one-joint motions then look free)."""
+    (a pair channel without its motion bound fails here: wrist-only and one-joint motions
+    then look free)."""
     world = CollisionWorld.from_cell(simulation_cell)
     assert not world.obstacles and world.self_pairs
     dcc = Dcc(world)
