@@ -32,7 +32,7 @@ from bench.isolation import GcState, Leftovers, Snapshot, settle
 from bench.record import git_state, load_record, readme_block, readme_with_block
 from bench.section import BASE_CACHE_KEYS, SECTIONS, SHARES, BenchContext, Figure
 
-SECTION_MODULES = ("bench.kinematics", "bench.dcc", "bench.roadmap", "bench.regions", "bench.mpc", "bench.servo", "bench.converge", "bench.rest", "bench.load")
+SECTION_MODULES = ("bench.kinematics", "bench.distance", "bench.dcc", "bench.roadmap", "bench.regions", "bench.mpc", "bench.servo", "bench.converge", "bench.rest", "bench.load")
 SETTLE_S = 10.0  # how long a section's threads and processes may take to end after it returns
 
 

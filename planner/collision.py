@@ -1,63 +1,45 @@
-"""The collision world: the robot's bodies against the cell's obstacles, in FCL.
+"""The collision world: the robot's bodies against the cell's obstacles, exact distances.
 
-Two measured FCL pitfalls shape this module (tests/test_collision.py checks both):
+The robot gets swept-sphere shapes only (spheres and capsules; any other shape is
+replaced by the capsule that bounds it, ``Shape.swept_sphere``): conservative, never
+optimistic. Obstacles are boxes, cylinders, spheres and capsules. Every distance is the
+exact closed form of ``planner.distance`` (a segment against a box, a cylinder, a point or
+a segment, minus the radii), at most ``DISTANCE_TOLERANCE`` above the truth at every range.
+FCL is not used: its capsule-box distance was measured up to 9 mm too large far from
+contact (tests/test_collision.py::test_fcl_over_estimates_capsule_box_far_from_contact).
 
-- Between two flat-faced shapes (box, cylinder, mesh) with parallel faces or edges,
-  FCL's distance can be centimetres too large. The robot therefore gets swept-sphere
-  shapes only (spheres and capsules; any other shape is replaced by the capsule that
-  bounds it, ``Shape.swept_sphere``): conservative, never optimistic.
-- For a capsule and a box FCL is accurate to about 1e-4 m when called as
-  (capsule, box), but up to 1.1 cm too large as (box, capsule), the order in which its
-  broad-phase manager may call it. So pairs are sent to FCL directly, robot shape first,
-  and the broad phase is done here: each robot shape is covered by a few spheres, each
-  obstacle by its oriented bounding box, which gives cheap lower bounds; a pair goes to
-  FCL only when its bound could still lower the body's minimum.
+``distance`` is signed: negative means overlapping (minus the deepest point's depth of a
+capsule's segment, minus the radii). ``distance_tolerance`` is what a distance may exceed
+the truth by; DCC subtracts it.
 
-``distance`` is signed (negative: penetration depth). ``distance_tolerance`` is what
-FCL's distance may exceed the truth by; DCC subtracts it. Self-collision between bodies
-that are neither adjacent (the same body, or parent and child in the body tree) nor listed
-as ignored is an option.
-
-No FCL call may crash or spin: FCL segfaults on sizes like 1e300 and its
-penetration solver (EPA) runs for seconds or forever on curved shapes nested inside one
-another (a 5 cm sphere concentric with a 1 m sphere; a robot capsule coaxial with a 0.5 m
-capsule obstacle). So
-
-- every obstacle is checked at construction (sizes in [``MIN_SIZE_M``, ``MAX_SIZE_M``],
-  a finite rigid pose within ``MAX_REACH_M`` of the base), whether it comes from a cell or
-  from code, and read back from FCL afterwards: it must be there, finite, and contain its
-  own centre (``ObstacleError`` otherwise);
-- a robot shape (sphere or capsule) against a sphere or capsule obstacle, and every
-  self-collision pair, is computed in closed form: for cores (points or segments) s₁, s₂
-  and radii r₁, r₂, d = dist(s₁, s₂) − r₁ − r₂, which is also the exact penetration depth;
-- against a cylinder FCL's distance is called only when FCL's (bounded) collision test
-  says the pair is apart; an overlapping pair gets min over points p of the core of
-  (signed distance of p to the cylinder) − r, clamped to <= 0: an under-estimate of the
-  depth, never a positive value. Boxes (polytopes) go to FCL as they are.
+Self-collision (option): every pair of shapes on bodies that are neither the same nor
+adjacent, and whose links are not in ``ignore_pairs`` (the cell's list plus the robot's
+allowed-collision file beside its URDF, ``planner.acm``), is checked. A self pair's
+distance counts for the body farther down the chain only: body b's pose relative to body
+a < b depends on joints a+1..b alone, and a point of body b moves relative to body a by at
+most Σ_{j>a} R[j, b]·|Δq_j| <= ℓ_b, so DCC's per-body test ℓ_b < η_b(qa) + η_b(qb)
+certifies that pair too (``planner.bounds``). The fixed base is body −1, like an obstacle.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
-import fcl
+import numba
 import numpy as np
 
+from planner import distance as kernels
 from planner.cell import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M, Cell
 from planner.robot import BodyShape, Robot
 from planner.shapes import Shape
 from planner.transforms import Array
 
-DISTANCE_TOLERANCE = 2e-4  # m: twice the worst over-estimate measured for (capsule, box)
-_ROUND = ("sphere", "capsule")
+DISTANCE_TOLERANCE = kernels.ERROR_BOUND  # m: the exact kernels' error bound (rounding, cylinder bracket)
 
 
 class ObstacleError(ValueError):
-    """An obstacle (or robot shape) FCL cannot be trusted with; names it and the problem."""
-
-
-def _obstacle_shapes(cell: Cell) -> list[Shape]:
-    return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
+    """An obstacle (or robot shape) outside the ranges the distance kernels are validated
+    for, or one lost on its way into the world; names it and the problem."""
 
 
 def _check_pose(T: Array, what: str) -> None:
@@ -72,15 +54,11 @@ def _check_pose(T: Array, what: str) -> None:
 
 
 def check_obstacle(shape: Shape, what: str) -> None:
-    """Refuse an obstacle outside the ranges FCL handles (see the module docstring)."""
-    if shape.kind not in ("box", "cylinder", "sphere", "capsule", "mesh"):
-        raise ObstacleError(f"{what}: unknown shape kind {shape.kind!r}")
+    """Refuse an obstacle outside the validated ranges: sizes in [``MIN_SIZE_M``,
+    ``MAX_SIZE_M``], a finite rigid pose within ``MAX_REACH_M`` of the base."""
+    if shape.kind not in ("box", "cylinder", "sphere", "capsule"):
+        raise ObstacleError(f"{what}: unsupported shape kind {shape.kind!r} (box, cylinder, sphere, capsule)")
     _check_pose(shape.origin, what)
-    if shape.kind == "mesh":
-        verts = None if shape.mesh is None else np.asarray(shape.mesh[0], dtype=float)
-        if verts is None or verts.size == 0 or not np.all(np.isfinite(verts)) or np.abs(verts).max() > MAX_SIZE_M:
-            raise ObstacleError(f"{what}: mesh vertices must be finite and within {MAX_SIZE_M:g} m of the shape frame")
-        return
     need = {"box": 3, "cylinder": 2, "capsule": 2, "sphere": 1}[shape.kind]
     size = np.asarray(shape.size, dtype=float)
     if size.shape != (need,) or not np.all(np.isfinite(size)) or np.any(size < MIN_SIZE_M) or np.any(size > MAX_SIZE_M):
@@ -93,6 +71,31 @@ def _check_robot_shape(shape: Shape, what: str) -> None:
         raise ObstacleError(f"{what}: sizes must be positive, finite and at most {MAX_SIZE_M:g} m, got {list(shape.size)}")
     if not np.all(np.isfinite(shape.origin)):
         raise ObstacleError(f"{what}: its origin is not finite")
+
+
+def _obstacle_shapes(cell: Cell) -> list[Shape]:
+    return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
+
+
+def _segment(shape: Shape) -> tuple[Array, Array, float]:
+    """A swept sphere's segment ends (in the carrying frame) and radius."""
+    half = shape.size[1] / 2.0 if shape.kind == "capsule" else 0.0
+    z = shape.origin[:3, 2] * half
+    return shape.origin[:3, 3] - z, shape.origin[:3, 3] + z, float(shape.size[0])
+
+
+def _obstacle_core(shape: Shape) -> tuple[int, Array, float]:
+    """(kernel kind, parameters (3,), inflation radius) of an obstacle."""
+    size = shape.size
+    if shape.kind == "box":
+        return kernels.KIND_BOX, np.asarray(size, dtype=float) / 2.0, 0.0
+    if shape.kind == "cylinder":
+        return kernels.KIND_CYLINDER, np.array([size[0], size[1] / 2.0, 0.0]), 0.0
+    if shape.kind == "sphere":
+        return kernels.KIND_SEGMENT, np.zeros(3), float(size[0])
+    if shape.kind == "capsule":
+        return kernels.KIND_SEGMENT, np.array([0.0, size[1] / 2.0, 0.0]), float(size[0])
+    raise ValueError(f"obstacle {shape.name!r}: unsupported shape kind {shape.kind!r} (box, cylinder, sphere, capsule)")
 
 
 class CollisionWorld:
@@ -113,80 +116,76 @@ class CollisionWorld:
             check_obstacle(ob, f"obstacle {ob.name or i!r}")
         for bs in robot.shapes:
             _check_robot_shape(bs.shape, f"robot link {bs.link!r}")
-        self._obstacle_geoms = [s.fcl_geometry() for s in self.obstacles]
-        self._obstacle_objs = [fcl.CollisionObject(g, _fcl_tf(s.origin)) for g, s in zip(self._obstacle_geoms, self.obstacles)]
-        self._verify_obstacles()
-        self._ob_kind = [o.kind for o in self.obstacles]
-        self._ob_core = [_core(o, o.origin) if o.kind in _ROUND else None for o in self.obstacles]
-        self._ob_inv = [np.linalg.inv(o.origin) if o.kind == "cylinder" else None for o in self.obstacles]
+        chain = robot.n_bodies == robot.dof and np.array_equal(robot.body_parent, np.arange(-1, robot.n_bodies - 1)) and np.array_equal(robot.body_master, np.arange(robot.dof))
+        if self_collision and not chain:
+            raise ObstacleError(
+                f"robot {robot.name!r}: self-collision is supported for serial chains (one body per joint); this robot's bodies "
+                "form a tree or follow mimic joints: turn collision.self_collision off"
+            )
         moving = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body >= 0]
+        moving.sort(key=lambda bs: bs.body)
         self.shapes = moving
-        self._objs = [fcl.CollisionObject(bs.shape.fcl_geometry(), fcl.Transform()) for bs in moving]
-        self._shape_body = np.array([bs.body for bs in moving], dtype=int)
-        self._offsets = np.array([bs.shape.origin for bs in moving]).reshape(-1, 4, 4)
-        self._dreq = fcl.DistanceRequest(enable_signed_distance=True)
-        self._creq = fcl.CollisionRequest()
-        spheres = [(i, c, r) for i, bs in enumerate(moving) for c, r in _cover_spheres(bs.shape)]
-        self._sphere_shape = np.array([i for i, _, _ in spheres], dtype=int)
-        self._sphere_centre = np.array([c for _, c, _ in spheres]).reshape(-1, 3)
-        self._rho = np.array([r for _, _, r in spheres])
-        self._sphere_start = np.searchsorted(self._sphere_shape, np.arange(len(moving)))
-        obb = [_obstacle_obb(o) for o in self.obstacles]
-        self._ob_R = np.array([R for R, _, _ in obb]).reshape(-1, 3, 3)
-        self._ob_t = np.array([t for _, t, _ in obb]).reshape(-1, 3)
-        self._ob_h = np.array([h for _, _, h in obb]).reshape(-1, 3)
-        self._bodies_with_shapes = np.unique(self._shape_body)
-        self.self_collision = self_collision
-        self._self_pairs: list[tuple[int, int]] = []
         base = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body < 0]
-        self._base_objs = [fcl.CollisionObject(bs.shape.fcl_geometry(), _fcl_tf(bs.shape.origin)) for bs in base]
-        self._base_cores = [_core(bs.shape, bs.shape.origin) for bs in base]
+        self.base_shapes = base
+        self._shape_body = np.array([bs.body for bs in moving], dtype=np.int64)
+        segs = [_segment(bs.shape) for bs in moving + base]
+        self._ends = np.array([np.stack([a, b]) for a, b, _ in segs]).reshape(-1, 2, 3)  # carrying frame
+        self._rad = np.array([r for _, _, r in segs], dtype=float)
+        self._offsets = np.array([bs.shape.origin for bs in moving]).reshape(-1, 4, 4)
+        cores = [_obstacle_core(o) for o in self.obstacles]
+        self._kind = np.array([k for k, _, _ in cores], dtype=np.int64)
+        self._opar = np.array([p for _, p, _ in cores], dtype=float).reshape(-1, 3)
+        self._orad = np.array([r for _, _, r in cores], dtype=float)
+        self._oR = np.array([o.origin[:3, :3] for o in self.obstacles], dtype=float).reshape(-1, 3, 3)
+        self._ot = np.array([o.origin[:3, 3] for o in self.obstacles], dtype=float).reshape(-1, 3)
+        self.self_collision = bool(self_collision)
+        self._self_pairs: list[tuple[int, int]] = []
         if self_collision:
             ignored = {frozenset(p) for p in ignore_pairs}
             all_shapes = moving + base
-            parent = robot.body_parent
-
-            def adjacent(x: int, y: int) -> bool:  # the same body, or joined by one joint
-                return x == y or (x >= 0 and parent[x] == y) or (y >= 0 and parent[y] == x)
-
             for a in range(len(moving)):
                 for b in range(a + 1, len(all_shapes)):
                     sa, sb = all_shapes[a], all_shapes[b]
-                    if adjacent(sa.body, sb.body) or frozenset((sa.link, sb.link)) in ignored:
+                    if abs(sa.body - sb.body) <= 1 or frozenset((sa.link, sb.link)) in ignored:  # a chain: parent and child are adjacent
                         continue
                     self._self_pairs.append((a, b))
+        all_body = np.concatenate([self._shape_body, np.full(len(base), -1, dtype=np.int64)])
+        self._pa = np.array([a for a, _ in self._self_pairs], dtype=np.int64)
+        self._pb = np.array([b for _, b in self._self_pairs], dtype=np.int64)
+        self._pbody = np.maximum(all_body[self._pa], all_body[self._pb]) if self._self_pairs else np.zeros(0, dtype=np.int64)
+        # channels for DCC: pairs with the base count like obstacles; pairs of two moving
+        # bodies a < b are grouped by (a, b), each group one channel
+        lo_body = np.minimum(all_body[self._pa], all_body[self._pb]) if self._self_pairs else np.zeros(0, dtype=np.int64)
+        with_base = lo_body < 0
+        self._base_sel = np.nonzero(with_base)[0]
+        moving_sel = np.nonzero(~with_base)[0]
+        keys = [(int(lo_body[i]), int(self._pbody[i])) for i in moving_sel]
+        self.body_pairs: list[tuple[int, int]] = sorted(set(keys))
+        order = sorted(range(len(moving_sel)), key=lambda k: self.body_pairs.index(keys[k]))
+        self._moving_sel = moving_sel[order] if len(moving_sel) else moving_sel
+        group = np.array([self.body_pairs.index(keys[k]) for k in order], dtype=np.int64)
+        self._group_start = np.searchsorted(group, np.arange(len(self.body_pairs))) if len(group) else np.zeros(0, dtype=np.int64)
 
     @classmethod
     def from_cell(cls, cell: Cell, robot: Robot | None = None) -> CollisionWorld:
-        """The cell's world; raises ``ObstacleError`` unless it holds every obstacle the cell names."""
+        """The cell's world; with self-collision on, the pairs ignored are the cell's
+        ``collision.ignore_pairs`` and those of the robot's allowed-collision file."""
+        from planner.acm import robot_ignore_pairs
+
         robot = robot or Robot.from_cell(cell)
         c = cell.collision
-        world = cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, c.ignore_pairs)
+        ignore = [list(p) for p in c.ignore_pairs]
+        if c.self_collision:
+            ignore += robot_ignore_pairs(cell.urdf_path())
+        world = cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, ignore)
         got = [o.name for o in world.obstacles]
         want = [o.name for o in cell.obstacles]
-        if got != want or len(world._obstacle_objs) != len(want):
+        if got != want or len(world._kind) != len(want):
             raise ObstacleError(f"{cell.source or cell.name}: the collision world holds obstacles {got}, the cell names {want}")
         for o, shape in zip(cell.obstacles, world.obstacles):
-            if tuple(shape.size) != tuple(o.size) or shape.kind != o.shape:
+            if tuple(shape.size) != tuple(o.size) or shape.kind != o.shape or not np.all(np.isfinite(shape.origin)):
                 raise ObstacleError(f"{cell.source or cell.name}: obstacle {o.name!r} changed on its way into the collision world")
         return world
-
-    def _verify_obstacles(self) -> None:
-        """Read every obstacle back from FCL: a finite transform equal to its pose, finite
-        geometry of its size, and a probe at its centre that collides with it."""
-        req, probe = fcl.CollisionRequest(), fcl.CollisionObject(fcl.Sphere(MIN_SIZE_M / 10.0), fcl.Transform())
-        for i, (shape, obj, g) in enumerate(zip(self.obstacles, self._obstacle_objs, self._obstacle_geoms)):
-            what = f"obstacle {shape.name or i!r}"
-            t, R = np.asarray(obj.getTranslation(), float), np.asarray(obj.getRotation(), float)
-            if not (np.all(np.isfinite(t)) and np.all(np.isfinite(R))) or not np.allclose(t, shape.origin[:3, 3]) or not np.allclose(R, shape.origin[:3, :3]):
-                raise ObstacleError(f"{what}: FCL holds a different or non-finite transform")
-            dims = [np.atleast_1d(np.asarray(getattr(g, a), float)) for a in ("side", "radius", "lz") if hasattr(g, a)]
-            if dims and not np.all(np.isfinite(np.concatenate(dims))):
-                raise ObstacleError(f"{what}: FCL holds non-finite geometry")
-            if shape.kind != "mesh":
-                probe.setTransform(fcl.Transform(shape.origin[:3, :3], shape.origin[:3, 3]))
-                if not fcl.collide(probe, obj, req, fcl.CollisionResult()):
-                    raise ObstacleError(f"{what}: FCL does not find it at its own centre")
 
     @property
     def n_bodies(self) -> int:
@@ -196,85 +195,78 @@ class CollisionWorld:
     def shape_body(self) -> Array:
         return self._shape_body
 
+    @property
+    def self_pairs(self) -> list[tuple[str, str]]:
+        """The checked self-collision pairs, as (link, link), one per shape pair."""
+        names = [bs.link for bs in self.shapes + self.base_shapes]
+        return [(names[a], names[b]) for a, b in self._self_pairs]
+
     # -------------------------------------------------------------------- posing
     def shape_poses(self, Q: Array) -> Array:
         """World poses of every moving shape: (n_shapes, 4, 4) for q, (M, n_shapes, 4, 4) for Q."""
         Tb = self.robot.body_transforms(Q)
         return Tb[..., self._shape_body, :, :] @ self._offsets
 
-    def _pose_one(self, s: int, T: Array) -> None:
-        self._objs[s].setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
-
-    def lower_bounds(self, shape_poses: Array) -> Array:
-        """(n_shapes, n_obstacles) lower bounds on each shape-obstacle distance.
-
-        Each shape is covered by spheres (c_i, ρ_i) (``_cover_spheres``), and
-        dist(shape, obstacle) >= min_i dist(c_i, OBB(obstacle)) − ρ_i, with OBB the
-        obstacle's oriented bounding box.
-        """
-        Ts = shape_poses[..., self._sphere_shape, :, :]
-        c = (Ts[..., :3, :3] @ self._sphere_centre[:, :, None])[..., 0] + Ts[..., :3, 3]
-        rel = c[..., :, None, :] - self._ob_t
-        local = (rel[..., None, :] @ self._ob_R)[..., 0, :]
-        excess = np.maximum(np.abs(local) - self._ob_h, 0.0)
-        per_sphere = np.sqrt((excess * excess).sum(axis=-1)) - self._rho[:, None]
-        return np.minimum.reduceat(per_sphere, self._sphere_start, axis=-2)
+    def segments(self, q: Array) -> tuple[Array, Array]:
+        """World segment ends (P0, P1), each (n_shapes + n_base, 3), of every swept sphere at q
+        (the forward kinematics of ``Robot.body_transforms``, compiled)."""
+        r = self.robot
+        q = np.ascontiguousarray(q, dtype=float)
+        if r._simple:
+            return _segments(q, r._O, r._OK, r._OK2, self._shape_body, self._ends)
+        # prismatic, mimic or branching bodies: the general forward kinematics
+        n = len(self._shape_body)
+        M = r.body_transforms(q)[self._shape_body]
+        P0, P1 = self._ends[:, 0].copy(), self._ends[:, 1].copy()
+        P0[:n] = np.einsum("nij,nj->ni", M[:, :3, :3], self._ends[:n, 0]) + M[:, :3, 3]
+        P1[:n] = np.einsum("nij,nj->ni", M[:, :3, :3], self._ends[:n, 1]) + M[:, :3, 3]
+        return P0, P1
 
     # ------------------------------------------------------------------- queries
-    def body_distances(self, q: Array) -> Array:
-        """Per moving body, its smallest signed distance to any obstacle (inf for bodies
-        without shapes, or with no obstacles): exactly the minimum of FCL's pair distances,
-        with pairs whose lower bound cannot beat the body's best left out. A penetrating
-        body gets a negative value, not necessarily its deepest penetration. With
-        self-collision on, each self pair's distance counts for both bodies."""
-        out = np.full(self.n_bodies, np.inf)
-        poses = self.shape_poses(q)
-        n_ob = len(self._obstacle_objs)
-        if n_ob:
-            lbs = self.lower_bounds(poses).ravel()
-            body = self._shape_body
-            posed = [False] * len(self._objs)
-            worst = np.inf
-            for idx in np.argsort(lbs).tolist():
-                bound = lbs[idx]
-                if bound >= worst:
-                    break
-                s, o = divmod(idx, n_ob)
-                b = body[s]
-                if bound >= out[b]:
-                    continue
-                if not posed[s]:
-                    self._pose_one(s, poses[s])
-                    posed[s] = True
-                d = self._pair_distance(s, o, poses[s])
-                if d < out[b]:
-                    out[b] = d
-                    worst = out[self._bodies_with_shapes].max()
-        if self._self_pairs:
-            for s in range(len(self._objs)):
-                self._pose_one(s, poses[s])
-            nb = len(self._objs)
-            cores = [_core(bs.shape, poses[i]) for i, bs in enumerate(self.shapes)] + self._base_cores
-            for a, b in self._self_pairs:
-                dist = _round_distance(cores[a], cores[b])
-                out[self._shape_body[a]] = min(out[self._shape_body[a]], dist)
-                if b < nb:
-                    out[self._shape_body[b]] = min(out[self._shape_body[b]], dist)
-        return out
+    def pair_distances(self, q: Array) -> Array:
+        """(n_shapes, n_obstacles) signed distance of every robot shape to every obstacle."""
+        P0, P1 = self.segments(q)
+        n = len(self.shapes)
+        return kernels.pair_matrix(P0[:n], P1[:n], self._rad[:n], self._kind, self._oR, self._ot, self._opar, self._orad)
 
-    def _pair_distance(self, s: int, o: int, pose: Array) -> float:
-        """Signed distance of moving shape s (posed by ``pose``, already set in FCL) to obstacle o."""
-        kind = self._ob_kind[o]
-        if kind in _ROUND:
-            return _round_distance(_core(self.shapes[s].shape, pose), self._ob_core[o])
-        if kind == "cylinder" and fcl.collide(self._objs[s], self._obstacle_objs[o], self._creq, fcl.CollisionResult()):
-            a, b, r = _core(self.shapes[s].shape, pose)
-            ob = self.obstacles[o]
-            Ti = self._ob_inv[o]
-            P = _segment_probe_points(a, b, ob.origin[:3, 3], ob.origin[:3, 2])
-            local = P @ Ti[:3, :3].T + Ti[:3, 3]
-            return min(float(np.min(_cylinder_signed_distance(local, ob.size[0], ob.size[1] / 2.0))) - r, 0.0)
-        return fcl.distance(self._objs[s], self._obstacle_objs[o], self._dreq, fcl.DistanceResult())
+    def self_pair_distances(self, q: Array) -> Array:
+        """Signed distance of every checked self pair (``self_pairs`` order)."""
+        P0, P1 = self.segments(q)
+        return kernels.segment_segment(P0[self._pa], P1[self._pa], P0[self._pb], P1[self._pb]) - self._rad[self._pa] - self._rad[self._pb]
+
+    def body_distances(self, q: Array, exhaustive: bool = False) -> Array:
+        """Per moving body, its smallest signed distance to any obstacle and (with
+        self-collision) to the bodies before it in the chain and the base; inf for bodies
+        without shapes or with nothing to meet. Pairs whose cheap lower bound cannot beat
+        the body's best are skipped unless ``exhaustive``; the minimum is the same."""
+        q = np.asarray(q, dtype=float)
+        P0, P1 = self.segments(q)
+        n = len(self.shapes)
+        return kernels.body_minima(
+            P0, P1, self._rad, self._shape_body, self.n_bodies,
+            self._kind, self._oR, self._ot, self._opar, self._orad,
+            self._pa, self._pb, self._pbody, not exhaustive,
+        ) if n else np.full(self.n_bodies, np.inf)
+
+    def distance_channels(self, q: Array) -> tuple[Array, Array]:
+        """(per body: obstacles and the base, (n_bodies,); per moving body pair in
+        ``body_pairs``: their smallest distance, (P,)). ``body_distances`` is the first with
+        each pair folded into its later body; DCC keeps pairs apart, to bound their motion by
+        the joints between the two bodies only."""
+        q = np.asarray(q, dtype=float)
+        P0, P1 = self.segments(q)
+        b = self._base_sel
+        per_body = kernels.body_minima(
+            P0, P1, self._rad, self._shape_body, self.n_bodies,
+            self._kind, self._oR, self._ot, self._opar, self._orad,
+            self._pa[b], self._pb[b], self._pbody[b], True,
+        )
+        if not self.body_pairs:
+            return per_body, np.zeros(0)
+        m = self._moving_sel
+        pa, pb = self._pa[m], self._pb[m]
+        d = kernels.segment_segment(P0[pa], P1[pa], P0[pb], P1[pb]) - self._rad[pa] - self._rad[pb]
+        return per_body, np.minimum.reduceat(d, self._group_start)
 
     def distance(self, q: Array) -> float | Array:
         """Smallest robot-obstacle (and, if enabled, self) distance [m]; negative when overlapping.
@@ -287,135 +279,41 @@ class CollisionWorld:
         return float(self.body_distances(q).min())
 
     def collides(self, q: Array, exhaustive: bool = False) -> bool | Array:
-        """True where the robot touches an obstacle (or itself, if enabled). Q (M, dof) gives (M,).
-
-        Pairs whose lower bound is positive cannot touch and are skipped, unless
-        ``exhaustive``: then every robot-shape/obstacle pair goes to FCL's collision test.
-        """
+        """True where the robot touches an obstacle (or itself, if enabled): distance <= 0.
+        Q (M, dof) gives (M,)."""
         q = np.asarray(q, dtype=float)
         if q.ndim == 2:
-            poses_all = self.shape_poses(q)
-            if exhaustive or self._self_pairs or not len(self._obstacle_objs):
-                return np.array([self._collides_posed(p, exhaustive) for p in poses_all], dtype=bool)
-            lbs = self.lower_bounds(poses_all)
-            out = np.zeros(len(q), dtype=bool)
-            for i in np.nonzero((lbs <= 0.0).any(axis=(1, 2)))[0]:
-                out[i] = self._collides_posed(poses_all[i], False, lbs[i])
-            return out
-        return self._collides_posed(self.shape_poses(q), exhaustive)
-
-    def _collides_posed(self, poses: Array, exhaustive: bool, lb: Array | None = None) -> bool:
-        n_ob = len(self._obstacle_objs)
-        if n_ob:
-            if exhaustive:
-                pairs = [(s, o) for s in range(len(self._objs)) for o in range(n_ob)]
-            else:
-                pairs = np.argwhere((self.lower_bounds(poses) if lb is None else lb) <= 0.0).tolist()
-            posed = set()
-            for s, o in pairs:
-                if s not in posed:
-                    self._pose_one(s, poses[s])
-                    posed.add(s)
-                if fcl.collide(self._objs[s], self._obstacle_objs[o], self._creq, fcl.CollisionResult()):
-                    return True
-        if self._self_pairs:
-            for s in range(len(self._objs)):
-                self._pose_one(s, poses[s])
-            objs = self._objs + self._base_objs
-            for a, b in self._self_pairs:
-                if fcl.collide(objs[a], objs[b], self._creq, fcl.CollisionResult()):
-                    return True
-        return False
+            return np.array([bool(self.body_distances(x, exhaustive).min() <= 0.0) for x in q], dtype=bool)
+        return bool(self.body_distances(q, exhaustive).min() <= 0.0)
 
 
-def _fcl_tf(T: Array) -> fcl.Transform:
-    return fcl.Transform(T[:3, :3], T[:3, 3])
-
-
-def _core(shape: Shape, pose: Array) -> tuple[Array, Array, float]:
-    """(a, b, r): a sphere or capsule as the segment a-b (a = b for a sphere) swept by radius r."""
-    c, z = pose[:3, 3], pose[:3, 2]
-    if shape.kind == "sphere":
-        return c, c, float(shape.size[0])
-    half = 0.5 * float(shape.size[1])
-    return c - half * z, c + half * z, float(shape.size[0])
-
-
-def _round_distance(p: tuple[Array, Array, float], q: tuple[Array, Array, float]) -> float:
-    """Exact signed distance between two spheres/capsules: dist(cores) − r₁ − r₂."""
-    return _segment_distance(p[0], p[1], q[0], q[1]) - p[2] - q[2]
-
-
-def _segment_distance(p1: Array, q1: Array, p2: Array, q2: Array) -> float:
-    """Distance between segments p1-q1 and p2-q2 (points allowed), Ericson's closest-point method."""
-    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
-    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
-    eps = 1e-18
-    if a <= eps and e <= eps:
-        return float(np.linalg.norm(r))
-    if a <= eps:
-        s, t = 0.0, min(max(f / e, 0.0), 1.0)
-    else:
-        c = float(d1 @ r)
-        if e <= eps:
-            s, t = min(max(-c / a, 0.0), 1.0), 0.0
+@numba.njit(cache=True, nogil=True)
+def _segments(q: Array, O: Array, OK: Array, OK2: Array, body: Array, ends: Array) -> tuple[Array, Array]:
+    """T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²); moving ends posed by
+    their body's frame, the base's (rows past ``len(body)``) as they are."""
+    dof = q.shape[0]
+    T = np.empty((dof, 4, 4))
+    A = np.eye(4)
+    L = np.empty((4, 4))
+    for k in range(dof):
+        s, c1 = np.sin(q[k]), 1.0 - np.cos(q[k])
+        for r in range(4):
+            for c in range(4):
+                L[r, c] = O[k, r, c] + s * OK[k, r, c] + c1 * OK2[k, r, c]
+        for r in range(4):
+            for c in range(4):
+                T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]
+        A = T[k]
+    n_all = ends.shape[0]
+    P0 = np.empty((n_all, 3))
+    P1 = np.empty((n_all, 3))
+    for i in range(n_all):
+        if i < body.shape[0]:
+            M = T[body[i]]
+            for r in range(3):
+                P0[i, r] = M[r, 0] * ends[i, 0, 0] + M[r, 1] * ends[i, 0, 1] + M[r, 2] * ends[i, 0, 2] + M[r, 3]
+                P1[i, r] = M[r, 0] * ends[i, 1, 0] + M[r, 1] * ends[i, 1, 1] + M[r, 2] * ends[i, 1, 2] + M[r, 3]
         else:
-            b = float(d1 @ d2)
-            den = a * e - b * b
-            s = min(max((b * f - c * e) / den, 0.0), 1.0) if den > eps * a * e else 0.0
-            t = (b * s + f) / e
-            if t < 0.0:
-                s, t = min(max(-c / a, 0.0), 1.0), 0.0
-            elif t > 1.0:
-                s, t = min(max((b - c) / a, 0.0), 1.0), 1.0
-    return float(np.linalg.norm((p1 + s * d1) - (p2 + t * d2)))
-
-
-def _segment_probe_points(a: Array, b: Array, centre: Array, axis: Array) -> Array:
-    """Points of segment a-b where a cylinder (centre, unit axis) is likely entered most deeply:
-    both ends, the middle, and the point closest to the cylinder's axis line."""
-    d = b - a
-    w = a - centre
-    dd, da, wa = float(d @ d), float(d @ axis), float(w @ axis)
-    den = dd - da * da
-    s = 0.5 if den <= 1e-18 else min(max(-(float(d @ w) - da * wa) / den, 0.0), 1.0)
-    return np.array([a, b, 0.5 * (a + b), a + s * d])
-
-
-def _cylinder_signed_distance(P: Array, radius: float, half: float) -> Array:
-    """Signed distance of points P (n, 3), in the cylinder's frame (axis z), to the cylinder."""
-    dr = np.hypot(P[:, 0], P[:, 1]) - radius
-    dz = np.abs(P[:, 2]) - half
-    outside = np.hypot(np.maximum(dr, 0.0), np.maximum(dz, 0.0))
-    return np.where((dr <= 0.0) & (dz <= 0.0), np.maximum(dr, dz), outside)
-
-
-def _cover_spheres(shape: Shape, per_radius: float = 2.0) -> list[tuple[Array, float]]:
-    """Spheres (centre in the shape's own frame, radius) whose union covers a sphere or
-    capsule: m centres along its z axis, each of radius r + L / (2m)."""
-    r = shape.size[0]
-    if shape.kind == "sphere":
-        return [(np.zeros(3), r)]
-    length = shape.size[1]
-    m = max(1, int(np.ceil(length / (per_radius * r))))
-    zs = (np.arange(m) + 0.5) / m * length - length / 2.0
-    return [(np.array([0.0, 0.0, z]), r + length / (2.0 * m)) for z in zs]
-
-
-def _obstacle_obb(shape: Shape) -> tuple[Array, Array, Array]:
-    """(R, t, half extents) of an oriented box that contains the obstacle."""
-    if shape.kind == "box":
-        h = np.asarray(shape.size, dtype=float) / 2.0
-    elif shape.kind == "sphere":
-        h = np.full(3, shape.size[0])
-    elif shape.kind == "cylinder":
-        h = np.array([shape.size[0], shape.size[0], shape.size[1] / 2.0])
-    elif shape.kind == "capsule":
-        h = np.array([shape.size[0], shape.size[0], shape.size[1] / 2.0 + shape.size[0]])
-    else:
-        P = shape.local_support_points()
-        centre = (P.max(axis=0) + P.min(axis=0)) / 2.0
-        T = shape.origin.copy()
-        T[:3, 3] = T[:3, :3] @ centre + T[:3, 3]
-        return T[:3, :3], T[:3, 3], (P.max(axis=0) - P.min(axis=0)) / 2.0
-    return shape.origin[:3, :3], shape.origin[:3, 3], h
+            P0[i] = ends[i, 0]
+            P1[i] = ends[i, 1]
+    return P0, P1

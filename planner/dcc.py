@@ -22,11 +22,20 @@ and d = min_k d_k: that one implies it (Σ_j R[j, k]·|Δq_j| <= Σ_j r_j·|Δq_
 d <= d_k), not the other way round, so it certifies every segment the paper's does and
 more. It is sound on its own: each body's bound and distances alone keep that body clear,
 and a collision is always some body's (docs/certificate.md).
+
+Self-collision: a pair of moving bodies a < b is its own channel. Body b's pose relative to
+body a depends on joints a+1..b only, and a point of b moves relative to a by at most
+Σ_{j>a} R[j, b]·|Δq_j|, so the channel's column of ``Rx`` is R[:, b] without rows 0..a
+(the joints that move both bodies rigidly cannot bring them closer). Pairs with the fixed
+base are obstacles of the moving body. ``eta`` and ``R`` stay per body for callers: there a
+pair counts for its later body, which is sound too (Σ_{j<=b} R[j, b]·|Δq_j| is larger).
 """
 
 from __future__ import annotations
 
+import hashlib
 import heapq
+import json
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -34,6 +43,9 @@ import numpy as np
 from planner.bounds import motion_bounds, paper_radii
 from planner.collision import CollisionWorld
 from planner.transforms import Array
+
+
+DCC_VERSION = 2  # bump when what a certificate means changes (2: exact distances, self pairs for the later body)
 
 
 @dataclass
@@ -71,18 +83,64 @@ class Dcc:
         self.R = motion_bounds(self.robot, world.shapes)
         self.r = paper_radii(self.R)
         self._needs_limits = bool(self.robot.prismatic.any())  # R then holds within the joint limits only
+        # the constraint channels check() and box_at() certify: one per body (obstacles and
+        # the base), then one per pair of moving bodies a < b, whose distance depends on
+        # joints a+1..b only: its motion bound is column b of R without rows 0..a
+        pairs = list(getattr(world, "body_pairs", []))
+        Rp = np.zeros((self.robot.dof, len(pairs)))
+        for i, (a, b) in enumerate(pairs):
+            Rp[a + 1 :, i] = self.R[a + 1 :, b]
+        self.Rx = np.hstack([self.R, Rp])
+        self._pair_body = np.array([b for _, b in pairs], dtype=int)
         self.queries = 0
         self._cache: dict[bytes, Array] = {}
         self.cache_limit = 200_000
 
+    def certificate_version(self) -> str:
+        """SHA-256 of everything a certificate rests on: the motion bounds R, the distance
+        tolerance ε, the margin δ, the robot's collision shapes (moving and base, as the
+        world models them), the self pairs checked, and ``DCC_VERSION``. Roadmaps store it;
+        a stored box is only as good as the bounds and distances it was certified with."""
+        w = self.world
+        shapes = [
+            [bs.body, bs.link, bs.shape.kind, [float(x) for x in bs.shape.size], np.round(bs.shape.origin, 12).tolist()]
+            for bs in w.shapes + w.base_shapes
+        ]
+        payload = {
+            "dcc_version": DCC_VERSION,
+            "R": np.round(self.Rx, 12).tolist(),
+            "epsilon": w.distance_tolerance,
+            "delta": self.margin,
+            "shapes": shapes,
+            "self_pairs": sorted(sorted(p) for p in w.self_pairs),
+        }
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:
-        """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is FCL's
-        distance tolerance (``CollisionWorld.distance_tolerance``)."""
+        """η_k(q) = d_k(q) − δ − ε for every body (cached by configuration); ε is what a
+        distance may exceed the truth by (``CollisionWorld.distance_tolerance``). d_k counts
+        self pairs for the later body (``CollisionWorld.body_distances``), which
+        Σ_j R[j, k]·|Δq_j| also bounds."""
         key = np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:
-            e = self.world.body_distances(q) - self.margin - self.world.distance_tolerance
+            x = self.eta_channels(q)
+            n = self.robot.dof
+            e = x[:n].copy()
+            np.minimum.at(e, self._pair_body, x[n:])
+            if len(self._cache) >= self.cache_limit:
+                self._cache.clear()
+            self._cache[key] = e
+        return e
+
+    def eta_channels(self, q: Array) -> Array:
+        """η per channel (bodies, then body pairs; columns of ``Rx``), cached."""
+        key = b"x" + np.ascontiguousarray(q, dtype=float).tobytes()
+        e = self._cache.get(key)
+        if e is None:
+            per_body, pairs = self.world.distance_channels(q) if hasattr(self.world, "distance_channels") else (self.world.body_distances(q), np.zeros(0))
+            e = np.concatenate([per_body, pairs]) - self.margin - self.world.distance_tolerance
             self.queries += 1
             if len(self._cache) >= self.cache_limit:
                 self._cache.clear()
@@ -94,15 +152,20 @@ class Dcc:
         self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin - self.world.distance_tolerance
 
     def seed_eta(self, q: Array, eta: Array) -> None:
-        """Seed the cache with η(q) as ``eta`` returned it (in another process, say): bit for bit
-        the value a query here would give, so certificates do not depend on where it came from."""
+        """Seed the cache with η(q) per channel as ``eta_channels`` returned it (in another
+        process, say): bit for bit the value a query here would give, so certificates do not
+        depend on where it came from."""
         if len(self._cache) >= self.cache_limit:
             self._cache.clear()
-        self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(eta, dtype=float)
+        self._cache[b"x" + np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(eta, dtype=float)
 
     def motion(self, dq: Array) -> Array:
         """ℓ_k bound per body for a joint displacement dq."""
         return np.abs(dq) @ self.R
+
+    def motion_channels(self, dq: Array) -> Array:
+        """The motion bound per channel (``Rx``): bodies, then each body pair's relative motion."""
+        return np.abs(dq) @ self.Rx
 
     # ------------------------------------------------------------------ checks
     def check(self, qa: Array, qb: Array, prefix: bool = False) -> DccResult:
@@ -118,12 +181,12 @@ class Dcc:
         dq = qb - qa
         if self._needs_limits and not (self.robot.within_limits(qa, 1e-12) and self.robot.within_limits(qb, 1e-12)):
             return self._result(False, [], q0, "limits", 0.0, 0.0)
-        ea, eb = self.eta(qa), self.eta(qb)
+        ea, eb = self.eta_channels(qa), self.eta_channels(qb)
         if np.any(ea <= 0):
             return self._result(False, [], q0, "endpoint", 0.0, 0.0)
         if not prefix and np.any(eb <= 0):
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
-        lam = self.motion(dq)
+        lam = self.motion_channels(dq)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
         heap: list = []
         counter = 0
@@ -147,7 +210,7 @@ class Dcc:
             if np.max(lk) < self.min_motion:
                 return self._fail(qa, dq, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
             tm = (t0 + t1) / 2.0
-            em = self.eta(qa + tm * dq)
+            em = self.eta_channels(qa + tm * dq)
             if np.any(em <= 0):
                 return self._fail(qa, dq, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
             half = lk / 2.0
@@ -156,9 +219,10 @@ class Dcc:
         return self._finish(qa, dq, done, q0)
 
     def box_at(self, q: Array) -> tuple[Array, Array] | None:
-        """The box around q from its clearance alone: Σ_j R[j, k]·e_j <= η_k(q), e_j ∝ 1 / r_j."""
+        """The box around q from its clearance alone: Σ_j Rx[j, c]·e_j <= η_c(q) for every
+        channel c, e_j ∝ 1 / r_j."""
         q = np.asarray(q, dtype=float)
-        e = self.eta(q)
+        e = self.eta_channels(q)
         if np.any(e <= 0):
             return None
         grow = self._grow(2.0 * e)
@@ -230,14 +294,14 @@ class Dcc:
 
     # ----------------------------------------------------------------- helpers
     def _grow(self, slack: Array) -> Array:
-        """e_j = c / r_j with the largest c such that 2·Σ_j R[j, k]·e_j <= slack_k for every body."""
+        """e_j = c / r_j with the largest c such that 2·Σ_j Rx[j, c]·e_j <= slack_c for every channel."""
         return self._grow_many(np.asarray(slack, dtype=float)[None, :])[0]
 
     def _grow_many(self, slack: Array) -> Array:
-        """``_grow`` of every row of ``slack`` (P, bodies) at once: (P, dof)."""
+        """``_grow`` of every row of ``slack`` (P, channels) at once: (P, dof)."""
         if not hasattr(self, "_grow_w"):
             self._grow_w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
-            self._grow_load = 2.0 * (self._grow_w @ self.R)
+            self._grow_load = 2.0 * (self._grow_w @ self.Rx)
         w, load = self._grow_w, self._grow_load
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(load > 0, slack / load, np.inf)

@@ -1,12 +1,15 @@
-"""The offline roadmap: an OMPL PRM over the joint limits, FCL state validity, DCC edges,
+"""The offline roadmap: an OMPL PRM over the joint limits, clearance as state validity, DCC edges,
 and the certified boxes of every edge, stored in one file.
 
 File format: an uncompressed ``.npz`` (so it loads in milliseconds) with the arrays
 ``milestones`` (V, dof), ``clearance`` (V, dof) per-body obstacle distances, ``edges``
 (E, 2), ``boxes_lo``/``boxes_hi`` (B, dof), ``box_edge`` (B,), and ``meta``: UTF-8 JSON
-with the format version, the code version, the cell's name and hashes, the build
-parameters, counts and timings, and a SHA-256 over the arrays. ``Roadmap.load`` checks all
-of it and raises ``RoadmapError`` naming the file and the problem.
+with the format version, the code version, the cell's name and hashes, the certificate
+version (``Dcc.certificate_version``: motion bounds, ε, δ, collision shapes, self pairs,
+DCC version), the build parameters, counts and timings, and a SHA-256 over the arrays.
+``Roadmap.load`` checks all of it (the certificate version against the cell when one is
+given, the DCC version always) and raises ``RoadmapError`` naming the file, the problem
+and, for a stale certificate, the command that rebuilds it.
 
 Before any member is decompressed or allocated, ``Roadmap.load`` reads the zip directory and
 each member's ``.npy`` header (a few hundred bytes): members must be stored uncompressed (so
@@ -31,7 +34,7 @@ import numpy as np
 
 from planner.cell import Cell
 from planner.collision import CollisionWorld
-from planner.dcc import Dcc
+from planner.dcc import DCC_VERSION, Dcc
 from planner.transforms import Array
 
 FORMAT = "servoplan-roadmap"
@@ -44,6 +47,16 @@ MAX_DOF = 32
 
 class RoadmapError(ValueError):
     """A roadmap file that cannot be used, with the file and the reason."""
+
+
+def certificate_version(cell: Cell, world: CollisionWorld | None = None) -> str:
+    """The certificate version a roadmap of ``cell`` built by this code carries
+    (``Dcc.certificate_version``)."""
+    return Dcc(world or CollisionWorld.from_cell(cell)).certificate_version()
+
+
+def _rebuild(path: Path | str, cell: str | None) -> str:
+    return f"rebuild it: servoplan roadmap build {cell or '<cell>'} --out {Path(str(path)).name}"
 
 
 def code_version() -> str:
@@ -131,6 +144,11 @@ class Roadmap:
             raise RoadmapError(f"{path}: roadmap format version {meta.get('format_version')}, this code reads {FORMAT_VERSION}; rebuild it")
         if meta.get("checksum") != _checksum(arrays):
             raise RoadmapError(f"{path}: checksum mismatch: the file is corrupt")
+        if meta.get("dcc_version") != DCC_VERSION:
+            raise RoadmapError(
+                f"{path}: its boxes were certified by DCC version {meta.get('dcc_version', 'unknown')}, this code is version "
+                f"{DCC_VERSION} (distances or bounds changed); {_rebuild(path, meta.get('cell'))}"
+            )
         rm = cls(**arrays, meta=meta)
         rm._validate(path)
         if cell is not None:
@@ -161,8 +179,9 @@ class Roadmap:
         if problems:
             raise RoadmapError(f"{path}: inconsistent roadmap: {'; '.join(problems)}")
 
-    def check_cell(self, cell: Cell, path: Path | str = "<roadmap>") -> None:
-        """Raise RoadmapError unless this roadmap was built for ``cell``'s robot and scene."""
+    def check_cell(self, cell: Cell, path: Path | str = "<roadmap>", world: CollisionWorld | None = None) -> None:
+        """Raise RoadmapError unless this roadmap was built for ``cell``'s robot and scene,
+        with the certificate version this code gives the cell (``world``: the cell's, if built)."""
         if self.meta.get("robot_hash") != cell.robot_hash():
             raise RoadmapError(
                 f"{path}: built for another robot or other joint limits (cell {self.meta.get('cell')!r}), not for cell {cell.name!r}"
@@ -170,6 +189,13 @@ class Roadmap:
         if self.meta.get("cell_hash") != cell.content_hash():
             raise RoadmapError(
                 f"{path}: built for another scene (cell {self.meta.get('cell')!r}); the obstacles or safety margin of {cell.name!r} differ"
+            )
+        want = certificate_version(cell, world)
+        if self.meta.get("certificate_version") != want:
+            raise RoadmapError(
+                f"{path}: certificate version {str(self.meta.get('certificate_version', 'none'))[:12]} does not match this code's "
+                f"{want[:12]} for cell {cell.name!r} (motion bounds, distance tolerance, margin, collision shapes or "
+                f"self-collision pairs changed); {_rebuild(path, cell.name)}"
             )
 
     def summary(self) -> dict[str, Any]:
@@ -179,6 +205,7 @@ class Roadmap:
             "cell": m.get("cell"),
             "cell_hash": str(m.get("cell_hash", ""))[:12],
             "code_version": m.get("code_version"),
+            "certificate_version": str(m.get("certificate_version", ""))[:12],
             "dof": self.dof,
             "milestones": int(len(self.milestones)),
             "edges": int(len(self.edges)),
@@ -307,12 +334,13 @@ class _LocalDcc:
 
 
 class ClearanceBatch(_LocalDcc):
-    """Pure: configurations (B, dof) -> η (B, bodies), the per-body clearance beyond the margin
-    (``Dcc.eta``); a configuration is a valid milestone when every η > 0."""
+    """Pure: configurations (B, dof) -> η (B, channels), the clearance beyond the margin per
+    DCC channel (``Dcc.eta_channels``: bodies, then self-collision body pairs); a
+    configuration is a valid milestone when every η > 0."""
 
     def __call__(self, qs: Array) -> Array:
         dcc = self.dcc()
-        return np.array([dcc.eta(q) for q in np.asarray(qs, dtype=float)]).reshape(len(qs), -1)
+        return np.array([dcc.eta_channels(q) for q in np.asarray(qs, dtype=float)]).reshape(len(qs), -1)
 
 
 class EdgeCertifier(_LocalDcc):
@@ -634,6 +662,8 @@ def build_roadmap_ompl(
         "upper": robot.upper.tolist(),
         "margin": dcc.margin,
         "code_version": code_version(),
+        "dcc_version": DCC_VERSION,
+        "certificate_version": dcc.certificate_version(),
         "ompl_planner": "PRM",
         "milestones_requested": int(milestones),
         "seed": int(seed),

@@ -36,6 +36,7 @@ class LoadedRoadmap:
             "boxes": int(len(rm.boxes_lo)),
             "created": m.get("created"),
             "code_version": m.get("code_version"),
+            "certificate_version": m.get("certificate_version"),
         }
 
 

@@ -199,13 +199,14 @@ class SessionManager:
             raise self._too_many()
         cell, cell_ref = self._resolve_cell(body.cell)
         loaded = None
+        task = ServoTask.from_cell(cell)
         if body.roadmap is not None:
             loaded = self.roadmaps.get(body.roadmap)
             if loaded is None:
                 known = ", ".join(self.roadmaps.items) or "none"
                 raise validation(f"roadmap: {body.roadmap!r} is not loaded (loaded: {known}; GET /v1/roadmaps)")
             try:
-                loaded.roadmap.check_cell(cell, loaded.id)
+                loaded.roadmap.check_cell(cell, loaded.id, task.world)
             except RoadmapError as exc:
                 raise RoadmapMismatch(f"roadmap {loaded.id!r} does not match cell {cell.name!r}: {exc}") from None
         if body.execution is not None:

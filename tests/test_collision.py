@@ -131,21 +131,99 @@ def test_batched_queries_match(experiment_world: CollisionWorld, rng: np.random.
 
 
 def test_self_collision_option(experiment_cell, rng: np.random.Generator) -> None:
-    free = CollisionWorld.from_cell(experiment_cell)
+    """Self-collision only ever lowers distances; ignored pairs drop out; a pair counts for
+    the body farther down the chain (planner/collision.py says why that is sound)."""
+    free = CollisionWorld(Robot.from_cell(experiment_cell), _obstacles(experiment_cell))
     selfw = CollisionWorld(free.robot, free.obstacles, self_collision=True)
-    hits = [selfw.collides(x) for x in rng.uniform(free.robot.lower, free.robot.upper, size=(300, 6))]
-    assert any(hits)
     for x in rng.uniform(free.robot.lower, free.robot.upper, size=(50, 6)):
         assert selfw.distance(x) <= free.distance(x) + 1e-12
+        # the first body is before every other in the chain (the base is adjacent to it)
+        assert selfw.body_distances(x)[0] == free.body_distances(x)[0]
     ignored = CollisionWorld(free.robot, free.obstacles, self_collision=True, ignore_pairs=[["link2", "gripper"]])
-    assert len(ignored._self_pairs) < len(selfw._self_pairs)
+    assert len(ignored.self_pairs) < len(selfw.self_pairs) and ("link2", "gripper") not in ignored.self_pairs
+
+
+def _obstacles(cell) -> list[Shape]:
+    return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
+
+
+@pytest.mark.parametrize("cell_name", ["paper-experiment", "paper-simulation"])
+def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
+    """The bundled cells check self-collision, their start is clear of it by more than the
+    margin, and 400 random configurations are not all colliding (with every non-adjacent
+    pair checked, all 400 were)."""
+    from planner.cell import load_cell
+
+    cell = load_cell(cell_name)
+    world = CollisionWorld.from_cell(cell)
+    assert world.self_collision and world.self_pairs
+    assert world.self_pair_distances(cell.q0).min() > cell.collision.margin
+    Q = rng.uniform(world.robot.lower, world.robot.upper, size=(400, world.robot.dof))
+    hits = world.collides(Q)
+    assert 0 < hits.sum() < 0.2 * len(Q)
+    everything = CollisionWorld(world.robot, world.obstacles, self_collision=True)
+    assert everything.collides(Q).all()
+
+
+def test_a_folded_arm_truly_self_collides(simulation_cell) -> None:
+    """Shoulder back, elbow and wrist folded: the gripper is pushed into the base column.
+    Checked on the URDF's own shapes (the gripper's box inside the base cylinder), not only
+    on their bounding capsules."""
+    world = CollisionWorld.from_cell(simulation_cell)  # no obstacles: only self-collision
+    q = np.radians([0.0, -90.0, -110.0, 0.0, -70.0, 0.0])
+    assert world.robot.within_limits(q)
+    assert world.collides(q) and world.distance(q) < -0.05
+    d = dict(zip(world.self_pairs, world.self_pair_distances(q)))
+    assert min(v for k, v in d.items() if set(k) == {"gripper", "base_link"}) < -0.05
+    robot = world.robot
+    base = next(bs.shape for bs in robot.shapes if bs.link == "base_link")
+    grip = next(bs for bs in robot.shapes if bs.link == "gripper" and bs.shape.kind == "box")
+    T = robot.body_transforms(q)[grip.body]
+    rng = np.random.default_rng(0)
+    pts = grip.shape.sample_surface(rng, 20000) @ T[:3, :3].T + T[:3, 3]
+    local = (pts - base.origin[:3, 3]) @ base.origin[:3, :3]
+    inside = (np.hypot(local[:, 0], local[:, 1]) < base.size[0]) & (np.abs(local[:, 2]) < base.size[1] / 2)
+    assert inside.mean() > 0.05
+    assert not CollisionWorld(robot, [], self_collision=False).collides(q)
+
+
+def test_allowed_collision_file_is_current_and_regenerates(tmp_path: Path) -> None:
+    """The bundled robot's file matches its URDF, the CLI regenerates it identically, and a
+    file made for another URDF is refused with a message that says how to regenerate."""
+    import shutil
+    import subprocess
+    import sys
+
+    from planner import acm
+
+    urdf = Path(acm.__file__).parent / "robots" / "crs_a465.urdf"
+    bundled = acm.load(acm.acm_path(urdf), urdf)
+    disabled = {frozenset(p) for p in bundled.disabled}
+    assert frozenset(("base_link", "link2")) in disabled and frozenset(("gripper", "link4")) in disabled
+    assert not any(p.reason == "always" and p.collided == 0 and p.within < acm.ALWAYS for p in bundled.pairs)
+    out = tmp_path / "a465.acm.toml"
+    exe = Path(sys.executable).parent / "servoplan"
+    cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "clients.cli"]
+    run = subprocess.run([*cmd, "robot", "acm", str(urdf), "--samples", str(bundled.samples), "--seed", str(bundled.seed), "-o", str(out)], capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert {frozenset(p) for p in acm.load(out, urdf).disabled} == disabled
+    other = tmp_path / "crs_a465.urdf"
+    shutil.copy(urdf, other)
+    other.write_text(other.read_text() + "<!-- changed -->\n")
+    shutil.copy(out, acm.acm_path(other))
+    with pytest.raises(acm.AcmError, match="regenerate it with `servoplan robot acm crs_a465.urdf`"):
+        acm.robot_ignore_pairs(other)
+    acm.acm_path(other).write_text("urdf_sha256 = 3\n")
+    with pytest.raises(acm.AcmError, match="crs_a465.acm.toml: missing field 'samples'"):
+        acm.robot_ignore_pairs(other)
 
 
 def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray, size: np.ndarray) -> float:
-    """Exact capsule-box distance: the segment-to-box distance is convex along the segment."""
+    """An achieved capsule-box distance (two actual points, so >= the truth; equal to it up
+    to scipy's tolerance, the segment-to-box distance being convex along the segment)."""
     from scipy.optimize import minimize_scalar
 
-    h = size / 2.0
+    h = np.asarray(size) / 2.0
 
     def seg(t: float) -> float:
         p = T[:3, 3] + t * T[:3, 2]
@@ -157,150 +235,102 @@ def _capsule_box_truth(T: np.ndarray, r: float, length: float, box_T: np.ndarray
     return min(res.fun, seg(-half), seg(half)) - r
 
 
-def test_fcl_capsule_box_is_accurate_robot_first(rng: np.random.Generator) -> None:
-    """The order the world calls FCL in is accurate to its distance tolerance; the other is not."""
-    import fcl
-    from scipy.spatial.transform import Rotation
-
-    from planner.collision import DISTANCE_TOLERANCE
-
-    req = fcl.DistanceRequest(enable_signed_distance=True)
-    worst_first, worst_second, tried = 0.0, 0.0, 0
-    for i in range(1500):
-        size = rng.uniform(0.02, 0.4, 3)
-        box_T = make_transform(Rotation.random(random_state=i).as_matrix() if i % 2 else np.eye(3), [0, 0, 0])
-        r, length = rng.uniform(0.01, 0.08), rng.uniform(0.0, 0.35)
-        T = make_transform(Rotation.random(random_state=5000 + i).as_matrix() if i % 3 else np.eye(3), rng.uniform(-0.4, 0.4, 3))
-        truth = _capsule_box_truth(T, r, length, box_T, size)
-        if truth <= 1e-3:
-            continue
-        cap = fcl.CollisionObject(fcl.Capsule(r, length), fcl.Transform(T[:3, :3], T[:3, 3]))
-        box = fcl.CollisionObject(fcl.Box(*size), fcl.Transform(box_T[:3, :3], box_T[:3, 3]))
-        worst_first = max(worst_first, fcl.distance(cap, box, req, fcl.DistanceResult()) - truth)
-        worst_second = max(worst_second, fcl.distance(box, cap, req, fcl.DistanceResult()) - truth)
-        tried += 1
-    print(f"capsule-box: {tried} pairs, worst over-estimate capsule-first {worst_first:.2e} m, box-first {worst_second:.2e} m")
-    assert tried > 1000 and worst_first <= DISTANCE_TOLERANCE
+def _achieved_body_distances(world: CollisionWorld, q: np.ndarray) -> np.ndarray:
+    """Per body, the smallest achieved capsule-box distance (independent of the kernels:
+    numpy forward kinematics, scipy along each capsule's axis)."""
+    out = np.full(world.n_bodies, np.inf)
+    poses = world.shape_poses(q)
+    for s, bs in enumerate(world.shapes):
+        length = bs.shape.size[1] if bs.shape.kind == "capsule" else 0.0
+        for ob in world.obstacles:
+            out[bs.body] = min(out[bs.body], _capsule_box_truth(poses[s], bs.shape.size[0], length, ob.origin, np.asarray(ob.size)))
+    return out
 
 
-def test_world_matches_exhaustive_fcl(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
-    """The pruned broad phase gives FCL's minimum over all pairs, and the same collisions."""
+def test_world_distances_never_exceed_the_truth(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    """Over random configurations of the paper's cell (distances 0 to ~0.9 m), every body's
+    distance is at most ε above an achieved capsule-box distance (so above the truth), and
+    pruning changes nothing. The old FCL-based world failed this by up to 9 mm."""
+    w = experiment_world
+    robot = w.robot
+    worst, seen = -np.inf, []
+    for q in rng.uniform(robot.lower, robot.upper, size=(250, robot.dof)):
+        got = w.body_distances(q)
+        np.testing.assert_array_equal(got, w.body_distances(q, exhaustive=True))
+        truth = _achieved_body_distances(w, q)
+        apart = truth > 0
+        assert np.all(got[~apart] <= 0)
+        worst = max(worst, float(np.max(got[apart] - truth[apart])))
+        seen.append(truth[apart].max())
+    assert worst <= 1e-6, worst  # the old FCL world: > 1e-5 here
+    assert max(seen) > 0.5
+
+
+def test_fcl_over_estimates_capsule_box_far_from_contact(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    """Why the world does not use FCL: on random configurations, FCL's capsule-box distance
+    (capsule first, as the old world called it) exceeds the achieved truth by millimetres
+    far from contact; the exact kernel does not, on the same pairs."""
     import fcl
 
     w = experiment_world
     req = fcl.DistanceRequest(enable_signed_distance=True)
-    robot = w.robot
-    for q in rng.uniform(robot.lower, robot.upper, size=(300, robot.dof)):
+    obs = [fcl.CollisionObject(fcl.Box(*o.size), fcl.Transform(o.origin[:3, :3], o.origin[:3, 3])) for o in w.obstacles]
+    caps = [fcl.CollisionObject(fcl.Capsule(bs.shape.size[0], bs.shape.size[1]), fcl.Transform()) for bs in w.shapes]
+    gaps = []  # (FCL - exact, q, shape, obstacle)
+    for q in rng.uniform(w.robot.lower, w.robot.upper, size=(1000, w.robot.dof)):
         poses = w.shape_poses(q)
-        full = np.full(robot.dof, np.inf)
-        for s, bs in enumerate(w.shapes):
-            w._pose_one(s, poses[s])
-            for ob in w._obstacle_objs:
-                full[bs.body] = min(full[bs.body], fcl.distance(w._objs[s], ob, req, fcl.DistanceResult()))
-        got = w.body_distances(q)
-        apart = full > 0
-        np.testing.assert_allclose(got[apart], full[apart], atol=1e-12)
-        assert np.all(got[~apart] <= 0)
-        assert w.collides(q) == w.collides(q, exhaustive=True) == bool((full <= 0).any())
-        lb = w.lower_bounds(poses)
-        for s in range(len(w.shapes)):
-            for o, ob in enumerate(w._obstacle_objs):
-                d = fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())
-                assert lb[s, o] <= max(d, 0.0) + 1e-9
+        exact = w.pair_distances(q)
+        for s in range(len(caps)):
+            caps[s].setTransform(fcl.Transform(poses[s][:3, :3], poses[s][:3, 3]))
+            for o in range(len(obs)):
+                if exact[s, o] > 0.1:
+                    gaps.append((fcl.distance(caps[s], obs[o], req, fcl.DistanceResult()) - exact[s, o], q, s, o))
+    gaps.sort(key=lambda g: -g[0])
+    worst_fcl = 0.0
+    for _, q, s, o in gaps[:20]:
+        bs, ob = w.shapes[s], w.obstacles[o]
+        T = w.shape_poses(q)[s]
+        truth = _capsule_box_truth(T, bs.shape.size[0], bs.shape.size[1], ob.origin, np.asarray(ob.size))
+        caps[s].setTransform(fcl.Transform(T[:3, :3], T[:3, 3]))
+        worst_fcl = max(worst_fcl, fcl.distance(caps[s], obs[o], req, fcl.DistanceResult()) - truth)
+        assert w.pair_distances(q)[s, o] <= truth + 1e-6
+    print(f"FCL over-estimate beyond 10 cm: {worst_fcl * 1e3:.2f} mm")
+    assert worst_fcl > 5e-4, "FCL fixed this; it could be a baseline again"  # the old world assumed <= 2e-4
 
 
-def _round_world(experiment_cell, rng: np.random.Generator) -> CollisionWorld:
-    """The paper robot among random spheres, capsules and cylinders (distances in closed form
-    or, for cylinders, FCL when apart) near its workspace."""
-    from scipy.spatial.transform import Rotation
+def test_world_other_obstacle_kinds(tmp_path: Path, rng: np.random.Generator) -> None:
+    """Cylinder, sphere and capsule obstacles against a capsule arm: never above an
+    achieved distance (dense points of both solids), and within 2 mm of it."""
+    from scipy.spatial import cKDTree
 
-    obstacles = []
-    for i in range(12):
-        kind = ("sphere", "capsule", "cylinder")[i % 3]
-        size = (rng.uniform(0.02, 0.2),) if kind == "sphere" else (rng.uniform(0.02, 0.15), rng.uniform(0.05, 0.5))
-        T = make_transform(Rotation.random(random_state=int(rng.integers(1 << 30))).as_matrix(), rng.uniform([-0.8, -0.8, 0.0], [0.8, 0.8, 1.2]))
-        obstacles.append(Shape(kind, size, T, f"{kind}_{i}"))
-    return CollisionWorld(Robot.from_cell(experiment_cell), obstacles)
-
-
-def _point_segment(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = b - a
-    t = np.clip(((P - a) @ d) / max(float(d @ d), 1e-300), 0.0, 1.0)
-    return np.linalg.norm(P - (a + t[:, None] * d), axis=1)
-
-
-def test_round_obstacles_match_an_independent_truth(experiment_cell, rng: np.random.Generator) -> None:
-    """Sphere and capsule obstacles are computed in closed form (FCL's penetration solver spins on
-    nested curved shapes). Independent truth: the robot shape's core segment sampled at 4001
-    points, each point's exact distance to the obstacle's core, minus both radii; the sampled
-    minimum is above the truth by at most half the spacing. Where FCL's collision test says a
-    pair touches, the distance is <= 0; where apart, FCL's own distance is at most 0.5 mm off."""
-    import fcl
-
-    from planner.collision import _core
-
-    w = _round_world(experiment_cell, rng)
-    req, creq = fcl.DistanceRequest(enable_signed_distance=True), fcl.CollisionRequest()
-    robot = w.robot
-    t = np.linspace(0.0, 1.0, 4001)[:, None]
-    n_apart = n_touch = 0
-    for q in rng.uniform(robot.lower, robot.upper, size=(60, robot.dof)):
-        poses = w.shape_poses(q)
-        for s, bs in enumerate(w.shapes):
-            w._pose_one(s, poses[s])
-            a, b, r = _core(bs.shape, poses[s])
-            P = a + t * (b - a)
-            for o, ob in enumerate(w._obstacle_objs):
-                got = w._pair_distance(s, o, poses[s])
-                touch = fcl.collide(w._objs[s], ob, creq, fcl.CollisionResult())
-                if touch:
-                    n_touch += 1
-                    assert got <= 1e-6, (bs.link, w.obstacles[o].name, got)
-                if w.obstacles[o].kind == "cylinder":
-                    continue
-                oa, ob_, orad = w._ob_core[o]
-                sampled = float(_point_segment(P, oa, ob_).min()) - r - orad
-                if sampled > 0:
-                    spacing = float(np.linalg.norm(b - a)) / 4000
-                    assert sampled - spacing / 2 - 1e-12 <= got <= sampled + 1e-12, (bs.link, w.obstacles[o].name, got, sampled)
-                if not touch:
-                    n_apart += 1
-                    assert abs(got - fcl.distance(w._objs[s], ob, req, fcl.DistanceResult())) < 5e-4
-    assert n_apart > 500 and n_touch > 5, (n_apart, n_touch)
+    robot = one_link(tmp_path, '<capsule radius="0.04" length="0.3"/>', x=0.3, rpy="0 1.5707963267948966 0")
+    obstacles = [
+        Shape("cylinder", (0.08, 0.25), make_transform(rot_z(0.3) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]]), [0.2, 0.45, 0.0])),
+        Shape("sphere", (0.06,), make_transform(np.eye(3), [-0.4, 0.1, 0.1])),
+        Shape("capsule", (0.03, 0.2), make_transform(rot_z(1.0), [0.0, -0.5, 0.05])),
+    ]
+    for ob in obstacles:
+        w = CollisionWorld(robot, [ob])
+        cap = w.shapes[0].shape
+        ob_pts = _solid_points(ob, rng, 40000)
+        for q in np.linspace(-3.0, 3.0, 13):
+            got = w.distance(np.array([q]))
+            T = w.shape_poses(np.array([q]))[0]
+            arm = _solid_points(Shape("capsule", cap.size, T), rng, 40000)
+            achieved = float(cKDTree(ob_pts).query(arm)[0].min())
+            assert got <= achieved + w.distance_tolerance
+            if got > 0:
+                assert achieved - got < 2e-3
+            else:  # overlapping solids: their surfaces meet, up to the samples' spacing
+                assert achieved < 5e-3
 
 
-def test_round_penetration_depth_is_exact_for_spheres(tmp_path: Path) -> None:
-    robot = one_link(tmp_path, '<sphere radius="0.1"/>', x=0.5)
-    for x, expected in ((0.5, -0.4), (0.6, -0.3), (1.0, 0.1), (0.5 + 0.35, -0.05)):
-        w = CollisionWorld(robot, [Shape("sphere", (0.3,), make_transform(None, [x, 0.0, 0.0]), "ball")])
-        assert w.distance(np.zeros(1)) == pytest.approx(expected, abs=1e-12)
+def _solid_points(shape: Shape, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Points of the solid (on its surface), in the world (the shape's own sampler)."""
+    return shape.sample_surface(rng, n)
 
 
-NESTED = """
-import numpy as np
-from planner.collision import CollisionWorld
-from planner.robot import Robot
-from planner.cell import load_cell
-from planner.shapes import Shape
-from planner.transforms import make_transform
-cell = load_cell("paper-experiment")
-robot = Robot.from_cell(cell)
-rng = np.random.default_rng(0)
-for kind, size in (("sphere", (1.0,)), ("capsule", (0.5, 0.5)), ("capsule", (10.0, 10.0)), ("cylinder", (1.07, 2.42)), ("cylinder", (10.0, 10.0)), ("sphere", (10.0,))):
-    w = CollisionWorld(robot, [Shape(kind, size, np.eye(4), "nest")])
-    for q in [cell.q0, np.zeros(robot.dof), *rng.uniform(robot.lower, robot.upper, (20, robot.dof))]:
-        assert w.distance(q) < 0 and w.collides(q)
-print("ok")
-"""
-
-
-def test_nested_curved_obstacles_do_not_spin() -> None:
-    """FCL's signed distance ran for seconds to forever for a robot capsule coaxial with a capsule
-    obstacle, or inside a sphere or cylinder centred on the base: the world answers (checked in
-    a subprocess with a generous timeout, so a regression fails instead of hanging the suite)."""
-    import os
-    import subprocess
-    import sys
-
-    out = subprocess.run([sys.executable, "-c", NESTED], capture_output=True, text=True, timeout=300, env={**os.environ})
-    assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
+def test_world_rejects_unknown_obstacle_kind(tmp_path: Path) -> None:
+    robot = one_link(tmp_path, '<sphere radius="0.1"/>')
+    with pytest.raises(ValueError, match="unsupported shape kind"):
+        CollisionWorld(robot, [Shape("mesh", (1.0, 1.0, 1.0), np.eye(4), "scan")])
