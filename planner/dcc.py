@@ -125,13 +125,20 @@ class Dcc:
         key = np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:
-            x = self.eta_channels(q)
-            n = self.robot.dof
-            e = x[:n].copy()
-            np.minimum.at(e, self._pair_body, x[n:])
+            e = self.fold(self.eta_channels(q))
             if len(self._cache) >= self.cache_limit:
                 self._cache.clear()
             self._cache[key] = e
+        return e
+
+    def fold(self, channels: Array) -> Array:
+        """Per-body values (..., bodies) from per-channel ones (..., channels): each body pair's
+        channel folded into its later body by the minimum."""
+        channels = np.asarray(channels, dtype=float)
+        n = channels.shape[-1] - len(self._pair_body)
+        e = channels[..., :n].copy()
+        for i, b in enumerate(self._pair_body):
+            e[..., b] = np.minimum(e[..., b], channels[..., n + i])
         return e
 
     def eta_channels(self, q: Array) -> Array:

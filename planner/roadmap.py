@@ -537,11 +537,13 @@ def build_roadmap(
     boxes_lo, boxes_hi = lo_all[take], hi_all[take]
     box_edge = np.repeat(np.arange(len(E), dtype=np.int64), n_sorted)
     V = Q[used] if len(used) else np.zeros((0, dof))
-    clearance = eta[used] + dcc.margin + world.distance_tolerance if len(used) else np.zeros((0, dof))
+    clearance = dcc.fold(eta[used]) + dcc.margin + world.distance_tolerance if len(used) else np.zeros((0, dof))
     timings["assembly"] = time.perf_counter() - t3
     build_s = time.perf_counter() - t0
     meta = {
         "cell": cell.name,
+        "dcc_version": DCC_VERSION,
+        "certificate_version": dcc.certificate_version(),
         "cell_hash": cell.content_hash(),
         "robot_hash": cell.robot_hash(),
         "robot": robot.name,
@@ -654,6 +656,8 @@ def build_roadmap_ompl(
     box_edge = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
     meta = {
         "cell": cell.name,
+        "dcc_version": DCC_VERSION,
+        "certificate_version": dcc.certificate_version(),
         "cell_hash": cell.content_hash(),
         "robot_hash": cell.robot_hash(),
         "robot": robot.name,

@@ -144,18 +144,20 @@ def test_panda_finger_chain_bound_and_dcc(rng: np.random.Generator) -> None:
     assert certified >= 15, f"only {certified} of {tried} segments certified"
 
 
-def test_self_collision_adjacency_follows_the_body_tree() -> None:
-    """The mimic finger (body 8) hangs from the hand (body 6): parent and child, so never a
-    self pair, though their indices differ by 2; the two fingers are siblings and checked
-    (here ignored by name, as a cell would)."""
+def test_self_collision_on_a_tree_of_bodies_is_refused() -> None:
+    """The mimic finger (body 8) hangs from the hand (body 6): the bodies form a tree, where
+    DCC's per-pair motion bound (joints a+1..b move body b relative to body a) does not hold.
+    Self-collision is refused for such a robot, with a message that says what to do, rather
+    than certified on an unsound bound; obstacles still work."""
+    from planner.collision import ObstacleError
+
     robot = Robot.from_urdf(PANDA, "panda_link0", "panda_leftfinger")
     assert robot.body_parent[8] == 6
-    world = CollisionWorld(robot, [], self_collision=True, ignore_pairs=[["panda_leftfinger", "panda_rightfinger"]])
+    with pytest.raises(ObstacleError, match="self-collision is supported for serial chains"):
+        CollisionWorld(robot, [], self_collision=True)
+    world = CollisionWorld(robot, [], self_collision=False)
     q = np.r_[np.radians([0, -30, 0, -120, 0, 90, 45]), 0.03]
     assert not world.collides(q)
-    bodies = [bs.body for bs in world.shapes]
-    pairs = {frozenset((bodies[a], bodies[b])) for a, b in world._self_pairs if b < len(bodies)}
-    assert frozenset((6, 8)) not in pairs and frozenset((6, 7)) not in pairs
 
 
 def test_telescope_kinematics_match_pinocchio(telescope: Robot, rng: np.random.Generator) -> None:
