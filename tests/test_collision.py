@@ -149,12 +149,15 @@ def _obstacles(cell) -> list[Shape]:
 
 @pytest.mark.parametrize("cell_name", ["paper-experiment", "paper-simulation"])
 def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
-    """The bundled cells check self-collision, their start is clear of it by more than the
-    margin, and 400 random configurations are not all colliding (with every non-adjacent
-    pair checked, all 400 were)."""
+    """With self-collision on (paper-experiment ships with it on; paper-simulation, like the
+    paper's Section III, off), the start is clear of it by more than the margin, and 400
+    random configurations are not all colliding (with every non-adjacent pair checked, all
+    400 were)."""
     from planner.cell import load_cell
 
     cell = load_cell(cell_name)
+    if not cell.collision.self_collision:
+        cell = cell.model_copy(update={"collision": cell.collision.model_copy(update={"self_collision": True})})
     world = CollisionWorld.from_cell(cell)
     assert world.self_collision and world.self_pairs
     assert world.self_pair_distances(cell.q0).min() > cell.collision.margin

@@ -157,9 +157,11 @@ def _check_world(app: Any, sid: str, data: dict[str, Any]) -> None:
     session = app.state.sessions._lookup(sid)
     world = session.task.world
     assert [o.name for o in world.obstacles] == [o["name"] for o in data["obstacles"]]
-    assert len(world._obstacle_objs) == len(data["obstacles"])
-    for obj in world._obstacle_objs:
-        assert np.all(np.isfinite(obj.getTranslation())) and np.all(np.isfinite(obj.getRotation()))
+    # what the distance kernels are handed: one entry per obstacle, every pose and size finite
+    n = len(data["obstacles"])
+    assert len(world._kind) == len(world._oR) == len(world._ot) == len(world._opar) == n
+    for arr in (world._oR, world._ot, world._opar, world._orad):
+        assert np.all(np.isfinite(arr))
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large, HealthCheck.function_scoped_fixture])

@@ -519,7 +519,10 @@ def test_safety_invariant_on_hundreds_of_rest_steps(tmp_path: Path, cell: Cell, 
     print(f"REST invariant: {steps} steps ({moving} moving) from {len(starts)} hard starts "
           f"(clearances {[round(task.world.distance(s), 4) for s in starts]}, {on_limit} joint(s) at a limit), stops {reasons}, 0 violations")
     assert on_limit >= 1
-    assert moving >= 250
+    # with self-collision on (paper-experiment's default) DCC certifies less near obstacles:
+    # most hard starts stop with not_certified within a few steps (measured: 70 of 75 answers
+    # moving; 280 of 282 with self-collision off). Every answer is still checked above.
+    assert moving >= 60
 
 
 # ==================================================================== recording
