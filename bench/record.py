@@ -146,12 +146,12 @@ def _rest(figs: list[dict[str, Any]]) -> str:
             f"recording on {_num(rp50['value'])} / {_num(rp99['value'])})")
 
 
-def _load_rows(section: str, label: str) -> Row:
-    return Row(label, tuple((section, n) for n in (
-        "p99 step latency, 8 sessions at 30 Hz", "p50 step latency, 8 sessions at 30 Hz", "deadlines missed (> 33 ms)", "errors", "throughput")), _load)
+def _load_rows(section: str, label: str, n: int) -> Row:
+    return Row(label, tuple((section, x) for x in (
+        f"p99 step latency, {n} sessions at 30 Hz", f"p50 step latency, {n} sessions at 30 Hz", "deadlines missed (> 33 ms)", "errors", "throughput")), _load)
 
 
-def _rows(sizes: tuple[int, ...]) -> list[Row]:
+def _rows(sizes: tuple[int, ...], n_load: int = 24) -> list[Row]:
     big = sizes[-1]
     return [
         Row("MPC solve, Np = 10, Nc = 1, 10 points, all constraints: p50 / p99",
@@ -162,8 +162,12 @@ def _rows(sizes: tuple[int, ...]) -> list[Row]:
         Row("REST step, one session, end to end: p50 / p99",
             (("rest", "REST step p50"), ("rest", "REST step p99"), ("rest", "in-process step p50"), ("rest", "in-process step p99"),
              ("rest", "REST step p50, recording on"), ("rest", "REST step p99, recording on")), _rest),
-        _load_rows("load", "Eight sessions at 30 Hz (240 steps/s), one service process, recording off"),
-        _load_rows("load-workers", "Eight sessions at 30 Hz, `--workers 2`, recording on"),
+        Row("REST / WebSocket stream overhead over the in-process step (p50); what recording adds (p50)",
+            (("rest", "REST overhead p50"), ("rest", "stream overhead p50"), ("rest", "recording adds p50"))),
+        _load_rows("load", f"{n_load} sessions at 30 Hz ({30 * n_load} steps/s) on the stream, one service process, recording off", n_load),
+        Row("Largest number of 30 Hz sessions that holds (0 late, 0 errors): recording off / on",
+            (("load", "largest 30 Hz session count that holds"), ("load", "same, recording on")), judged=False),
+        _load_rows("load-workers", f"{n_load} sessions at 30 Hz, `--workers 2`, recording on", n_load),
         Row("Region lookup among the roadmap's boxes: p50 / p99",
             (("regions", "lookup p50"), ("regions", "lookup p99"), ("regions", "speed-up brute/index"), ("regions", "mismatches vs brute force")), _lookup),
         Row("DCC vs fixed resolution of equal safety: queries / time",
@@ -179,7 +183,10 @@ def table_rows(record: dict[str, Any]) -> list[str]:
     left out: a run of some sections gives a shorter table)."""
     by_key = {(f["section"], f["name"]): f for f in record["figures"]}
     sizes = tuple(sorted(int(f["name"].split(", ")[1].split()[0]) for f in record["figures"] if f["section"] == "roadmap" and f["name"].startswith("build, ")))
-    rows = [r.render(by_key) for r in _rows(sizes or (1000, 2000, 5000))]
+    import re
+
+    loads = [int(m.group(1)) for sec, name in by_key if sec == "load" and (m := re.fullmatch(r"p99 step latency, (\d+) sessions at 30 Hz", name))]
+    rows = [r.render(by_key) for r in _rows(sizes or (1000, 2000, 5000), loads[0] if loads else 24)]
     return [r for r in rows if r is not None]
 
 
