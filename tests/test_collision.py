@@ -172,7 +172,8 @@ def test_a_folded_arm_truly_self_collides(simulation_cell) -> None:
     """Shoulder back, elbow and wrist folded: the gripper is pushed into the base column.
     Checked on the URDF's own shapes (the gripper's box inside the base cylinder), not only
     on their bounding capsules."""
-    world = CollisionWorld.from_cell(simulation_cell)  # no obstacles: only self-collision
+    cell = simulation_cell.model_copy(update={"collision": simulation_cell.collision.model_copy(update={"self_collision": True})})
+    world = CollisionWorld.from_cell(cell)  # no obstacles: only self-collision
     q = np.radians([0.0, -90.0, -110.0, 0.0, -70.0, 0.0])
     assert world.robot.within_limits(q)
     assert world.collides(q) and world.distance(q) < -0.05

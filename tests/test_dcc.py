@@ -149,7 +149,8 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     margin. Both bodies of a pair move; the bound that certifies it is the later body's
     (a pair channel without its motion bound fails here: wrist-only and one-joint motions
     then look free)."""
-    world = CollisionWorld.from_cell(simulation_cell)
+    cell = simulation_cell.model_copy(update={"collision": simulation_cell.collision.model_copy(update={"self_collision": True})})
+    world = CollisionWorld.from_cell(cell)  # paper-simulation ships with self-collision off
     assert not world.obstacles and world.self_pairs
     dcc = Dcc(world)
     robot = world.robot
