@@ -333,6 +333,23 @@ class _LocalDcc:
         return self._dcc
 
 
+def _scene_meta(cell: Cell, robot: Any, dcc: Dcc) -> dict[str, Any]:
+    """What a roadmap was built for and certified with (``Roadmap.load`` checks it)."""
+    return {
+        "cell": cell.name,
+        "dcc_version": DCC_VERSION,
+        "certificate_version": dcc.certificate_version(),
+        "cell_hash": cell.content_hash(),
+        "robot_hash": cell.robot_hash(),
+        "robot": robot.name,
+        "dof": robot.dof,
+        "lower": robot.lower.tolist(),
+        "upper": robot.upper.tolist(),
+        "margin": dcc.margin,
+        "code_version": code_version(),
+    }
+
+
 class ClearanceBatch(_LocalDcc):
     """Pure: configurations (B, dof) -> η (B, channels), the clearance beyond the margin per
     DCC channel (``Dcc.eta_channels``: bodies, then self-collision body pairs); a
@@ -541,17 +558,7 @@ def build_roadmap(
     timings["assembly"] = time.perf_counter() - t3
     build_s = time.perf_counter() - t0
     meta = {
-        "cell": cell.name,
-        "dcc_version": DCC_VERSION,
-        "certificate_version": dcc.certificate_version(),
-        "cell_hash": cell.content_hash(),
-        "robot_hash": cell.robot_hash(),
-        "robot": robot.name,
-        "dof": dof,
-        "lower": robot.lower.tolist(),
-        "upper": robot.upper.tolist(),
-        "margin": dcc.margin,
-        "code_version": code_version(),
+        **_scene_meta(cell, robot, dcc),
         "planner": "PRM",
         "connection": f"{int(k_neighbors)} nearest earlier milestones (og.PRM's rule)",
         "milestones_requested": int(milestones),
@@ -655,19 +662,7 @@ def build_roadmap_ompl(
     boxes_hi = np.concatenate(hi_parts) if hi_parts else np.zeros((0, dof))
     box_edge = np.concatenate(owner) if owner else np.zeros(0, dtype=np.int64)
     meta = {
-        "cell": cell.name,
-        "dcc_version": DCC_VERSION,
-        "certificate_version": dcc.certificate_version(),
-        "cell_hash": cell.content_hash(),
-        "robot_hash": cell.robot_hash(),
-        "robot": robot.name,
-        "dof": dof,
-        "lower": robot.lower.tolist(),
-        "upper": robot.upper.tolist(),
-        "margin": dcc.margin,
-        "code_version": code_version(),
-        "dcc_version": DCC_VERSION,
-        "certificate_version": dcc.certificate_version(),
+        **_scene_meta(cell, robot, dcc),
         "ompl_planner": "PRM",
         "milestones_requested": int(milestones),
         "seed": int(seed),
