@@ -121,7 +121,6 @@ class MpcServo:
         self._errors: deque[float] = deque(maxlen=self.stall_steps)
         self._corridor: Corridor | None = None
         self._waypoint = 0
-        self.last_region: Region | None = None
         self.nominal.reset()
 
     # ----------------------------------------------------------------- helpers
@@ -354,7 +353,6 @@ class MpcServo:
         if not np.all(inside[tracked]):
             return self._stop(q, t_e, "infeasible", "the command would take a tracked feature out of the image", error)
         self._warm = res.u
-        self.last_region = region
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         reason = "shortened_to_certified" if lam < 1.0 else ""
         extra = {"goal": goal_kind, "active": res.active, "dcc_queries": queries, "mpc_status": res.status}

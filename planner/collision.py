@@ -192,10 +192,6 @@ class CollisionWorld:
         return self.robot.n_bodies
 
     @property
-    def shape_body(self) -> Array:
-        return self._shape_body
-
-    @property
     def self_pairs(self) -> list[tuple[str, str]]:
         """The checked self-collision pairs, as (link, link), one per shape pair."""
         names = [bs.link for bs in self.shapes + self.base_shapes]

@@ -79,7 +79,7 @@ from __future__ import annotations
 
 import collections
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -126,14 +126,6 @@ class StepTruth:
 class _Frame:
     features: Array  # (n, 2), NaN where not visible or dropped
     t: float
-
-
-@dataclass
-class _PidState:
-    r: Array  # reference position at the end of the last segment
-    v: Array  # reference velocity there
-    integral: Array
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 class Plant:
@@ -315,7 +307,7 @@ class Plant:
         self.samples = 0
         self.last_truth: StepTruth | None = None
         self.last_path: tuple[Array, Array, Array] | None = None  # (times, Q, Q̇) of the last step's samples
-        self._pid = _PidState(self.q.copy(), np.zeros(self.robot.dof), np.zeros(self.robot.dof))
+        self._pid_integral = np.zeros(self.robot.dof)  # the inner loop's PID integral, carried across steps
         self._ref: tuple = ("hold", 0.0, self.q.copy())  # the inner loop's reference segment
         self._pending: tuple | None = None  # (t_effect, qdot, q_ref, stop) not yet in force
         self._hist_t: collections.deque[float] = collections.deque([0.0], maxlen=4096)
@@ -467,7 +459,6 @@ class Plant:
         else:
             r1 = q + T * qdot if ref is None else ref
             self._ref = ("quintic", t, _quintic(q, v, r1, qdot, T), T, r1, qdot)
-            self._pid.r, self._pid.v = r1, qdot.copy()
 
     def _reference(self, t: float) -> tuple[Array, Array, Array]:
         kind = self._ref[0]
@@ -494,7 +485,7 @@ class Plant:
         n = max(1, int(round(dt * self.pid_rate_hz)))
         h = dt / n
         q, v = self.q.copy(), self.qdot.copy()
-        integ = self._pid.integral
+        integ = self._pid_integral
         amax = self.accel_limit
         kp, kd, ki = self.kp, self.kd, self.ki
         Q = np.empty((n, q.size))
@@ -522,8 +513,7 @@ class Plant:
                 v = v + h * a
                 q = q + h * v
             Q[i], V[i] = q, v
-        self._pid.integral = integ
-        self._pid.extra["end_error"] = q - self._pid.r
+        self._pid_integral = integ
         return Q, V
 
     # ---------------------------------------------------------------- ground truth
