@@ -147,7 +147,9 @@ def resolve_mesh(uri: str, urdf_path: Path, search: Sequence[Path]) -> Path:
 
 
 # ---------------------------------------------------------------- strict checks
-def _floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None) -> Array:
+def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None) -> Array:
+    """The attribute ``attr`` of ``el`` (or ``default``) as exactly ``n`` finite floats; a
+    ``UrdfError`` naming the file, the element and the attribute otherwise."""
     raw = el.get(attr, default)
     if raw is None:
         raise UrdfError(f"{path}: {where}: <{el.tag}> is missing the attribute {attr!r}")
@@ -163,8 +165,8 @@ def _floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: 
 def _check_origin(path: Path, parent: ET.Element, where: str) -> None:
     o = parent.find("origin")
     if o is not None:
-        _floats(path, o, "xyz", 3, where, "0 0 0")
-        _floats(path, o, "rpy", 3, where, "0 0 0")
+        _attr_floats(path, o, "xyz", 3, where, "0 0 0")
+        _attr_floats(path, o, "rpy", 3, where, "0 0 0")
 
 
 def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
@@ -190,19 +192,19 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} has no <geometry>")
             g = geom[0]
             if g.tag == "box":
-                size = _floats(path, g, "size", 3, where)
+                size = _attr_floats(path, g, "size", 3, where)
             elif g.tag in ("cylinder", "capsule"):
-                size = np.concatenate([_floats(path, g, "radius", 1, where), _floats(path, g, "length", 1, where)])
+                size = np.concatenate([_attr_floats(path, g, "radius", 1, where), _attr_floats(path, g, "length", 1, where)])
                 if g.tag == "capsule":
                     capsules.add((name, i))
                     g.tag = "cylinder"
             elif g.tag == "sphere":
-                size = _floats(path, g, "radius", 1, where)
+                size = _attr_floats(path, g, "radius", 1, where)
             elif g.tag == "mesh":
                 if not g.get("filename"):
                     raise UrdfError(f"{path}: {where}: <mesh> has no filename")
                 raw = g.get("scale", "1 1 1").split()
-                size = _floats(path, g, "scale", 1, where) if len(raw) == 1 else _floats(path, g, "scale", 3, where, "1 1 1")
+                size = _attr_floats(path, g, "scale", 1, where) if len(raw) == 1 else _attr_floats(path, g, "scale", 3, where, "1 1 1")
             else:
                 raise UrdfError(f"{path}: {where}: unsupported geometry <{g.tag}> (supported: box, cylinder, sphere, capsule, mesh)")
             if np.any(size <= 0):
@@ -227,26 +229,26 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} refers to unknown link {ln!r}")
         _check_origin(path, j, where)
         if (a := j.find("axis")) is not None:
-            axis = _floats(path, a, "xyz", 3, where)
+            axis = _attr_floats(path, a, "xyz", 3, where)
             if jtype != "fixed" and np.linalg.norm(axis) < 1e-9:
                 raise UrdfError(f"{path}: {where} has a zero axis")
         lim = j.find("limit")
         if jtype in ("revolute", "prismatic"):
             if lim is None:
                 raise UrdfError(f"{path}: {jtype} {where} has no <limit>")
-            lo = float(_floats(path, lim, "lower", 1, where, "0")[0])
-            hi = float(_floats(path, lim, "upper", 1, where, "0")[0])
+            lo = float(_attr_floats(path, lim, "lower", 1, where, "0")[0])
+            hi = float(_attr_floats(path, lim, "upper", 1, where, "0")[0])
             if not lo < hi:
                 raise UrdfError(f"{path}: {where} has lower limit {lo} >= upper limit {hi}")
         if lim is not None and jtype != "fixed" and lim.get("velocity") is not None:
-            v = float(_floats(path, lim, "velocity", 1, where)[0])
+            v = float(_attr_floats(path, lim, "velocity", 1, where)[0])
             if not v > 0:
                 raise UrdfError(f"{path}: {where} has a non-positive velocity limit {v}")
         if (m := j.find("mimic")) is not None:
             if not m.get("joint"):
                 raise UrdfError(f"{path}: {where}: <mimic> names no joint")
-            _floats(path, m, "multiplier", 1, where, "1")
-            _floats(path, m, "offset", 1, where, "0")
+            _attr_floats(path, m, "multiplier", 1, where, "1")
+            _attr_floats(path, m, "offset", 1, where, "0")
     return capsules
 
 

@@ -77,7 +77,7 @@ def default_recorder_factory() -> RecorderFactory | None:
     return SessionRecorder
 
 
-def _floats(a: Any) -> Any:
+def _json_floats(a: Any) -> Any:
     """Array to nested lists of floats, non-finite values as None (JSON null)."""
     a = np.asarray(a, dtype=float)
     if np.isfinite(a).all():
@@ -373,10 +373,10 @@ class SessionManager:
     def step_body(r: StepResult, index: int, service_ms: float, lock_wait_ms: float = 0.0) -> dict[str, Any]:
         region = None
         if r.region is not None:
-            region = {"lo": _floats(r.region[0]), "hi": _floats(r.region[1]), "source": r.region_source}
+            region = {"lo": _json_floats(r.region[0]), "hi": _json_floats(r.region[1]), "source": r.region_source}
         prediction = None
         if r.prediction_q is not None and r.prediction_uv is not None:
-            prediction = {"q": _floats(r.prediction_q), "features": _floats(r.prediction_uv)}
+            prediction = {"q": _json_floats(r.prediction_q), "features": _json_floats(r.prediction_uv)}
         timings = {k: float(v) for k, v in r.timings.items() if math.isfinite(v)}
         timings["service_ms"] = service_ms
         timings["lock_wait_ms"] = lock_wait_ms
@@ -385,16 +385,16 @@ class SessionManager:
             "status": r.status,
             "reason": r.reason,
             "detail": str(r.extra.get("detail", "")),
-            "qdot": _floats(r.qdot),
-            "q_ref": _floats(r.q_ref),
+            "qdot": _json_floats(r.qdot),
+            "q_ref": _json_floats(r.q_ref),
             "error_px": _num(r.error_px),
             "region": region,
             "prediction": prediction,
             "certified_fraction": float(r.certified_fraction) if r.status in MOVING else 0.0,
             "timings_ms": timings,
-            "boxes": None if r.boxes is None else [{"lo": _floats(lo), "hi": _floats(hi)} for lo, hi in zip(*r.boxes)],
+            "boxes": None if r.boxes is None else [{"lo": _json_floats(lo), "hi": _json_floats(hi)} for lo, hi in zip(*r.boxes)],
             "valid_until": None if r.valid_until is None else float(r.valid_until),
-            "q_start": None if r.q_start is None else _floats(r.q_start),
+            "q_start": None if r.q_start is None else _json_floats(r.q_start),
         }
 
     # ---------------------------------------------------------------- watchdog
@@ -447,7 +447,7 @@ class SessionManager:
             "lower": robot.lower.tolist(),
             "upper": robot.upper.tolist(),
             "velocity_limit": robot.velocity_limit.tolist(),
-            "desired_features": _floats(task.desired),
+            "desired_features": _json_floats(task.desired),
             "goal_q": None if s.goal_q is None else s.goal_q.tolist(),
             "q0": s.q0.tolist(),
             "steps": s.steps,
