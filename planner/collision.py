@@ -209,7 +209,7 @@ class CollisionWorld:
         r = self.robot
         q = np.ascontiguousarray(q, dtype=float)
         if r._simple:
-            return _segments(q, r._O, r._OK, r._OK2, self._shape_body, self._ends)
+            return _segments(q, r.joint_origins, r._sin_coeff, r._vers_coeff, self._shape_body, self._ends)
         # prismatic, mimic or branching bodies: the general forward kinematics
         n = len(self._shape_body)
         M = r.body_transforms(q)[self._shape_body]
@@ -284,9 +284,10 @@ class CollisionWorld:
 
 
 @numba.njit(cache=True, nogil=True)
-def _segments(q: Array, O: Array, OK: Array, OK2: Array, body: Array, ends: Array) -> tuple[Array, Array]:
-    """T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²); moving ends posed by
-    their body's frame, the base's (rows past ``len(body)``) as they are."""
+def _segments(q: Array, origin: Array, sin_coeff: Array, vers_coeff: Array, body: Array, ends: Array) -> tuple[Array, Array]:
+    """T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²) with ``origin`` O,
+    ``sin_coeff`` O·K and ``vers_coeff`` O·K²; moving ends posed by their body's frame, the
+    base's (rows past ``len(body)``) as they are."""
     dof = q.shape[0]
     T = np.empty((dof, 4, 4))
     A = np.eye(4)
@@ -295,7 +296,7 @@ def _segments(q: Array, O: Array, OK: Array, OK2: Array, body: Array, ends: Arra
         s, c1 = np.sin(q[k]), 1.0 - np.cos(q[k])
         for r in range(4):
             for c in range(4):
-                L[r, c] = O[k, r, c] + s * OK[k, r, c] + c1 * OK2[k, r, c]
+                L[r, c] = origin[k, r, c] + s * sin_coeff[k, r, c] + c1 * vers_coeff[k, r, c]
         for r in range(4):
             for c in range(4):
                 T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]

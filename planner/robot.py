@@ -111,9 +111,10 @@ class Robot:
                 K[k, :3, 3] = [x, y, z]
             else:
                 K[k, :3, :3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
-        self._O = self.joint_origins
-        self._OK = self._O @ K
-        self._OK2 = self._O @ K @ K  # zero for prismatic bodies: O·Trans(a q) = O + q·O·K
+        # body_transforms' L_b = O_b + sin q·O_b·K_b + (1 − cos q)·O_b·K_b²: the coefficient
+        # of sin q (of q for a prismatic body) and of 1 − cos q (zero for a prismatic body)
+        self._sin_coeff = self.joint_origins @ K
+        self._vers_coeff = self.joint_origins @ K @ K
         self._simple = (
             nb == dof
             and not self.prismatic.any()
@@ -348,7 +349,7 @@ class Robot:
             out = np.empty((nb, 4, 4))
             T = np.eye(4)
             for k in range(nb):
-                L = self._O[k] + s[k] * self._OK[k] + c1[k] * self._OK2[k]
+                L = self.joint_origins[k] + s[k] * self._sin_coeff[k] + c1[k] * self._vers_coeff[k]
                 if self._simple:
                     T = T @ L
                 else:
@@ -359,7 +360,7 @@ class Robot:
         out = np.empty((M, nb, 4, 4))
         T = None
         for k in range(nb):
-            L = self._O[k] + s[:, k, None, None] * self._OK[k] + c1[:, k, None, None] * self._OK2[k]
+            L = self.joint_origins[k] + s[:, k, None, None] * self._sin_coeff[k] + c1[:, k, None, None] * self._vers_coeff[k]
             if self._simple:
                 T = L if T is None else T @ L
             else:
