@@ -72,7 +72,7 @@ class JointLimits:
         return _box_on_path(it, self.lower, self.upper, self.single)[1]
 
 
-class Region(JointLimits):
+class RegionLimits(JointLimits):
     """q_i inside a certified collision-free box at every predicted step (eq. 8 → eq. 20)."""
 
     name = "region"

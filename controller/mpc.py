@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 import daqp
 import numpy as np
 
-from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, Region, VelocityLimits
+from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, RegionLimits, VelocityLimits
 from controller.task import ServoTask
 from planner.cell import MpcSpec
 from planner.transforms import Array
@@ -144,7 +144,7 @@ class Mpc:
         first = (ev0.uv[0] + d, ev0.depths[0])  # the corrected prediction at i = 0: the measurement
         pieces: list[Constraint] = [self.joint, self.velocity, FieldOfView(task.camera.bounds, self.s.fov_margin_px, np.where(tracked[:, None], measured, np.nan))]
         if region is not None:
-            pieces.append(Region(region[0], region[1], self.s.Nc))
+            pieces.append(RegionLimits(region[0], region[1], self.s.Nc))
         pieces += extra or []
         u = np.zeros(self.nu) if warm is None else np.array(warm, dtype=float)
         if not tracked.any():

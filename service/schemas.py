@@ -167,7 +167,9 @@ class StepRequest(_Strict):
     )
 
 
-class Region(BaseModel):
+class StepRegion(BaseModel):
+    """The certified joint-space box of one step answer."""
+
     lo: list[float]
     hi: list[float]
     source: str = Field(description="the certified box around q the MPC planned in: roadmap, clearance, bisection, certified-path (a DCC box of "
@@ -196,7 +198,7 @@ class StepResponse(BaseModel):
     qdot: list[float] = Field(description="joint velocities [rad/s] to hold for dt")
     q_ref: list[float] = Field(description="q + dt·qdot: the reference for the joint loop [rad]")
     error_px: float | None = Field(description="mean pixel error of the tracked features")
-    region: Region | None = Field(description="the certified box the commanded motion stays in")
+    region: StepRegion | None = Field(description="the certified box the commanded motion stays in")
     prediction: Prediction | None
     certified_fraction: float
     timings_ms: dict[str, float]
