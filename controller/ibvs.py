@@ -46,4 +46,4 @@ class IbvsController:
         if scale > 1.0:
             qdot = qdot / scale
         status = "converged" if error < task.cell.mpc.converged_px else "moving"
-        return StepResult(qdot, q + task.dt * qdot, status, "", error, timings={"total_ms": (time.perf_counter() - t0) * 1e3})
+        return StepResult(qdot=qdot, q_ref=q + task.dt * qdot, status=status, reason="", error_px=error, timings={"total_ms": (time.perf_counter() - t0) * 1e3})

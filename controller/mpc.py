@@ -65,7 +65,7 @@ class MpcSettings:
         return replace(base, **overrides)  # type: ignore[arg-type]
 
 
-@dataclass
+@dataclass(kw_only=True)
 class MpcResult:
     u: Array
     qdot: Array  # first input, the command
@@ -286,6 +286,16 @@ class Mpc:
                     act.append(name)
                 start += n
         return MpcResult(
-            it.u.copy(), it.u[: self.dof].copy(), status, n_iter, self.cost(it, desired), q_pred, uv_pred, depth_pred,
-            sorted(set(act)), excess, (time.perf_counter() - t0) * 1e3, d,
+            u=it.u.copy(),
+            qdot=it.u[: self.dof].copy(),
+            status=status,
+            iterations=n_iter,
+            cost=self.cost(it, desired),
+            q_pred=q_pred,
+            uv_pred=uv_pred,
+            depth_pred=depth_pred,
+            active=sorted(set(act)),
+            fov_excess_px=excess,
+            solve_ms=(time.perf_counter() - t0) * 1e3,
+            disturbance=d,
         )

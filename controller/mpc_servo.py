@@ -208,11 +208,23 @@ class MpcServo:
         q_ref = q_e + self.dt * cmd
         r = region or Region(cover.boxes_lo[0], cover.boxes_hi[0], "execution")
         return StepResult(
-            cmd, q_ref, status, reason, error, (r.lo, r.hi), r.source,
-            None if res is None else res.q_pred, None if res is None else res.uv_pred,
-            float("nan") if res is None else res.cost, 0 if res is None else res.iterations, lam, timings,
-            {**extra, "certificate_slack_m": cover.slack, "boxes": len(cover.boxes_lo)},
-            (cover.boxes_lo, cover.boxes_hi), t_e + self.dt, q_e,
+            qdot=cmd,
+            q_ref=q_ref,
+            status=status,
+            reason=reason,
+            error_px=error,
+            region=(r.lo, r.hi),
+            region_source=r.source,
+            prediction_q=None if res is None else res.q_pred,
+            prediction_uv=None if res is None else res.uv_pred,
+            cost=float("nan") if res is None else res.cost,
+            iterations=0 if res is None else res.iterations,
+            certified_fraction=lam,
+            timings=timings,
+            extra={**extra, "certificate_slack_m": cover.slack, "boxes": len(cover.boxes_lo)},
+            boxes=(cover.boxes_lo, cover.boxes_hi),
+            valid_until=t_e + self.dt,
+            q_start=q_e,
         )
 
     # ---------------------------------------------------------------- recovery

@@ -21,7 +21,7 @@ STOP_REASONS = (
 MOVING = ("moving", "recovering")  # statuses whose command is to be executed (and is certified)
 
 
-@dataclass
+@dataclass(kw_only=True)
 class StepResult:
     qdot: Array  # commanded joint velocities (rad/s), held for dt
     q_ref: Array  # q_start + dt·qdot: the reference the joint loop reaches after dt (stop: the measured q)
@@ -45,7 +45,7 @@ class StepResult:
     def stop(cls, q: Array, reason: str, detail: str = "", error_px: float = float("nan"), **kw: Any) -> StepResult:
         q = np.asarray(q, dtype=float)
         status = "converged" if reason == "converged" else "stopped"
-        return cls(np.zeros_like(q), q.copy(), status, reason, error_px, extra={"detail": detail, **kw.pop("extra", {})}, **kw)
+        return cls(qdot=np.zeros_like(q), q_ref=q.copy(), status=status, reason=reason, error_px=error_px, extra={"detail": detail, **kw.pop("extra", {})}, **kw)
 
     @property
     def stopped(self) -> bool:
