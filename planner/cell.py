@@ -45,21 +45,18 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
+from planner.strict import Finite, Pixel, PixelCoord, StrictModel
 from planner.transforms import MAX_ANGLE_DEG, Array, make_transform, parse_rotation
 
 MAX_REACH_M = 20.0  # every position lies within this distance of its frame's origin [m]
 MIN_SIZE_M = 1e-3  # smallest obstacle side, radius or length [m]
 MAX_SIZE_M = 10.0  # largest obstacle side, radius or length [m]
 MAX_DOF = 32
-MAX_PIXEL = 1e5  # |u|, |v| of any pixel coordinate [px]
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Metres = Annotated[float, Field(ge=-MAX_REACH_M, le=MAX_REACH_M)]
 Vec3 = Annotated[list[Metres], Field(min_length=3, max_length=3)]
-PixelCoord = Annotated[float, Field(ge=-MAX_PIXEL, le=MAX_PIXEL)]
-Pixel = Annotated[list[PixelCoord], Field(min_length=2, max_length=2)]
 Degrees = Annotated[float, Field(ge=-MAX_ANGLE_DEG, le=MAX_ANGLE_DEG)]
 Joints = Annotated[list[Degrees], Field(min_length=1, max_length=MAX_DOF)]
 Size = Annotated[float, Field(ge=MIN_SIZE_M, le=MAX_SIZE_M)]
@@ -82,11 +79,7 @@ class CellError(ValueError):
     """A cell that cannot be used: names the file (or source), the field and the problem."""
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
-
-
-class Pose(_Strict):
+class Pose(StrictModel):
     """A frame: its origin ``xyz`` [m], |xyz| <= 20 m, and orientation ``rot`` ("Rz(90) Ry(-12.5)",
     degrees, left to right, each |angle| <= 3600)."""
 
@@ -110,7 +103,7 @@ class Pose(_Strict):
         return make_transform(parse_rotation(self.rot), self.xyz)
 
 
-class RobotSpec(_Strict):
+class RobotSpec(StrictModel):
     urdf: Name = Field(
         description="URDF file: a path relative to the cell file, or a bundled robot's file name (the only choice for an inline cell)"
     )
@@ -119,7 +112,7 @@ class RobotSpec(_Strict):
     velocity_scale: float = Field(1.0, gt=0.0, le=1.0, description="fraction of the URDF velocity limits to use")
     lower_deg: Joints | None = Field(None, description="tighter lower joint limits [deg; mm for prismatic joints]")
     upper_deg: Joints | None = Field(None, description="tighter upper joint limits [deg; mm for prismatic joints]")
-    held: dict[Name, FiniteFloat] = Field(
+    held: dict[Name, Finite] = Field(
         default_factory=dict,
         max_length=MAX_DOF * 4,
         description="joints off the base->tip chain held at these values [rad, m]; unlisted ones at 0 clipped into their limits",
@@ -131,7 +124,7 @@ class RobotSpec(_Strict):
     )
 
 
-class CameraSpec(_Strict):
+class CameraSpec(StrictModel):
     f: float = Field(ge=1e-4, le=1.0, description="focal length [m], 0.1 mm to 1 m")
     ku: float = Field(ge=1e3, le=1e8, description="pixels per metre along u (1e3 to 1e8)")
     kv: float = Field(ge=1e3, le=1e8, description="pixels per metre along v (1e3 to 1e8)")
@@ -163,12 +156,12 @@ class CameraSpec(_Strict):
         )
 
 
-class Obstacle(_Strict):
+class Obstacle(StrictModel):
     """A primitive in the robot's base frame; every size in [1 mm, 10 m], its pose within 20 m of the base."""
 
     name: Name
     shape: Literal["box", "cylinder", "sphere", "capsule"]
-    size: list[FiniteFloat] = Field(
+    size: list[Finite] = Field(
         max_length=3, description="box [lx, ly, lz]; cylinder/capsule [radius, length]; sphere [radius] (m, each 1 mm to 10 m)"
     )
     pose: Pose = Pose()
@@ -185,7 +178,7 @@ class Obstacle(_Strict):
         return self
 
 
-class TargetSpec(_Strict):
+class TargetSpec(StrictModel):
     points: list[Vec3] = Field(min_length=4, max_length=64, description="feature points in the object frame [m], 4 to 64")
     estimate: Pose = Field(description="bTo as the controller believes it")
     actual: Pose | None = Field(None, description="bTo as it really is (simulation truth); defaults to the estimate")
@@ -199,7 +192,7 @@ class TargetSpec(_Strict):
         return pts
 
 
-class DesiredSpec(_Strict):
+class DesiredSpec(StrictModel):
     camera_pose: Pose | None = Field(None, description="oTc: desired camera frame in the object frame")
     features: list[Pixel] | None = Field(None, description="desired pixels, one [u, v] per target point")
 
@@ -210,11 +203,11 @@ class DesiredSpec(_Strict):
         return self
 
 
-class StartSpec(_Strict):
+class StartSpec(StrictModel):
     q_deg: Joints = Field(description="start configuration [deg; mm for prismatic joints]")
 
 
-class MpcSpec(_Strict):
+class MpcSpec(StrictModel):
     """MPC parameters. These bounds are the only ones: per-session overrides reuse them
     (``MpcNp`` ... ``MpcMaxIter``), so no way in can make one step cost more than
     Np = 30, Nc = 5, max_iter = 50 allow."""
@@ -236,7 +229,7 @@ class MpcSpec(_Strict):
         return self
 
 
-class CollisionSpec(_Strict):
+class CollisionSpec(StrictModel):
     margin: float = Field(0.01, ge=0.0, le=0.2, description="safety margin delta [m], 0 to 0.2")
     self_collision: bool = False
     ignore_pairs: list[Annotated[list[Name], Field(min_length=2, max_length=2)]] = Field(
@@ -247,7 +240,7 @@ class CollisionSpec(_Strict):
 A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², the arm's manual
 
 
-class QuinticPidGains(_Strict):
+class QuinticPidGains(StrictModel):
     """The inner loop's PID on each joint (a = r̈ + Kp·e + Ki·∫e + Kd·ė, reference feed-forward)."""
 
     kp: float = Field(2500.0, gt=0.0, le=1e8, allow_inf_nan=False, description="proportional gain [1/s²] (ω², ω = 50 rad/s)")
@@ -255,7 +248,7 @@ class QuinticPidGains(_Strict):
     kd: float = Field(100.0, ge=0.0, le=1e5, allow_inf_nan=False, description="derivative gain [1/s] (2ω)")
 
 
-class ExecutionSpec(_Strict):
+class ExecutionSpec(StrictModel):
     """How the cell executes a command: the timing and the inner loop the certificate covers.
 
     Time line of one step, in the cell controller's clock ``t`` (the step's ``t``): the
@@ -311,7 +304,7 @@ class ExecutionSpec(_Strict):
         return np.full(dof, float(t)) if isinstance(t, (int, float)) else np.asarray(t, dtype=float)
 
 
-class Cell(_Strict):
+class Cell(StrictModel):
     name: str = Field(min_length=1, max_length=100)
     description: str = Field("", max_length=10000)
     robot: RobotSpec

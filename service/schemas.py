@@ -13,9 +13,8 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from planner.cell import MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcW
+from planner.strict import Finite, MeasuredPixel, StrictModel
 
-Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
-Pixel = Annotated[list[Finite], Field(min_length=2, max_length=2)]
 MAX_DOF = 32
 MAX_POINTS = 64
 MAX_T = 9e9  # seconds; beyond this t does not fit a recording's int64-nanosecond timeline
@@ -23,15 +22,9 @@ MAX_T = 9e9  # seconds; beyond this t does not fit a recording's int64-nanosecon
 _EXAMPLE_Q = [1.5708, 0.3491, 1.0472, 0.0, 1.3963, -0.7854]
 
 
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-
-class MpcOverrides(_Strict):
+class MpcOverrides(StrictModel):
     """Overrides of the cell's ``[mpc]`` parameters for this session, within the same bounds
     as a cell's (``planner.cell.MpcSpec``), so one solve stays cheap."""
-
-    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     Np: MpcNp | None = Field(None, description="prediction horizon (steps), 2 to 30")
     Nc: MpcNc | None = Field(None, description="control horizon (steps), 1 to 5, <= Np")
@@ -45,13 +38,13 @@ class MpcOverrides(_Strict):
         return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
-class GainsOverride(_Strict):
+class GainsOverride(StrictModel):
     kp: Finite | None = Field(None, description="proportional gain [1/s²]")
     ki: Finite | None = Field(None, description="integral gain [1/s³]")
     kd: Finite | None = Field(None, description="derivative gain [1/s]")
 
 
-class ExecutionOverrides(_Strict):
+class ExecutionOverrides(StrictModel):
     """Overrides of the cell's ``[execution]`` for this session: how the cell executes a
     command (latencies, inner loop, the tracking tolerance it guarantees). Ranges are the
     cell schema's; the certificate of every ``moving`` answer covers exactly this model."""
@@ -77,7 +70,7 @@ class ExecutionOverrides(_Strict):
         return out
 
 
-class SessionCreate(_Strict):
+class SessionCreate(StrictModel):
     """Create a servo session."""
 
     cell: str | dict[str, Any] = Field(
@@ -93,7 +86,6 @@ class SessionCreate(_Strict):
     controller: Literal["mpc"] = Field("mpc", description="the controller: only the DCC-certified MPC is served")
 
     model_config = ConfigDict(
-        extra="forbid",
         json_schema_extra={
             "examples": [
                 {"cell": "paper-experiment"},
@@ -138,11 +130,11 @@ class SessionCreated(BaseModel):
     )
 
 
-class StepRequest(_Strict):
+class StepRequest(StrictModel):
     """One servo step: the measurement."""
 
     q: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] = Field(description="measured joints [rad], one per joint")
-    features: Annotated[list[Pixel | None], Field(min_length=1, max_length=MAX_POINTS)] = Field(
+    features: Annotated[list[MeasuredPixel | None], Field(min_length=1, max_length=MAX_POINTS)] = Field(
         description="measured pixels, one [u, v] per target point in the cell's order; null for a point not tracked"
     )
     t: Finite = Field(
@@ -154,7 +146,6 @@ class StepRequest(_Strict):
     )
 
     model_config = ConfigDict(
-        extra="forbid",
         json_schema_extra={
             "examples": [
                 {
