@@ -38,6 +38,7 @@ from planner.cell import MpcSpec
 from planner.transforms import Array
 
 _SPEC = MpcSpec()
+CELL_FIELDS = ("Np", "Nc", "dt", "Q", "W", "fov_margin_px", "solver", "max_iter")  # the cell's [mpc] values the solver takes
 
 
 @dataclass(frozen=True)
@@ -60,9 +61,9 @@ class MpcSettings:
 
     @classmethod
     def from_task(cls, task: ServoTask, **overrides: object) -> MpcSettings:
+        """The cell's ``[mpc]`` (``CELL_FIELDS``), then ``overrides``."""
         m = task.cell.mpc
-        base = cls(m.Np, m.Nc, m.dt, m.Q, m.W, m.fov_margin_px, solver=m.solver, max_iter=m.max_iter)
-        return replace(base, **overrides)  # type: ignore[arg-type]
+        return replace(cls(**{k: getattr(m, k) for k in CELL_FIELDS}), **overrides)  # type: ignore[arg-type]
 
 
 @dataclass(kw_only=True)

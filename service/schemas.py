@@ -12,7 +12,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from planner.cell import MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcW
+from controller.mpc import CELL_FIELDS
+from planner.cell import MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW
 from planner.strict import Finite, MeasuredPixel, StrictModel
 
 MAX_DOF = 32
@@ -123,7 +124,7 @@ class SessionCreated(BaseModel):
                     "goal_q": _EXAMPLE_Q,
                     "recording": True,
                     "watchdog_s": 5.0,
-                    "mpc": {"Np": 10, "Nc": 1, "dt": 0.1, "Q": 1.0, "W": 10000.0, "fov_margin_px": 10.0, "solver": "sqp"},
+                    "mpc": {k: getattr(MpcSpec(), k) for k in CELL_FIELDS},
                 }
             ]
         }

@@ -43,7 +43,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from controller.mpc import MpcSettings
+from controller.mpc import CELL_FIELDS, MpcSettings
 from controller.mpc_servo import MpcServo
 from controller.step import MOVING, StepResult
 from controller.task import ServoTask
@@ -124,8 +124,7 @@ class Session:
         return self.task.n_points
 
     def mpc_dict(self) -> dict[str, Any]:
-        s = self.mpc
-        return {"Np": s.Np, "Nc": s.Nc, "dt": s.dt, "Q": s.Q, "W": s.W, "fov_margin_px": s.fov_margin_px, "solver": s.solver, "max_iter": s.max_iter}
+        return {k: getattr(self.mpc, k) for k in CELL_FIELDS}
 
 
 class SessionManager:
