@@ -360,8 +360,7 @@ class MpcServo:
         q_ref = q_e + self.dt * cmd
         at_ref = task.model.evaluate_batch(q_ref[None])
         uv1, z1 = at_ref.uv[0] + res.disturbance, at_ref.depths[0]
-        umin, umax, vmin, vmax = task.camera.bounds
-        inside = (uv1[:, 0] >= umin) & (uv1[:, 0] <= umax) & (uv1[:, 1] >= vmin) & (uv1[:, 1] <= vmax) & (z1 > 0)
+        inside = task.camera.in_image(uv1, 0.0, Z=z1)  # the bounds themselves, not the MPC's margin
         if not np.all(inside[tracked]):
             return self._stop(q, t_e, "infeasible", "the command would take a tracked feature out of the image", error)
         self._warm = res.u
