@@ -61,7 +61,9 @@ def machine_info() -> dict[str, Any]:
     try:
         from importlib import metadata
 
-        info["servoplan"] = metadata.version("servoplan")
+        from planner.version import version
+
+        info["servoplan"] = version()
         info["ompl"] = metadata.version("ompl")
     except Exception:  # noqa: BLE001 - informational only
         pass

@@ -26,7 +26,6 @@ import time
 import zipfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,7 @@ from planner.cell import Cell
 from planner.collision import CollisionWorld
 from planner.dcc import DCC_VERSION, Dcc
 from planner.transforms import Array
+from planner.version import version
 
 FORMAT = "servoplan-roadmap"
 FORMAT_VERSION = 1
@@ -57,13 +57,6 @@ def certificate_version(cell: Cell, world: CollisionWorld | None = None) -> str:
 
 def _rebuild(path: Path | str, cell: str | None) -> str:
     return f"rebuild it: servoplan roadmap build {cell or '<cell>'} --out {Path(str(path)).name}"
-
-
-def code_version() -> str:
-    try:
-        return metadata.version("servoplan")
-    except metadata.PackageNotFoundError:
-        return "0+unknown"
 
 
 @dataclass
@@ -346,7 +339,7 @@ def _scene_meta(cell: Cell, robot: Any, dcc: Dcc) -> dict[str, Any]:
         "lower": robot.lower.tolist(),
         "upper": robot.upper.tolist(),
         "margin": dcc.margin,
-        "code_version": code_version(),
+        "code_version": version(),
     }
 
 

@@ -26,6 +26,7 @@ from typing import Any
 from fastapi import APIRouter, Depends, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from planner.version import version
 from service import http_errors
 from service.admission import Pools, StepAdmission
 from service.auth import TokenGate, require_token
@@ -43,7 +44,6 @@ from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
 from service.stream import router as stream_router
-from service.version import version
 
 
 class BodyLimit:

@@ -52,7 +52,7 @@ from planner.dcc import Dcc
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
 from service.cells import CellRegistry
-from service.errors import RoadmapMismatch, SessionBusy, TooManySessions, not_found, too_many_sessions, validation
+from service.errors import RoadmapMismatch, SessionBusy, not_found, too_many_sessions, validation
 from service.ids import new_session_id, recording_name
 from service.logs import log_event
 from service.metrics import Metrics
@@ -195,7 +195,7 @@ class SessionManager:
     def create(self, body: SessionCreate) -> Session:
         st = self.settings
         if self.live_count() >= st.max_sessions:
-            raise self._too_many()
+            raise too_many_sessions(self.settings.max_sessions)
         cell, cell_ref = self._resolve_cell(body.cell)
         loaded = None
         task = ServoTask.from_cell(cell)
@@ -250,7 +250,7 @@ class SessionManager:
                 self._sessions[sid] = session
         if over:
             self._close_recorder(session, "not created: too many sessions")
-            raise self._too_many()
+            raise too_many_sessions(self.settings.max_sessions)
         self.metrics.sessions_created.inc()
         self._update_gauge()
         log_event(
@@ -282,9 +282,6 @@ class SessionManager:
         if ex.inner_loop == "quintic-pid" and cell.mpc.dt * ex.rate_hz < 2.0 - 1e-9:
             raise validation(f"execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {cell.mpc.dt} s)")
         return cell.model_copy(update={"execution": ex})
-
-    def _too_many(self) -> TooManySessions:
-        return too_many_sessions(self.settings.max_sessions)
 
     def created_body(self, s: Session) -> dict[str, Any]:
         return {

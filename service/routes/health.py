@@ -6,11 +6,11 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Response
 
+from planner.version import version
 from service.metrics import Metrics
 from service.roadmaps import RoadmapRegistry
 from service.routes import deps
 from service.schemas import Health
-from service.version import version
 
 router = APIRouter(tags=["operations"])
 

@@ -1,4 +1,4 @@
-"""The installed servoplan version (one lookup for the app, the routes and the logs)."""
+"""The installed servoplan version: the one lookup for roadmap files, the service, its logs and the bench record."""
 
 from __future__ import annotations
 
