@@ -49,6 +49,7 @@ def robot_acm(
     from importlib import resources
 
     from planner import acm
+    from planner.acm_sampling import generate
     from planner.urdf import UrdfError
 
     path = Path(urdf)
@@ -58,7 +59,7 @@ def robot_acm(
             _fail(f"{urdf}: no such URDF file, and not a bundled robot")
         path = bundled
     try:
-        result = acm.generate(path, samples=samples, seed=seed, clearance=clearance)
+        result = generate(path, samples=samples, seed=seed, clearance=clearance)
     except (UrdfError, ValueError) as exc:
         _fail(f"{path.name}: {exc}")
     target = out or acm.acm_path(path)

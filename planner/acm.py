@@ -19,7 +19,7 @@ configurations within the joint limits, every link pair the collision world woul
 
 The result is a TOML file beside the URDF (``<robot>.acm.toml``) that records the URDF's
 SHA-256, so a changed robot is refused until the file is regenerated with
-``servoplan robot acm URDF``. ``CollisionWorld.from_cell`` adds its disabled pairs to the
+``servoplan robot acm URDF`` (``planner.acm_sampling.generate``). ``CollisionWorld.from_cell`` adds its disabled pairs to the
 cell's ``collision.ignore_pairs`` when self-collision is on.
 """
 
@@ -27,11 +27,8 @@ from __future__ import annotations
 
 import hashlib
 import tomllib
-from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
-
-import numpy as np
 
 ALWAYS = 0.95  # fraction of samples within the clearance that makes a pair "always"
 CLEARANCE = 0.02  # m: "in contact" for the always test; >= the bundled cells' margin δ
@@ -102,29 +99,6 @@ def acm_path(urdf: Path) -> Path:
 
 def urdf_sha256(urdf: Path) -> str:
     return hashlib.sha256(urdf.read_bytes()).hexdigest()
-
-
-def generate(urdf: Path, samples: int = 2000, seed: int = 0, clearance: float = CLEARANCE) -> Acm:
-    """Sample ``samples`` configurations of the robot in ``urdf`` and classify its link pairs."""
-    from planner.collision import CollisionWorld
-    from planner.robot import Robot
-
-    if samples < 1:
-        raise ValueError(f"samples must be >= 1, got {samples}")
-    robot = Robot.from_urdf(urdf)
-    world = CollisionWorld(robot, [], self_collision=True)
-    names = world.self_pairs
-    groups: dict[tuple[str, str], list[int]] = defaultdict(list)
-    for i, (a, b) in enumerate(names):
-        groups[tuple(sorted((a, b)))].append(i)  # type: ignore[arg-type]
-    rng = np.random.default_rng(seed)
-    Q = rng.uniform(robot.lower, robot.upper, size=(samples, robot.dof))
-    D = np.array([world.self_pair_distances(q) for q in Q]).reshape(samples, len(names))
-    pairs = []
-    for links, idx in sorted(groups.items()):
-        d = D[:, idx].min(axis=1)
-        pairs.append(PairStats(links, float(np.mean(d <= 0.0)), float(np.mean(d <= clearance)), float(d.min())))
-    return Acm(urdf_sha256(urdf), samples, seed, clearance, pairs)
 
 
 def load(path: Path, urdf: Path) -> Acm:

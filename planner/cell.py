@@ -457,7 +457,7 @@ def parse_cell(
 
 
 def _check_robot(cell: Cell, source: str) -> None:
-    from planner.robot import Robot
+    from planner.robot import Robot, joint_limits  # deferred: a cell is data, reading its URDF is the robot's
     from planner.urdf import UrdfError
 
     path = cell.urdf_path()
@@ -488,17 +488,6 @@ def _check_robot(cell: Cell, source: str) -> None:
     if np.any(q0 < lo - 1e-9) or np.any(q0 > hi + 1e-9):
         bad = [i + 1 for i in range(robot.dof) if not lo[i] - 1e-9 <= q0[i] <= hi[i] + 1e-9]
         raise CellError(f"{source}: start.q_deg: joint(s) {bad} outside the joint limits")
-
-
-def joint_limits(cell: Cell, robot: Any) -> tuple[Array, Array]:
-    """The cell's joint limits: the URDF's, tightened by robot.lower_deg / upper_deg."""
-    lo, hi = robot.lower.copy(), robot.upper.copy()
-    scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
-    if cell.robot.lower_deg is not None:
-        lo = np.maximum(lo, np.asarray(cell.robot.lower_deg) * scale)
-    if cell.robot.upper_deg is not None:
-        hi = np.minimum(hi, np.asarray(cell.robot.upper_deg) * scale)
-    return lo, hi
 
 
 CELLS_ENV = "SERVOPLAN_CELLS"

@@ -25,16 +25,20 @@ with z_a the body's joint axis and o_a its origin in the base frame.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.cell import Cell, joint_limits
 from planner.shapes import Shape
 from planner.transforms import Array, cross, inv_transform
 from planner.urdf import UrdfError, UrdfJoint, UrdfModel, parse_urdf
+
+if TYPE_CHECKING:  # annotations only: the cell module reads robots (to check a cell), never the other way round
+    from planner.cell import Cell
 
 
 @dataclass(frozen=True)
@@ -407,6 +411,17 @@ class Robot:
     def within_limits(self, q: Array, tol: float = 0.0) -> bool:
         q = np.asarray(q)
         return bool(np.all(q >= self.lower - tol) and np.all(q <= self.upper + tol))
+
+
+def joint_limits(cell: Cell, robot: Robot) -> tuple[Array, Array]:
+    """The cell's joint limits: the URDF's, tightened by robot.lower_deg / upper_deg."""
+    lo, hi = robot.lower.copy(), robot.upper.copy()
+    scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
+    if cell.robot.lower_deg is not None:
+        lo = np.maximum(lo, np.asarray(cell.robot.lower_deg) * scale)
+    if cell.robot.upper_deg is not None:
+        hi = np.minimum(hi, np.asarray(cell.robot.upper_deg) * scale)
+    return lo, hi
 
 
 def _place(shape: Shape, offset: Array) -> Shape:
