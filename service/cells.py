@@ -19,7 +19,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from planner.cell import BUNDLED_CELLS, Cell, CellError, cell_files, load_cell, parse_cell
+from planner.cell import BUNDLED_CELLS, Cell, CellError, bundled_robots, cell_files, load_cell, parse_cell
 from service.errors import validation
 from service.logs import log_event
 
@@ -41,10 +41,6 @@ class ServedCell:
         }
 
 
-def _bundled_robot_files() -> set[str]:
-    return {p.name for p in resources.files("planner.robots").iterdir() if p.name.endswith(".urdf")}
-
-
 class CellRegistry:
     """Bundled cells and the operator's, by name; the robot files inline cells may name."""
 
@@ -53,7 +49,7 @@ class CellRegistry:
         self.items: dict[str, ServedCell] = {}
         self.skipped: list[dict[str, str]] = []
         self.robots: dict[str, tuple[Path, tuple[Path, ...]]] = {}  # file name -> (URDF, package path)
-        self._bundled_robots = _bundled_robot_files()
+        self._bundled_robots = set(bundled_robots())
         for name in BUNDLED_CELLS:
             cell = load_cell(name)
             self.items[name] = ServedCell(name, cell, "bundled", len(cell.start.q_deg))
