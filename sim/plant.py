@@ -341,8 +341,11 @@ class Plant:
         uv = self.camera.project(Pc[front])
         return float(np.linalg.norm(uv - self.desired[front], axis=1).mean())
 
-    def _capture(self) -> None:
-        Pc = self.model.points_in_camera(self.q)
+    def _observe(self, q: Array) -> Array:
+        """The features the camera reports at q: (n, 2) projected pixels, NaN for a point
+        outside the image or behind the camera, then dropped (``dropout``) and noised
+        (``noise_px``), in that order of random draws."""
+        Pc = self.model.points_in_camera(q)
         uv = self.camera.project(Pc)
         ok = self.camera.in_image(uv, 0.0, Z=Pc[:, 2])
         n = len(uv)
@@ -351,7 +354,10 @@ class Plant:
         if self.noise_px > 0:
             uv = uv + self.rng.normal(0.0, self.noise_px, size=(n, 2))
         uv[~ok] = np.nan
-        self._frames.append(_Frame(uv, self.t))
+        return uv
+
+    def _capture(self) -> None:
+        self._frames.append(_Frame(self._observe(self.q), self.t))
 
     def q_at(self, t: float) -> Array:
         """The true q at time t (the newest 1 kHz sample at or before t; t0 for earlier times)."""
@@ -365,17 +371,7 @@ class Plant:
         frame = self._frame_cache.get(k)
         if frame is None:
             c = k / self.frame_rate  # type: ignore[operator]
-            q = self.q_at(c)
-            Pc = self.model.points_in_camera(q)
-            uv = self.camera.project(Pc)
-            ok = self.camera.in_image(uv, 0.0, Z=Pc[:, 2])
-            n = len(uv)
-            if self.dropout > 0:
-                ok &= self.rng.random(n) >= self.dropout
-            if self.noise_px > 0:
-                uv = uv + self.rng.normal(0.0, self.noise_px, size=(n, 2))
-            uv[~ok] = np.nan
-            frame = _Frame(uv, c)
+            frame = _Frame(self._observe(self.q_at(c)), c)
             self._frame_cache = {kk: f for kk, f in self._frame_cache.items() if kk > k - 8}
             self._frame_cache[k] = frame
         return frame
