@@ -1,4 +1,4 @@
-"""The package layering holds and no module imports itself back.
+"""The package layering holds, no module imports itself back, and a class name means one class.
 
 Layers, bottom up: ``planner`` <- ``controller`` <- ``service``; ``clients``, ``sim`` and
 ``bench`` sit at the edge and may import any layer, which never imports them. Every
@@ -130,6 +130,19 @@ def test_layers_import_only_downwards() -> None:
 def test_no_import_cycles() -> None:
     found = cycles(import_graph())
     assert not found, found
+
+
+def test_class_names_are_unique() -> None:
+    """Two module-level classes of one name (three ``Region``s, two ``_Strict``s before) are
+    two concepts with one name: each gets the name of what it is."""
+    where: dict[str, list[str]] = {}
+    for pkg in PACKAGES:
+        for path in sorted((ROOT / pkg).rglob("*.py")):
+            for node in ast.parse(path.read_text(encoding="utf-8")).body:
+                if isinstance(node, ast.ClassDef):
+                    where.setdefault(node.name, []).append(_module_name(path))
+    twice = {name: mods for name, mods in where.items() if len(mods) > 1}
+    assert not twice, twice
 
 
 def test_cycle_detection_finds_a_cycle() -> None:
