@@ -240,6 +240,13 @@ class CollisionSpec(StrictModel):
 A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², the arm's manual
 
 
+def default_accel_limits(dof: int) -> Array:
+    """The A465's acceleration limits [rad/s²]; joints past the sixth get the wrist value."""
+    a = np.full(dof, A465_ACCEL_LIMITS[-1])
+    a[: min(dof, 6)] = A465_ACCEL_LIMITS[: min(dof, 6)]
+    return a
+
+
 class QuinticPidGains(StrictModel):
     """The inner loop's PID on each joint (a = r̈ + Kp·e + Ki·∫e + Kd·ė, reference feed-forward)."""
 
@@ -295,9 +302,7 @@ class ExecutionSpec(StrictModel):
     def accel(self, dof: int) -> Array:
         if self.accel_limit_rad_s2 is not None:
             return np.asarray(self.accel_limit_rad_s2, dtype=float)
-        a = np.full(dof, A465_ACCEL_LIMITS[-1])
-        a[: min(dof, 6)] = A465_ACCEL_LIMITS[: min(dof, 6)]
-        return a
+        return default_accel_limits(dof)
 
     def tolerance(self, dof: int) -> Array:
         t = self.tracking_tolerance_rad

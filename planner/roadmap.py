@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.cell import Cell
+from planner.cell import MAX_DOF, Cell
 from planner.collision import CollisionWorld
 from planner.dcc import DCC_VERSION, Dcc
 from planner.transforms import Array
@@ -42,7 +42,6 @@ FORMAT_VERSION = 1
 ARRAYS = ("milestones", "clearance", "edges", "boxes_lo", "boxes_hi", "box_edge")
 MAX_META_BYTES = 1 << 20
 MAX_FILE_BYTES = 8 << 30  # generous: a 100k-milestone roadmap is about 0.2 GiB
-MAX_DOF = 32
 
 
 class RoadmapError(ValueError):

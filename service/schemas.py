@@ -13,10 +13,9 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.mpc import CELL_FIELDS
-from planner.cell import MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW
+from planner.cell import MAX_DOF, MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW
 from planner.strict import Finite, MeasuredPixel, StrictModel
 
-MAX_DOF = 32
 MAX_POINTS = 64
 MAX_T = 9e9  # seconds; beyond this t does not fit a recording's int64-nanosecond timeline
 

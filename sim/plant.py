@@ -88,7 +88,7 @@ from numpy.typing import ArrayLike
 from controller.camera import Camera
 from controller.execution import brake_accel, brake_fraction, brake_time
 from controller.image_model import ImageModel
-from planner.cell import CameraSpec, Cell, ExecutionSpec, Pose
+from planner.cell import CameraSpec, Cell, ExecutionSpec, Pose, default_accel_limits
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
 from planner.transforms import Array, inv_transform
@@ -99,16 +99,8 @@ REALISTIC_FRICTION = 1.0  # rad/s²
 REALISTIC_COUPLING = 0.2
 REALISTIC_VIBRATION = (1.0, 5.0)  # rad/s², Hz  # the cell's [execution] (latency, encoder error, 30 fps, quintic-PID), or q += dt·q̇
 VIOLATION_KINDS = ("joint", "velocity", "fov", "collision")
-A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², docs/paper.md (the robot)
 JOINT_TOL = 1e-9  # rad
 VELOCITY_RTOL = 1e-6
-
-
-def default_accel_limits(dof: int) -> Array:
-    """The A465's acceleration limits; joints past the sixth get the wrist value."""
-    a = np.full(dof, A465_ACCEL_LIMITS[-1])
-    a[: min(dof, 6)] = A465_ACCEL_LIMITS[: min(dof, 6)]
-    return a
 
 
 @dataclass
