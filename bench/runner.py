@@ -27,6 +27,7 @@ from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+from rich.text import Text
 
 from bench.isolation import GcState, Leftovers, Snapshot, settle
 from bench.record import git_state, load_record, readme_block, readme_with_block
@@ -141,7 +142,7 @@ def run_bench(console: Console, quick: bool = False, json_out: Path | None = Non
         if unknown or not wanted:
             err = Console(stderr=True)
             what = f"unknown bench section{'s' if len(unknown) > 1 else ''}: {', '.join(unknown)}" if unknown else "no bench section named"
-            err.print(f"[bold red]error:[/] {what}; valid sections: {', '.join(SECTIONS)}")
+            err.print(Text.assemble(("error:", "bold red"), f" {what}; valid sections: {', '.join(SECTIONS)}"), soft_wrap=True, highlight=False)
             return 2
         names = [n for n in SECTIONS if n in wanted]
 

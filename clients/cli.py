@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 from rich.console import Console
+from rich.text import Text
 from rich.table import Table
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, help="Constraint-aware visual servoing: roadmaps, service, simulation, benchmarks.")
@@ -22,8 +23,13 @@ console = Console()
 err = Console(stderr=True)
 
 
+def _say_error(msg: object) -> None:
+    """One error line on stderr: never wrapped (a path stays copyable), never read as markup."""
+    err.print(Text.assemble(("error:", "bold red"), " ", str(msg)), soft_wrap=True, highlight=False)
+
+
 def _fail(msg: str, code: int = 2) -> None:
-    err.print(f"[bold red]error:[/] {msg}")
+    _say_error(msg)
     raise typer.Exit(code)
 
 
@@ -310,7 +316,7 @@ def bench_table(
     try:
         code, text = make_table(record, readme, check)
     except RecordError as exc:
-        err.print(f"[bold red]error:[/] {exc}", highlight=False)
+        _say_error(exc)
         raise typer.Exit(2) from None
     print(text)
     raise typer.Exit(code)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def _servoplan(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).parent / "servoplan"
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "clients.cli"]
-    return subprocess.run([*cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False)
+    env = {**os.environ, "COLUMNS": "40"}  # a narrow terminal: an error naming a path must not be wrapped inside it
+    return subprocess.run([*cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False, env=env)
 
 
 def test_figure_met_follows_budget_and_comparison() -> None:
@@ -241,4 +243,4 @@ def test_bench_table_check_fails_on_a_stale_readme(tmp_path: Path) -> None:
     assert out.returncode == 0 and "matches" in out.stdout, out.stdout + out.stderr
     readme.write_text("# no block\n", encoding="utf-8")
     out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60)
-    assert out.returncode == 2 and "README.md" in out.stderr and "bench:begin" in out.stderr, out.stderr
+    assert out.returncode == 2 and f"{readme}: " in out.stderr and "bench:begin" in out.stderr, out.stderr
