@@ -316,12 +316,14 @@ def test_world_other_obstacle_kinds(tmp_path: Path, rng: np.random.Generator) ->
     for ob in obstacles:
         w = CollisionWorld(robot, [ob])
         cap = w.shapes[0].shape
-        ob_pts = _solid_points(ob, rng, 40000)
+        ob_tree = cKDTree(_solid_points(ob, rng, 40000))
         for q in np.linspace(-3.0, 3.0, 13):
             got = w.distance(np.array([q]))
             T = w.shape_poses(np.array([q]))[0]
             arm = _solid_points(Shape("capsule", cap.size, T), rng, 40000)
-            achieved = float(cKDTree(ob_pts).query(arm)[0].min())
+            # exact below the bound, inf beyond it: either way both assertions decide as with an unbounded query
+            bound = max(got, 0.0) + 0.01
+            achieved = float(ob_tree.query(arm, distance_upper_bound=bound)[0].min())
             assert got <= achieved + w.distance_tolerance
             if got > 0:
                 assert achieved - got < 2e-3
