@@ -81,17 +81,88 @@ def _worker_cpu(client) -> dict[str, float]:  # noqa: ANN001
     return client.run(time.process_time)
 
 
+def dask_build_child(cell_name: str, milestones: int, seed: int, workers: int) -> None:
+    """The Dask build of the ``roadmap`` section, run as ``python -c`` in a process of its own.
+
+    Everything ``dask.distributed`` starts lives in this process and dies with it: the local
+    cluster's scheduler, its event-loop thread and the ``Dask-Offload`` thread pool that
+    ``distributed.utils`` creates on import and starts on first use (a module-level executor
+    no public API shuts down). In the bench process they would be alive at the start of
+    every later section. Progress lines ``P phase k total`` and one ``RESULT {json}`` line
+    go to stdout."""
+    import json
+
+    from clients.cluster import cluster
+    from planner.cell import load_cell
+    from planner.roadmap import build_roadmap
+
+    def progress(phase: str, k: int, total: int) -> None:
+        print("P", phase, k, total, flush=True)
+
+    cell = load_cell(cell_name)
+    t0 = time.perf_counter()
+    with cluster(workers=workers) as dask_map:
+        startup_s = time.perf_counter() - t0
+        w0 = _worker_cpu(dask_map.client)
+        t0, c0 = time.perf_counter(), time.process_time()
+        rm = build_roadmap(cell, milestones=milestones, seed=seed, progress=progress, executor=dask_map)
+        dask_s, main_cpu = time.perf_counter() - t0, time.process_time() - c0
+        w1 = _worker_cpu(dask_map.client)
+    spent = sorted((w1[a] - w0[a] for a in w1 if a in w0), reverse=True)
+    out = {"startup_s": startup_s, "dask_s": dask_s, "main_cpu": main_cpu, "spent": spent,
+           "phase_seconds": rm.meta["phase_seconds"], "checksum": _roadmap_checksum(rm)}
+    print("RESULT", json.dumps(out), flush=True)
+
+
+_DASK_CHILD = "import sys; from bench.roadmap import dask_build_child; dask_build_child(sys.argv[1], *map(int, sys.argv[2:]))"
+
+
+def _dask_build(ctx: BenchContext, n: int, seed: int, workers: int) -> dict[str, Any]:
+    """``dask_build_child`` in a fresh process (this checkout first on its path); its result."""
+    import json
+    import os
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, *[p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]])}
+    what = f"building PRM on Dask ({workers} workers)"
+    ctx.status(f"starting a local Dask cluster, {workers} workers, in a process of its own")
+    result = None
+    with tempfile.TemporaryFile("w+") as errf:
+        proc = subprocess.Popen([sys.executable, "-c", _DASK_CHILD, ctx.cell_name, str(n), str(seed), str(workers)],
+                                stdout=subprocess.PIPE, stderr=errf, text=True, env=env)
+        try:
+            assert proc.stdout is not None
+            for line in proc.stdout:
+                if line.startswith("P "):
+                    _, phase, k, total = line.split()
+                    ctx.status(f"{what}, {k}/{total} {phase}")
+                elif line.startswith("RESULT "):
+                    result = json.loads(line[len("RESULT "):])
+        finally:
+            try:
+                proc.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        errf.seek(0)
+        err = errf.read()
+    if result is None:
+        tail = [ln for ln in err.splitlines() if "nanobind" not in ln][-5:]
+        raise RuntimeError(f"the Dask build process failed (exit {proc.returncode}): {' | '.join(tail)}")
+    return result
+
+
 def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_checksum: str, serial_cpu: float) -> list[Figure]:  # noqa: ANN001
     """The n-milestone build three ways in this run: OMPL's og.PRM with DCC inline (the
     baseline, one process), the batched build in this process (timed above), and the batched
-    build on a local Dask cluster of this machine's cores; their phases, and equality.
+    build on a local Dask cluster of this machine's cores (driven from a process of its own,
+    ``dask_build_child``: nothing of Dask stays behind in the bench); their phases, and equality.
 
     CPU seconds beside the wall times: on a machine shared with other work the wall time
     of a parallel build says little, the CPU each worker spent says what it costs."""
     import os
 
-    from clients.cluster import cluster
-    from planner.roadmap import build_roadmap, build_roadmap_ompl
+    from planner.roadmap import build_roadmap_ompl
 
     cell, world = ctx.cell(), ctx.world()
     cores = os.cpu_count() or 1
@@ -99,31 +170,23 @@ def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_check
     ompl = build_roadmap_ompl(cell, milestones=n, seed=seed, world=world)
     ompl_s, ompl_cpu = time.perf_counter() - t0, time.process_time() - c0
     same_graph = _graph(ompl) == _graph(serial)
-    ctx.status(f"starting a local Dask cluster, {cores} workers")
-    t0 = time.perf_counter()
-    with cluster(workers=cores) as dask_map:
-        startup_s = time.perf_counter() - t0
-        w0 = _worker_cpu(dask_map.client)
-        t0, c0 = time.perf_counter(), time.process_time()
-        rm = build_roadmap(cell, milestones=n, seed=seed, progress=_status(ctx, f"building PRM on Dask ({cores} workers)"), executor=dask_map)
-        dask_s, main_cpu = time.perf_counter() - t0, time.process_time() - c0
-        w1 = _worker_cpu(dask_map.client)
-    spent = sorted((w1[a] - w0[a] for a in w1 if a in w0), reverse=True)
+    got = _dask_build(ctx, n, seed, cores)
+    startup_s, dask_s, main_cpu, spent = got["startup_s"], got["dask_s"], got["main_cpu"], got["spent"]
     serial_s = float(serial.meta["build_seconds"])
-    ph, sph = rm.meta["phase_seconds"], serial.meta["phase_seconds"]
+    ph, sph = got["phase_seconds"], serial.meta["phase_seconds"]
     rest = ph["milestones"] + ph["candidates"] + ph["assembly"]
     return [
         Figure(f"build on Dask, {n} milestones", dask_s, "s", 10.0, detail=f"local cluster, {cores} worker processes × 1 thread, started beforehand ({startup_s:.1f} s); "
                f"{dask_s and serial_s / dask_s:.2f}× the serial build, {dask_s and ompl_s / dask_s:.2f}× OMPL's PRM"),
         Figure(f"  Dask build, CPU of the busiest worker, {n} milestones", spent[0] if spent else float("nan"), "s",
-               detail=f"workers {', '.join(f'{x:.1f}' for x in spent)} s CPU, this process {main_cpu:.1f} s (scheduler, client, serial phases)"),
+               detail=f"workers {', '.join(f'{x:.1f}' for x in spent)} s CPU, the client process {main_cpu:.1f} s (scheduler, client, serial phases)"),
         Figure(f"  baseline: OMPL og.PRM, DCC inline, {n} milestones", ompl_s, "s", detail=f"one process, every motion checked inside growRoadmap (the build before batching); {ompl_cpu:.1f} s CPU"),
         Figure(f"  serial batched build, {n} milestones", serial_s, "s", detail=f"this process, {serial_cpu:.1f} s CPU; phases: milestones {sph['milestones']:.2f} s, candidates {sph['candidates']:.2f} s, "
                f"certification {sph['certification']:.2f} s, assembly {sph['assembly']:.2f} s"),
         Figure(f"  Dask build phases, {n} milestones", ph["certification"], "s", detail=f"certification (parallel); the rest {rest:.2f} s: milestones {ph['milestones']:.2f} s (parallel FCL), "
                f"candidates {ph['candidates']:.2f} s (serial k-d tree), assembly {ph['assembly']:.2f} s (serial)"),
         Figure("  Dask cluster start-up", startup_s, "s", detail=f"LocalCluster, {cores} processes, until all workers joined"),
-        Figure(f"same roadmap on Dask as serial ({n})", float(_roadmap_checksum(rm) == serial_checksum), "bool", 1.0, compare=">=", detail="checksums of all arrays"),
+        Figure(f"same roadmap on Dask as serial ({n})", float(got["checksum"] == serial_checksum), "bool", 1.0, compare=">=", detail="checksums of all arrays (the Dask build in a fresh process)"),
         Figure(f"same graph as OMPL's og.PRM ({n})", float(same_graph), "bool", 1.0, compare=">=", detail="milestones, edges and boxes bit for bit; numbering aside"),
     ]
 

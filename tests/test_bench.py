@@ -6,6 +6,7 @@ import json
 import math
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -161,6 +162,44 @@ def test_runner_detects_a_section_that_leaks(toy_sections, tmp_path: Path) -> No
     start, end = _isolation(doc, "toy-after")  # clean itself, but the thread is still there
     assert start["value"] == 1 and start["met"] is False and "toy-leaked-thread" in start["detail"]
     assert end["met"] is True
+
+
+def test_runner_catches_dasks_offload_thread(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    """The leak the roadmap section had: using ``dask.distributed`` in the bench process
+    starts the ``Dask-Offload`` thread of distributed's module-level executor, which no
+    public API stops. A section that does so is caught (and every later one sees it); the
+    roadmap section therefore drives its Dask build from a process of its own."""
+    import io
+
+    from rich.console import Console
+
+    import bench.runner as runner
+    from bench.section import SHARES, section
+
+    utils = pytest.importorskip("distributed.utils")
+    if any(t.name.startswith("Dask-Offload") for t in threading.enumerate()):
+        pytest.skip("an earlier test in this process already started the Dask-Offload thread")
+    monkeypatch.setattr(runner, "SETTLE_S", 0.5)
+
+    def offload(ctx, quick):  # noqa: ANN001, ANN202
+        utils._offload_executor.submit(lambda: None).result()  # noqa: SLF001 - what distributed does on first (de)serialisation
+        return [Figure("toy", 1.0, "x")]
+
+    def after(ctx, quick):  # noqa: ANN001, ANN202
+        return [Figure("toy", 1.0, "x")]
+
+    section("toy-dask")(offload)
+    section("toy-dask-after")(after)
+    try:
+        code = runner.run_bench(Console(file=io.StringIO(), width=200), quick=True, json_out=tmp_path / "b.json", only=["toy-dask", "toy-dask-after"])
+    finally:
+        for n in ("toy-dask", "toy-dask-after"):
+            SECTIONS.pop(n, None)
+            SHARES.pop(n, None)
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert code == 1 and doc["leaked"] == ["toy-dask", "toy-dask-after"], doc["leaked"]
+    assert any(t.startswith("Dask-Offload") for t in doc["isolation"]["toy-dask"]["left"])
+    assert any(t.startswith("Dask-Offload") for t in doc["isolation"]["toy-dask-after"]["at_start"])
 
 
 def test_runner_resets_gc_and_drops_unshared_cache(toy_sections, monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
