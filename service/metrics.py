@@ -24,6 +24,7 @@ class Metrics:
         self.sessions_created = Counter("servoplan_sessions_created", "sessions created", registry=r)
         self.sessions_halted = Counter("servoplan_sessions_halted", "sessions halted by the watchdog", registry=r)
         self.rejected = Counter("servoplan_rejected_requests", "requests answered with a 4xx, by status", ["status"], registry=r)
+        self.recording_dropped = Counter("servoplan_recording_dropped_steps", "answered steps not recorded: the session's recorder queue was full", registry=r)
         self.roadmaps = Gauge("servoplan_roadmaps", "roadmaps loaded", registry=r)
 
     def observe_step(self, status: str, reason: str, latency_s: float, timings_ms: dict[str, float]) -> None:

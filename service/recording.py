@@ -21,7 +21,9 @@ A blueprint lays these out so the replay opens ready to read.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rerun as rr
@@ -32,6 +34,7 @@ from controller.task import ServoTask
 from planner.transforms import Array
 
 APP_ID = "servoplan"
+StepRow = tuple[int, float, Array, Array, StepResult]  # (step index, t, q, features, result)
 
 
 def _quat_xyzw(R: Array) -> Array:
@@ -165,65 +168,129 @@ class SessionRecorder:
 
     # -------------------------------------------------------------------- steps
     def log_step(self, step_index: int, t: float, q: Array, features: Array, result: StepResult) -> None:
-        if self.closed:
+        """One step: ``log_steps`` of a batch of one."""
+        self.log_steps([(step_index, t, q, features, result)])
+
+    def log_steps(self, steps: Sequence[StepRow]) -> None:
+        """A batch of consecutive steps ``(step_index, t, q, features, result)``, in step order,
+        written column-wise: one ``rr.send_columns`` per entity for the whole batch (rerun's
+        cost is per call, not per row: a batch of 50 steps costs about what one step did).
+
+        Every step gets the same rows on timelines ``step`` and ``t`` as with one ``rr.log``
+        per entity and step: features, lost features (at their last known place),
+        predictions, robot, camera, joints, velocities, box, servo series, status changes;
+        joint and velocity limits every 25th step. The stream's time is left at the last step
+        (``log_event`` after a batch is stamped with it)."""
+        if self.closed or not steps:
             return
         rec, task = self.rec, self.task
-        robot = task.robot
-        rec.set_time("step", sequence=int(step_index))
-        rec.set_time("t", duration=float(t))
-        features = np.asarray(features, dtype=float)
-        ok = np.all(np.isfinite(features), axis=1)
-        self._last_seen[ok] = features[ok]
-        rec.log("image/features", rr.Points2D(features[ok], colors=[30, 110, 230], radii=3.0))
-        lost = ~ok & np.all(np.isfinite(self._last_seen), axis=1)
-        rec.log("image/lost", rr.Points2D(self._last_seen[lost], colors=[250, 160, 0], radii=5.0, labels=["lost"] * int(lost.sum())))
-        if result.prediction_uv is not None:
-            strips = [result.prediction_uv[:, j, :] for j in range(task.n_points) if ok[j]]
-            rec.log("image/prediction", rr.LineStrips2D(strips, colors=[120, 120, 255], radii=1.0))
+        robot, world = task.robot, task.world
+        n_pts = task.n_points
+        idx = np.array([int(s[0]) for s in steps], dtype=np.int64)
+        ts = np.array([float(s[1]) for s in steps])
+        Q = np.array([np.asarray(s[2], dtype=float) for s in steps])
+        results = [s[4] for s in steps]
+        N = len(steps)
+        ns = np.round(ts * 1e9).astype("timedelta64[ns]")  # as ``set_time(duration=seconds)`` rounds
+        every = [rr.TimeColumn("step", sequence=idx), rr.TimeColumn("t", duration=ns)]
 
-        world = task.world
-        poses = world.shape_poses(q)
-        shapes = world.shapes
-        caps = [(i, bs.shape) for i, bs in enumerate(shapes) if bs.shape.kind == "capsule"]
+        def at(mask: list[bool]) -> list[rr.TimeColumn]:
+            sel = np.flatnonzero(mask)
+            return [rr.TimeColumn("step", sequence=idx[sel]), rr.TimeColumn("t", duration=ns[sel])]
+
+        def send(path: str, times: list[rr.TimeColumn], *columns: Any) -> None:
+            rr.send_columns(path, indexes=times, columns=[c for group in columns for c in group], recording=rec)
+
+        # image plane: tracked features, lost ones at their last known place, predicted paths
+        feat_pos, feat_n, lost_pos, lost_n, strips, strips_n, has_pred = [], [], [], [], [], [], []
+        for s, r in zip(steps, results):
+            f = np.asarray(s[3], dtype=float)
+            ok = np.all(np.isfinite(f), axis=1)
+            self._last_seen[ok] = f[ok]
+            lost = ~ok & np.all(np.isfinite(self._last_seen), axis=1)
+            feat_pos.append(f[ok])
+            feat_n.append(int(ok.sum()))
+            lost_pos.append(self._last_seen[lost])
+            lost_n.append(int(lost.sum()))
+            has_pred.append(r.prediction_uv is not None)
+            if r.prediction_uv is not None:
+                got = [r.prediction_uv[:, j, :] for j in range(n_pts) if ok[j]]
+                strips += got
+                strips_n.append(len(got))
+        send("image/features", every, rr.Points2D.columns(positions=np.concatenate(feat_pos).reshape(-1, 2)).partition(feat_n),
+             rr.Points2D.columns(colors=[[30, 110, 230]] * N, radii=[3.0] * N))
+        n_lost = sum(lost_n)
+        send("image/lost", every, rr.Points2D.columns(positions=np.concatenate(lost_pos).reshape(-1, 2), labels=["lost"] * n_lost).partition(lost_n),
+             rr.Points2D.columns(colors=[[250, 160, 0]] * N, radii=[5.0] * N))
+        if any(has_pred):
+            k = len(strips_n)
+            send("image/prediction", at(has_pred), rr.LineStrips2D.columns(strips=strips).partition(strips_n),
+                 rr.LineStrips2D.columns(colors=[[120, 120, 255]] * k, radii=[1.0] * k))
+
+        # the cell: the robot's capsules posed, the camera, the predicted tool path
+        caps = [(i, bs.shape) for i, bs in enumerate(world.shapes) if bs.shape.kind == "capsule"]
         if caps:
-            starts = [poses[i][:3, 3] - poses[i][:3, 2] * s.size[1] / 2 for i, s in caps]
-            rec.log(
-                "world/robot",
-                rr.Capsules3D(
-                    lengths=[s.size[1] for _, s in caps],
-                    radii=[s.size[0] for _, s in caps],
-                    translations=starts,
-                    quaternions=_quat_xyzw(poses[[i for i, _ in caps], :3, :3]),
-                    colors=[200, 200, 210],
-                ),
-            )
-        Tc = task.model.camera_pose(q)
-        rec.log("world/camera", rr.Transform3D(translation=Tc[:3, 3], quaternion=rr.Quaternion(xyzw=_quat_xyzw(Tc[:3, :3]))))
-        if result.prediction_q is not None:
-            tool = robot.fk(result.prediction_q)[:, :3, 3]
-            rec.log("world/prediction", rr.LineStrips3D([tool], colors=[120, 120, 255], radii=0.002))
+            ci = [i for i, _ in caps]
+            poses = world.shape_poses(Q)[:, ci]  # (N, n_caps, 4, 4)
+            half = np.array([c.size[1] / 2 for _, c in caps])
+            starts = poses[..., :3, 3] - poses[..., :3, 2] * half[None, :, None]
+            nc = len(caps)
+            send("world/robot", every,
+                 rr.Capsules3D.columns(lengths=np.tile([c.size[1] for _, c in caps], N), radii=np.tile([c.size[0] for _, c in caps], N),
+                                       translations=starts.reshape(-1, 3), quaternions=_quat_xyzw(poses[..., :3, :3]).reshape(-1, 4)).partition([nc] * N),
+                 rr.Capsules3D.columns(colors=[[200, 200, 210]] * N))
+        Tc = np.array([task.model.camera_pose(q) for q in Q])
+        send("world/camera", every, rr.Transform3D.columns(translation=Tc[:, :3, 3], quaternion=_quat_xyzw(Tc[:, :3, :3])))
+        with_q = [r.prediction_q is not None for r in results]
+        if any(with_q):
+            tools = [robot.fk(r.prediction_q)[:, :3, 3] for r in results if r.prediction_q is not None]
+            k = len(tools)
+            send("world/prediction", at(with_q), rr.LineStrips3D.columns(strips=tools), rr.LineStrips3D.columns(colors=[[120, 120, 255]] * k, radii=[0.002] * k))
 
-        rec.log("series/joints/q", rr.Scalars(q))
-        rec.log("series/velocity/qd", rr.Scalars(result.qdot))
-        if result.region is not None:
-            rec.log("series/joints/box_lo", rr.Scalars(result.region[0]))
-            rec.log("series/joints/box_hi", rr.Scalars(result.region[1]))
-        if step_index % 25 == 0 or self._limits_pending:
-            rec.log("series/joints/limits", rr.Scalars(np.concatenate([robot.lower, robot.upper])))
-            rec.log("series/velocity/limits", rr.Scalars(np.concatenate([-robot.velocity_limit, robot.velocity_limit])))
+        # series
+        dof = robot.dof
+        send("series/joints/q", every, rr.Scalars.columns(scalars=Q.reshape(-1)).partition([dof] * N))
+        send("series/velocity/qd", every, rr.Scalars.columns(scalars=np.concatenate([np.asarray(r.qdot, dtype=float) for r in results])).partition([dof] * N))
+        boxed = [r.region is not None for r in results]
+        if any(boxed):
+            k = sum(boxed)
+            for side, path in ((0, "series/joints/box_lo"), (1, "series/joints/box_hi")):
+                send(path, at(boxed), rr.Scalars.columns(scalars=np.concatenate([np.asarray(r.region[side], dtype=float) for r in results if r.region is not None])).partition([dof] * k))
+        limits = [int(i) % 25 == 0 for i in idx]
+        if self._limits_pending:
+            limits[0] = True
             self._limits_pending = False
-        rec.log("series/servo/error_px", rr.Scalars(result.error_px if np.isfinite(result.error_px) else np.nan))
-        rec.log("series/servo/cost", rr.Scalars(result.cost if np.isfinite(result.cost) else np.nan))
-        rec.log("series/servo/solve_ms", rr.Scalars(float(result.timings.get("total_ms", np.nan))))
-        rec.log("series/servo/iterations", rr.Scalars(float(result.iterations)))
-        rec.log("series/servo/clearance_m", rr.Scalars(float(np.min(world.body_distances(q)))))
+        if any(limits):
+            k = sum(limits)
+            send("series/joints/limits", at(limits), rr.Scalars.columns(scalars=np.tile(np.concatenate([robot.lower, robot.upper]), k)).partition([2 * dof] * k))
+            send("series/velocity/limits", at(limits), rr.Scalars.columns(scalars=np.tile(np.concatenate([-robot.velocity_limit, robot.velocity_limit]), k)).partition([2 * dof] * k))
 
-        status = f"{result.status}:{result.reason}"
-        if status != self._last_status:
-            level = "WARN" if result.status == "stopped" else "INFO"
-            detail = result.extra.get("detail", "") if result.extra else ""
-            rec.log("log", rr.TextLog(f"step {step_index}: {result.status} {result.reason} {detail}".strip(), level=level))
-            self._last_status = status
+        def finite(x: float) -> float:
+            return float(x) if np.isfinite(x) else float("nan")
+
+        series = {
+            "error_px": [finite(r.error_px) for r in results],
+            "cost": [finite(r.cost) for r in results],
+            "solve_ms": [float(r.timings.get("total_ms", np.nan)) for r in results],
+            "iterations": [float(r.iterations) for r in results],
+            "clearance_m": [float(np.min(world.body_distances(q))) for q in Q],
+        }
+        for name, values in series.items():
+            send(f"series/servo/{name}", every, rr.Scalars.columns(scalars=values))
+
+        changed, texts, levels = [], [], []
+        for i, r in zip(idx, results):
+            status = f"{r.status}:{r.reason}"
+            changed.append(status != self._last_status)
+            if changed[-1]:
+                detail = r.extra.get("detail", "") if r.extra else ""
+                texts.append(f"step {int(i)}: {r.status} {r.reason} {detail}".strip())
+                levels.append("WARN" if r.status == "stopped" else "INFO")
+                self._last_status = status
+        if texts:
+            send("log", at(changed), rr.TextLog.columns(text=texts, level=levels))
+        rec.set_time("step", sequence=int(idx[-1]))
+        rec.set_time("t", duration=float(ts[-1]))
         now = time.monotonic()
         if now - self._last_flush >= self.flush_every_s:
             rec.flush()
@@ -236,6 +303,7 @@ class SessionRecorder:
     def flush(self) -> None:
         if not self.closed:
             self.rec.flush()
+            self._last_flush = time.monotonic()
 
     def close(self) -> None:
         """Finish the file (footer) and release the stream's native threads and buffers.

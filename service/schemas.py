@@ -273,6 +273,7 @@ class SessionState(BaseModel):
     last: LastStep | None
     halted_detail: str | None
     recording: bool
+    recording_dropped: int = Field(0, description="answered steps left out of the recording because its queue was full (never blocks a step)")
     mpc: dict[str, Any]
 
 

@@ -114,6 +114,7 @@ class Session:
     lock: threading.Lock = field(default_factory=threading.Lock)
     unrecorded: collections.deque[tuple[Any, ...]] = field(default_factory=collections.deque)  # answered steps not yet handed to the recorder
     record_lock: threading.Lock = field(default_factory=threading.Lock)
+    recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
 
     @property
     def dof(self) -> int:
@@ -240,7 +241,7 @@ class SessionManager:
             except Exception as exc:  # noqa: BLE001 - recording must never stop servoing
                 log_event("recording.failed", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}")
             else:
-                session.recorder = RecorderWorker(raw, sid, path)
+                session.recorder = RecorderWorker(raw, sid, path, on_drop=self.metrics.recording_dropped.inc)
                 session.recorder.log_event(f"session created: cell {cell.name}, roadmap {session.roadmap_id}, goal {'found' if goal_q is not None else 'none'}")
         with self._lock:
             live = sum(1 for s in self._sessions.values() if s.state == "active")
@@ -456,6 +457,7 @@ class SessionManager:
             "last": s.last,
             "halted_detail": s.halted_detail,
             "recording": s.recording_path is not None and (s.recorder is not None or s.recording_path.is_file()),
+            "recording_dropped": s.recording_dropped + (s.recorder.dropped if s.recorder is not None else 0),
             "mpc": s.mpc_dict(),
         }
 
@@ -504,6 +506,7 @@ class SessionManager:
         if text:
             rec.log_event(text, "warn" if "halted" in text else "info")
         rec.close()
+        s.recording_dropped += rec.dropped
         if rec.dropped:
             log_event("recording.dropped", level="warning", session=s.id, steps=rec.dropped)
 

@@ -177,3 +177,113 @@ def test_every_obstacle_kind_is_drawn(tmp_path: Path) -> None:
     verify(path)
     rows, _ = rows_per_entity(path)
     assert {"/world/obstacles/box", "/world/obstacles/sphere", "/world/obstacles/cylinder", "/world/obstacles/capsule"} <= set(rows)
+
+
+# ------------------------------------------------------------- the recorder queue
+
+
+def recorded_steps(path: Path, entity: str = "/series/servo/error_px") -> list[int]:
+    """The ``step`` timeline values of ``entity``'s rows in a recording, read with rerun."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    steps: list[int] = []
+    with warnings.catch_warnings():  # a live file has no footer yet: rerun reads it whole
+        warnings.simplefilter("ignore")
+        chunks = RrdReader(path).stream().to_chunks()
+    for chunk in chunks:
+        if chunk.entity_path == entity and not chunk.is_static:
+            steps += chunk.to_record_batch().column("step").to_pylist()
+    return sorted(steps)
+
+
+def test_served_recordings_hold_every_step_after_a_clean_shutdown(tmp_path: Path) -> None:
+    """Through a real service: a session deleted after 40 steps and one still live when the
+    service shuts down (lifespan) each have a finished file with every answered step, in
+    order, none dropped; the session state says how many were dropped (0)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from serving import running
+
+    from clients.client import ServoClient
+
+    cell = load_cell("paper-experiment")
+    task = ServoTask.from_cell(cell)
+    n = {"deleted": 40, "live": 25}
+    ids: dict[str, str] = {}
+    with running(recordings_dir=tmp_path / "rec", recorder_factory="default", watchdog_s=60) as url, ServoClient(url) as c:
+        for name, steps in n.items():
+            ids[name] = c.create_session("paper-experiment")
+            q = cell.q0.copy()
+            for k in range(steps):
+                ans = c.step(ids[name], q, task.model.features(q), 0.05 * k)
+                q = np.asarray(ans["q_ref"])
+        for name in n:
+            assert c.state(ids[name])["recording_dropped"] == 0
+        c.delete(ids["deleted"])  # the other one is closed by the shutdown
+    for name, steps in n.items():
+        path = tmp_path / "rec" / f"{ids[name]}.rrd"
+        verify(path)  # footer written: closed, not cut off
+        for entity in ("/series/servo/error_px", "/series/joints/q", "/world/robot", "/image/features"):
+            assert recorded_steps(path, entity) == list(range(steps)), (name, entity)
+
+
+def _rows(task: ServoTask, steps: int) -> list[tuple]:
+    rows: list[tuple] = []
+
+    class Keep:
+        def log_step(self, *row) -> None:  # noqa: ANN002
+            rows.append(row)
+
+    plant = Plant.from_cell(task.cell, world=task.world)
+    last: dict[str, np.ndarray] = {}
+
+    class Recording(MpcServo):
+        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+            last.update(q=np.copy(q), f=np.copy(features), t=t)
+            return super().step(q, features, t)
+
+    keep = Keep()
+    run_episode(Recording(task), plant, max_steps=steps, on_step=lambda k, r, p: keep.log_step(k, last["t"], last["q"], last["f"], r))
+    return rows
+
+
+def test_a_full_queue_drops_the_newest_steps_counts_them_and_never_blocks(task: ServoTask, tmp_path: Path) -> None:
+    """Overflow policy: with room for 5 rows and a writer that has not woken yet, steps 5-11
+    are refused at once (counted), 0-4 are written on close, in order."""
+    from service.record_worker import RecorderWorker
+
+    rows = _rows(task, 11)
+    assert len(rows) == 12
+    path = tmp_path / "full.rrd"
+    drops: list[int] = []
+    worker = RecorderWorker(SessionRecorder(path, task, "full"), "full", path, maxsize=5, period_s=60.0, on_drop=lambda: drops.append(1))
+    t0 = time.monotonic()
+    taken = [worker.log_step(*row) for row in rows]
+    assert time.monotonic() - t0 < 5.0  # never waits for the writer (generous: not a timing test)
+    assert taken == [True] * 5 + [False] * 7 and worker.dropped == 7 and len(drops) == 7
+    worker.close()
+    verify(path)
+    assert recorded_steps(path) == [0, 1, 2, 3, 4]
+    assert worker.log_step(*rows[0]) is False  # closed: refused, not queued
+
+
+def test_the_writer_batches_and_a_failed_row_still_finishes_the_file(task: ServoTask, tmp_path: Path) -> None:
+    """The writer takes what was queued as one batch; a row rerun cannot take (a result of
+    the wrong type) stops the recording's further steps but close() still writes the footer."""
+    from service.record_worker import RecorderWorker
+
+    rows = _rows(task, 9)
+    path = tmp_path / "batch.rrd"
+    rec = SessionRecorder(path, task, "batch")
+    worker = RecorderWorker(rec, "batch", path, period_s=60.0)
+    for row in rows[:6]:
+        worker.log_step(*row)
+    with worker.pause() as ok:  # wakes the writer: everything queued is written, flushed
+        assert ok and worker.written == 6
+        assert recorded_steps(path) == list(range(6))  # on disk while the session is live
+    worker.log_step(6, 0.6, rows[6][2], rows[6][3], "not a StepResult")
+    worker.close()
+    assert worker.failed is not None and "AttributeError" in worker.failed
+    verify(path)
+    assert recorded_steps(path) == list(range(6))
