@@ -28,6 +28,7 @@ from typing import Any
 
 import httpx
 import numpy as np
+import orjson
 
 from controller.step import StepResult
 
@@ -130,7 +131,7 @@ class ServoClient:
 
     def step(self, session_id: str, q: Any, features: Any, t: float) -> dict[str, Any]:
         body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
-        return self._request("POST", f"/v1/sessions/{session_id}/step", body=body).json()
+        return orjson.loads(self._request("POST", f"/v1/sessions/{session_id}/step", body=body).content)  # type: ignore[no-any-return]
 
     def stream(self, session_id: str) -> StepStream:
         """Open the session's WebSocket stream (``WS /v1/sessions/{id}/stream``): the same
@@ -195,7 +196,7 @@ class StepStream:
 
         try:
             self._ws.send(frame)
-            answer = json.loads(self._ws.recv(timeout=self.timeout))
+            answer = orjson.loads(self._ws.recv(timeout=self.timeout))
         except ConnectionClosed as exc:
             rcvd = exc.rcvd
             code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (1006, "connection lost")

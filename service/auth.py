@@ -35,8 +35,8 @@ def check_token(expected: str | None, header: str | None) -> None:
         raise Unauthorized("invalid bearer token")
 
 
-def require_token(request: Request) -> None:
-    """FastAPI dependency for the ``/v1`` routers."""
+async def require_token(request: Request) -> None:
+    """FastAPI dependency for the ``/v1`` routers (``async``: no thread hop for a header compare)."""
     check_token(request.app.state.settings.token, request.headers.get("authorization"))
 
 

@@ -306,10 +306,9 @@ class SessionManager:
 
     # -------------------------------------------------------------------- step
     def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
-        """Validate, step the session's controller, answer. With ``defer`` (a list), the
-        recording of this step is appended to it as a callable for the caller to run
-        after the answer is sent (so the recorder thread does not compete with sending
-        the answer); otherwise it is queued at once."""
+        """Validate, step the session's controller, answer. The step's recording is queued at
+        once (``service.record_worker``: O(1), the writer is not woken); ``defer`` (a list for
+        work to run after the answer is sent) is kept for the callers' interface and stays empty."""
         t_in = time.perf_counter()
         s = self._lookup(sid)
         task = s.task
@@ -352,12 +351,9 @@ class SessionManager:
                 s.last_activity = time.monotonic()
             index = s.steps
             s.steps += 1
-            if s.recorder is not None:  # queued: written by the session's recorder thread
+            if s.recorder is not None:  # queued (a deque append, no wake-up): written in batches by the session's recorder thread
                 s.unrecorded.append((index, t, q, feats, result))
-                if defer is None:
-                    self._hand_to_recorder(s)
-                else:
-                    defer.append(lambda: self._hand_to_recorder(s))
+                self._hand_to_recorder(s)
             s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
             key = (result.status, result.reason)
             if key != s.last_key and result.status not in MOVING:

@@ -32,6 +32,7 @@ from functools import partial
 from typing import Any
 
 import anyio
+import pydantic_core
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
@@ -60,6 +61,13 @@ def _validation_frame(err: ValidationError) -> dict[str, Any]:
     detail = [{"loc": ".".join(str(x) for x in e["loc"]) or "(message)", "msg": e["msg"], "type": e["type"]} for e in err.errors()[:20]]
     message = "; ".join(f"{d['loc']}: {d['msg']}" for d in detail[:5])
     return {"error": "validation", "status": 422, "message": message, "detail": detail}
+
+
+def _step_text(manager: Any, sid: str, req: StepRequest, later: list[Callable[[], None]]) -> str:
+    """The step and its answer frame, serialised in the step's thread (not on the event loop):
+    ``pydantic_core.to_json`` of the answer dict, as the REST route (``StepJSONResponse``);
+    non-finite floats cannot occur (``step_body`` maps them to null)."""
+    return pydantic_core.to_json(manager.step(sid, req, defer=later)).decode()
 
 
 def _run_all(calls: list[Callable[[], None]]) -> None:
@@ -121,7 +129,7 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         later: list[Callable[[], None]] = []
         try:
             with admission.one_at_a_time(session_id):
-                out = await anyio.to_thread.run_sync(partial(manager.step, session_id, req, defer=later), limiter=pools.steps)
+                out = await anyio.to_thread.run_sync(partial(_step_text, manager, session_id, req, later), limiter=pools.steps)
         except DomainError as exc:
             status, body, _ = answer(exc)
             app.state.metrics.rejected.labels(str(status)).inc()
@@ -131,7 +139,7 @@ async def stream(ws: WebSocket, session_id: str) -> None:
             await ws.send_text(json.dumps({**body, "status": status}))
             continue
         try:
-            await ws.send_text(json.dumps(out, allow_nan=False))
+            await ws.send_text(out)
         except WebSocketDisconnect:
             return
         if later:

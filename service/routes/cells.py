@@ -12,7 +12,7 @@ from service.schemas import CellList
 router = APIRouter(tags=["cells"])
 
 
-def _cells(request: Request) -> CellRegistry:
+async def _cells(request: Request) -> CellRegistry:
     return request.app.state.cells  # type: ignore[no-any-return]
 
 

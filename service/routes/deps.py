@@ -1,4 +1,7 @@
-"""What the routes are given (``Depends``): the objects ``create_app`` puts on ``app.state``."""
+"""What the routes are given (``Depends``): the objects ``create_app`` puts on ``app.state``.
+
+Each is ``async def``: FastAPI runs a plain ``def`` dependency in its thread pool, one
+thread hop per dependency per request (four on a step) for an attribute lookup."""
 
 from __future__ import annotations
 
@@ -30,21 +33,21 @@ class Sessions(Protocol):
     def close_all(self, why: str = "shutdown") -> None: ...
 
 
-def sessions(request: Request) -> Sessions:
+async def sessions(request: Request) -> Sessions:
     return request.app.state.sessions  # type: ignore[no-any-return]
 
 
-def metrics(request: Request) -> Metrics:
+async def metrics(request: Request) -> Metrics:
     return request.app.state.metrics  # type: ignore[no-any-return]
 
 
-def roadmaps(request: Request) -> RoadmapRegistry:
+async def roadmaps(request: Request) -> RoadmapRegistry:
     return request.app.state.roadmaps  # type: ignore[no-any-return]
 
 
-def pools(request: Request) -> Pools:
+async def pools(request: Request) -> Pools:
     return request.app.state.pools  # type: ignore[no-any-return]
 
 
-def admission(request: Request) -> StepAdmission:
+async def admission(request: Request) -> StepAdmission:
     return request.app.state.admission  # type: ignore[no-any-return]
