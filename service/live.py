@@ -1,7 +1,7 @@
 """``GET /v1/sessions/{id}/recording/live``: a session's recording as it is written.
 
 The recorder appends to ``<recordings>/<id>.rrd`` (``service.recording``: a rerun stream,
-flushed at least every half second); the route sends that file from byte ``offset`` and
+written in batches and flushed every 0.25 s); the route sends that file from byte ``offset`` and
 then every byte appended to it, for as long as the session is active. The answer is a
 plain rerun stream (``application/octet-stream``): ``rerun -`` reads it from stdin, which
 is how ``servoplan replay --follow URL ID --web`` shows a running session in the web

@@ -1,8 +1,11 @@
 """Session recordings with rerun: one ``.rrd`` file per session, replayable in the viewer.
 
 Each session writes through its own ``rr.RecordingStream`` (never the global one) into
-``<recordings>/<session-id>.rrd``, flushed at least once a second so a killed service
-loses at most the last second. Timelines: ``step`` (sequence) and ``t`` (session time).
+``<recordings>/<session-id>.rrd``. Steps come in batches (``SessionRecorder.log_steps``,
+fed by ``service.record_worker``, which flushes after every batch: a killed service loses
+at most the last half second); ``log_steps`` flushes on its own at least every
+``flush_every_s`` for callers that log step by step. Timelines: ``step`` (sequence) and
+``t`` (session time).
 
 Entities:
 
