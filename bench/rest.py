@@ -6,7 +6,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.section import BenchContext, Figure, pct, ratio, section
+import numpy as np
+
+from bench.section import BenchContext, Figure, pct, process_cpu_s, ratio, section
 from bench.serving import start_local_service
 
 
@@ -27,6 +29,11 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     # per remote step: client-side latency minus the controller's own step time inside the
     # service (timings_ms.total_ms), i.e. everything that is not the algorithm
     overhead: dict[str, list[float]] = {"rest": [], "stream": [], "rest-rec": []}
+    # CPU per step: this thread's for the in-process step, the service process's (all its
+    # threads, /proc) for the remote ones; on a shared machine CPU says what a step costs
+    # when wall times say mostly how busy the machine was
+    cpu_ms: dict[str, float] = {}
+    local_cpu: list[float] = []
 
     class Timed:
         def __init__(self, inner, key: str) -> None:  # noqa: ANN001
@@ -36,9 +43,11 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
             self.inner.reset()
 
         def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
-            t0 = time.perf_counter()
+            c0, t0 = time.thread_time(), time.perf_counter()
             r = self.inner.step(q, features, t)
             ms = (time.perf_counter() - t0) * 1e3
+            if self.key == "local":
+                local_cpu.append((time.thread_time() - c0) * 1e3)
             times[self.key].append(ms)
             inner_ms = r.timings.get("total_ms")
             if self.key in overhead and inner_ms is not None:
@@ -59,13 +68,18 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 for key, stream in runs:
                     ctx.status(f"rest: episode over {'the WebSocket stream' if stream else 'HTTP'}")
                     remote = RemoteServo(client, cell.name, stream=stream)
+                    c0, n0 = process_cpu_s(proc.pid), len(times[key])
                     run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps)
+                    cpu_ms[key] = (process_cpu_s(proc.pid) - c0) * 1e3 / max(1, len(times[key]) - n0)
                     remote.close()
                 client.close()
             finally:
                 stop_service(proc)
     rest, local, stream_t, rec = times["rest"], times["local"], times["stream"], times["rest-rec"]
     o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
+    nan = float("nan")
+    mean_local_cpu = float(np.mean(local_cpu)) if local_cpu else nan
+    cpu_note = "CPU time (user+system, all threads) of the service process over the episode, per step, minus this process's CPU per in-process step"
     paired = "client latency minus the controller's step time inside the service (timings_ms.total_ms), per step"
     return [
         Figure("in-process step p50", pct(local, 50), "ms", detail=f"{len(local)} steps of paper-experiment, MpcServo.step called directly (the baseline)"),
@@ -82,6 +96,11 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("REST step p50, recording on", pct(rec, 50), "ms", detail="same, with the session recorded to .rrd"),
         Figure("REST step p99, recording on", pct(rec, 99), "ms"),
         Figure("recording adds p50", pct(o_rec, 50) - pct(o_rest, 50), "ms", 0.3, detail="REST overhead p50 with recording minus without"),
+        Figure("in-process step CPU, mean", mean_local_cpu, "ms", detail="CPU time of this thread per MpcServo.step"),
+        Figure("REST: service CPU per step over the in-process step", cpu_ms.get("rest", nan) - mean_local_cpu, "ms", detail=cpu_note),
+        Figure("stream: service CPU per step over the in-process step", cpu_ms.get("stream", nan) - mean_local_cpu, "ms", detail=cpu_note),
+        Figure("recording: service CPU per step it adds", cpu_ms.get("rest-rec", nan) - cpu_ms.get("rest", nan), "ms",
+               detail="service CPU per REST step with recording minus without: the recorder thread's batches included"),
     ]
 
 

@@ -112,6 +112,18 @@ def pct(x: Iterable[float], p: float) -> float:
     return float(np.percentile(a, p)) if a.size else float("nan")
 
 
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds (user + system, all threads) process ``pid`` has used, from /proc (nan elsewhere)."""
+    import os
+
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return float("nan")
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def ratio(num: float, den: float) -> float:
     return float(num / den) if den > 0 else float("nan")
 

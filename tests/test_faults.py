@@ -424,7 +424,7 @@ def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
 
             for _ in range(20):
                 assert step_plant(sid)["status"] == "moving"
-            time.sleep(0.6)  # past the recorder's flush period: the next step flushes what it has
+            time.sleep(0.6)  # past the recorder's batch period: the 20 steps so far are written and flushed
             for _ in range(3):
                 step_plant(sid)
 
@@ -471,9 +471,9 @@ def test_service_restarted_mid_session(tmp_path: Path, how: str) -> None:
         r = subprocess.run([str(RERUN), "rrd", "print", str(rec)], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout.strip(), r.stderr
         recorded = _recorded_steps(r.stdout)
-        # a crash loses at most what came after the recorder's last flush (the 2 steps after the one
-        # that flushed, here); a graceful shutdown loses nothing
-        assert recorded == 23 if sig == signal.SIGTERM else 21 <= recorded <= 23, recorded
+        # a crash loses at most the steps answered in its last half second (service/record_worker.py:
+        # the 3 steps after the pause, here); a graceful shutdown loses nothing
+        assert recorded == 23 if sig == signal.SIGTERM else 20 <= recorded <= 23, recorded
         r = subprocess.run([str(RERUN), "rrd", "verify", str(rec)], capture_output=True, text=True, timeout=60)
         raw_verifies = r.returncode == 0
         # a graceful shutdown closed the recording; after a crash the restarted service repaired it
