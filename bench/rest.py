@@ -30,7 +30,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     # service (timings_ms.total_ms), i.e. everything that is not the algorithm
     overhead: dict[str, list[float]] = {"rest": [], "stream": [], "rest-rec": []}
     # CPU per step: this thread's for the in-process step, the service process's (all its
-    # threads, /proc) for the remote ones; on a shared machine CPU says what a step costs
+    # threads, /proc schedstat) for the remote ones; on a shared machine CPU says what a step costs
     # when wall times say mostly how busy the machine was
     cpu_ms: dict[str, float] = {}
     local_cpu: list[float] = []
@@ -68,8 +68,9 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 for key, stream in runs:
                     ctx.status(f"rest: episode over {'the WebSocket stream' if stream else 'HTTP'}")
                     remote = RemoteServo(client, cell.name, stream=stream)
+                    remote.reset()  # the session is created outside the CPU window
                     c0, n0 = process_cpu_s(proc.pid), len(times[key])
-                    run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps)
+                    run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps, reset=False)
                     cpu_ms[key] = (process_cpu_s(proc.pid) - c0) * 1e3 / max(1, len(times[key]) - n0)
                     remote.close()
                 client.close()
@@ -79,7 +80,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
     nan = float("nan")
     mean_local_cpu = float(np.mean(local_cpu)) if local_cpu else nan
-    cpu_note = "CPU time (user+system, all threads) of the service process over the episode, per step, minus this process's CPU per in-process step"
+    cpu_note = "CPU time of the service process's threads over the episode (scheduler ns), per step, minus this thread's CPU per in-process step"
     paired = "client latency minus the controller's step time inside the service (timings_ms.total_ms), per step"
     return [
         Figure("in-process step p50", pct(local, 50), "ms", detail=f"{len(local)} steps of paper-experiment, MpcServo.step called directly (the baseline)"),

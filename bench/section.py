@@ -113,15 +113,23 @@ def pct(x: Iterable[float], p: float) -> float:
 
 
 def process_cpu_s(pid: int) -> float:
-    """CPU seconds (user + system, all threads) process ``pid`` has used, from /proc (nan elsewhere)."""
-    import os
+    """CPU seconds the live threads of process ``pid`` have run, from each thread's
+    ``/proc/<pid>/task/<tid>/schedstat`` (the scheduler's nanosecond count; ``stat``'s
+    utime/stime are 10 ms tick samples, biased at a few ms per step). Threads that ended are
+    not counted. NaN where /proc is not there."""
+    from pathlib import Path
 
+    total = 0
     try:
-        with open(f"/proc/{pid}/stat", encoding="ascii") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
     except OSError:
         return float("nan")
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    for task in tasks:
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return total / 1e9
 
 
 def ratio(num: float, den: float) -> float:
