@@ -13,8 +13,9 @@ Guarantees:
 - **clean shutdown loses nothing**: ``close()`` (session deleted, halted, service shutdown)
   wakes the writer, which writes every queued row, closes the recorder (rerun's footer)
   and ends; ``close`` joins it;
-- **a crash loses at most ``period_s`` plus one batch's write time** (< 0.5 s): every batch is
-  flushed to the file when written, and rows wait at most ``period_s`` to be written;
+- **a crash loses at most ``period_s`` plus one batch's write and flush** (< 0.5 s): the
+  writer wakes every ``period_s`` counted from its last wake (not from the end of its last
+  write), writes what is queued and flushes it to the file;
 - **overflow never blocks a step**: the queue holds ``maxsize`` rows (4096: over 16 s of
   steps at 250 Hz); a step that finds it full is not recorded (the newest row is dropped,
   what is queued stays, so the file has no holes before the drop), counted in ``dropped``
@@ -32,6 +33,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import threading
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -131,9 +133,11 @@ class RecorderWorker:
 
     def _run(self) -> None:
         rec = self.recorder
+        due = time.monotonic() + self.period_s
         while True:
-            self._wake.wait(self.period_s)
+            self._wake.wait(max(0.0, due - time.monotonic()))  # every period_s from the last wake, whatever the write took
             self._wake.clear()
+            due = time.monotonic() + self.period_s
             items = self._take()
             batch: list[tuple[Any, ...]] = []
             wrote = False
