@@ -112,6 +112,26 @@ def pct(x: Iterable[float], p: float) -> float:
     return float(np.percentile(a, p)) if a.size else float("nan")
 
 
+def process_cpu_s(pid: int) -> float:
+    """CPU seconds the live threads of process ``pid`` have run, from each thread's
+    ``/proc/<pid>/task/<tid>/schedstat`` (the scheduler's nanosecond count; ``stat``'s
+    utime/stime are 10 ms tick samples, biased at a few ms per step). Threads that ended are
+    not counted. NaN where /proc is not there."""
+    from pathlib import Path
+
+    total = 0
+    try:
+        tasks = list(Path(f"/proc/{pid}/task").iterdir())
+    except OSError:
+        return float("nan")
+    for task in tasks:
+        try:
+            total += int((task / "schedstat").read_text().split()[0])
+        except (OSError, ValueError, IndexError):
+            continue
+    return total / 1e9
+
+
 def ratio(num: float, den: float) -> float:
     return float(num / den) if den > 0 else float("nan")
 

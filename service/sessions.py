@@ -114,6 +114,7 @@ class Session:
     lock: threading.Lock = field(default_factory=threading.Lock)
     unrecorded: collections.deque[tuple[Any, ...]] = field(default_factory=collections.deque)  # answered steps not yet handed to the recorder
     record_lock: threading.Lock = field(default_factory=threading.Lock)
+    recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
 
     @property
     def dof(self) -> int:
@@ -239,7 +240,7 @@ class SessionManager:
             except Exception as exc:  # noqa: BLE001 - recording must never stop servoing
                 log_event("recording.failed", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}")
             else:
-                session.recorder = RecorderWorker(raw, sid, path)
+                session.recorder = RecorderWorker(raw, sid, path, on_drop=self.metrics.recording_dropped.inc)
                 session.recorder.log_event(f"session created: cell {cell.name}, roadmap {session.roadmap_id}, goal {'found' if goal_q is not None else 'none'}")
         with self._lock:
             live = sum(1 for s in self._sessions.values() if s.state == "active")
@@ -301,10 +302,9 @@ class SessionManager:
 
     # -------------------------------------------------------------------- step
     def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
-        """Validate, step the session's controller, answer. With ``defer`` (a list), the
-        recording of this step is appended to it as a callable for the caller to run
-        after the answer is sent (so the recorder thread does not compete with sending
-        the answer); otherwise it is queued at once."""
+        """Validate, step the session's controller, answer. The step's recording is queued at
+        once (``service.record_worker``: O(1), the writer is not woken); ``defer`` (a list for
+        work to run after the answer is sent) is kept for the callers' interface and stays empty."""
         t_in = time.perf_counter()
         s = self._lookup(sid)
         task = s.task
@@ -347,12 +347,9 @@ class SessionManager:
                 s.last_activity = time.monotonic()
             index = s.steps
             s.steps += 1
-            if s.recorder is not None:  # queued: written by the session's recorder thread
+            if s.recorder is not None:  # queued (a deque append, no wake-up): written in batches by the session's recorder thread
                 s.unrecorded.append((index, t, q, feats, result))
-                if defer is None:
-                    self._hand_to_recorder(s)
-                else:
-                    defer.append(lambda: self._hand_to_recorder(s))
+                self._hand_to_recorder(s)
             s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
             key = (result.status, result.reason)
             if key != s.last_key and result.status not in MOVING:
@@ -452,6 +449,7 @@ class SessionManager:
             "last": s.last,
             "halted_detail": s.halted_detail,
             "recording": s.recording_path is not None and (s.recorder is not None or s.recording_path.is_file()),
+            "recording_dropped": s.recording_dropped + (s.recorder.dropped if s.recorder is not None else 0),
             "mpc": s.mpc_dict(),
         }
 
@@ -500,6 +498,7 @@ class SessionManager:
         if text:
             rec.log_event(text, "warn" if "halted" in text else "info")
         rec.close()
+        s.recording_dropped += rec.dropped
         if rec.dropped:
             log_event("recording.dropped", level="warning", session=s.id, steps=rec.dropped)
 
