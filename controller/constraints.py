@@ -69,7 +69,7 @@ class JointLimits:
         return _box_on_path(it, self.lower, self.upper, self.single)[0]
 
     def rows(self, it: Iterate) -> tuple[Array, Array, Array] | None:
-        return _box_on_path(it, self.lower, self.upper, self.single)[1]
+        return None if self.single else _box_on_path(it, self.lower, self.upper, False)[1]
 
 
 class Region(JointLimits):
@@ -113,20 +113,36 @@ class FieldOfView:
         return None
 
     def rows(self, it: Iterate) -> tuple[Array, Array, Array] | None:
-        keep = np.repeat(it.tracked, 2)
-        if not keep.any():
+        keep, lo, hi = self._limits(it)
+        if keep is None:
             return None
-        lo = np.broadcast_to(self.lo, it.uv.shape)
-        hi = np.broadcast_to(self.hi, it.uv.shape)
-        if self.current is not None:
-            cur = np.where(np.isfinite(self.current), self.current, self.lo)
-            lo = np.minimum(lo, cur[None])
-            cur = np.where(np.isfinite(self.current), self.current, self.hi)
-            hi = np.maximum(hi, cur[None])
         H = it.uv.shape[0]
         uv = it.uv.reshape(H, -1)[:, keep]
         A = it.duv[:, keep, :].reshape(-1, it.duv.shape[-1])
-        return A, (lo.reshape(H, -1)[:, keep] - uv).ravel(), (hi.reshape(H, -1)[:, keep] - uv).ravel()
+        return A, (lo - uv).ravel(), (hi - uv).ravel()
+
+    def _limits(self, it: Iterate) -> tuple[Array | None, Array, Array]:
+        """(row mask, lower, upper pixel bounds (H, kept rows)) for the iterate's tracked set
+        and horizon; they depend on nothing else, so they are kept for the next iterate."""
+        key = (it.uv.shape, it.tracked.tobytes())
+        cached = getattr(self, "_cached", None)
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        keep = np.repeat(it.tracked, 2)
+        if not keep.any():
+            out: tuple[Array | None, Array, Array] = (None, np.zeros(0), np.zeros(0))
+        else:
+            lo = np.broadcast_to(self.lo, it.uv.shape)
+            hi = np.broadcast_to(self.hi, it.uv.shape)
+            if self.current is not None:
+                cur = np.where(np.isfinite(self.current), self.current, self.lo)
+                lo = np.minimum(lo, cur[None])
+                cur = np.where(np.isfinite(self.current), self.current, self.hi)
+                hi = np.maximum(hi, cur[None])
+            H = it.uv.shape[0]
+            out = (keep, lo.reshape(H, -1)[:, keep], hi.reshape(H, -1)[:, keep])
+        self._cached = (key, out)
+        return out
 
     def violation(self, it: Iterate) -> float:
         """Largest excursion [px] of a tracked predicted feature outside the (relaxed) bounds."""

@@ -24,12 +24,19 @@ rotated into the camera frame, from a single forward-kinematics pass.
 Points behind the camera (Z ≤ 0) are not an error: pixels are the algebraic projection
 (mirrored, or inf/nan at Z = 0) and ``depths`` / the ``depths`` field of ``evaluate_batch``
 tell the caller which ones they are.
+
+For a serial chain of revolute joints (``Robot._simple``) ``evaluate_batch`` runs one
+compiled pass (``_evaluate_chain``: forward kinematics, camera Jacobian, projection and
+interaction matrix per configuration); other robots take the numpy path
+(``evaluate_batch_numpy``). Both evaluate the same formulas; they differ by floating-point
+rounding of the small matrix products (~1e-16 relative; tests/test_image_model.py).
 """
 
 from __future__ import annotations
 
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -143,6 +150,36 @@ class ImageModel:
 
     def evaluate_batch(self, Q: ArrayLike) -> ImageEval:
         """Pixels, image Jacobian and depths for each row of Q (M, dof), from one FK pass."""
+        Q = _as_batch(Q, self.robot.dof)
+        chain = self._chain()
+        if chain is None:
+            return self.evaluate_batch_numpy(Q)
+        O, OK, OK2, axes, tip, off = chain
+        if getattr(self, "_offset_of", None) is not self._eTc:
+            self._offset_of, self._offset = self._eTc, off @ self._eTc
+        c = self.camera
+        uv, J, Z = _evaluate_chain(np.ascontiguousarray(Q), O, OK, OK2, axes, tip, self._offset, self._points_b, c.fx, c._s, c.u0, c.fy, c.v0)
+        return ImageEval(uv, J, Z)
+
+    def _chain(self) -> tuple[Array, Array, Array, Array, int, Array] | None:
+        """The serial revolute chain's constants for ``_evaluate_chain`` (None for other robots):
+        O_k, O_k·K_k, O_k·K_k², the axes, the tip body and the tip link's offset in it."""
+        r = self.robot
+        if getattr(self, "_chain_robot", None) is not r:
+            self._chain_robot = r
+            self._chain_consts = None
+            if getattr(r, "_simple", False):
+                K = np.zeros((r.n_bodies, 4, 4))
+                for k, (x, y, z) in enumerate(r.axes):
+                    K[k, :3, :3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
+                O = np.ascontiguousarray(r.joint_origins)
+                tip, off = r.frames[r.tip_link]
+                if tip >= 0:
+                    self._chain_consts = (O, O @ K, O @ K @ K, np.ascontiguousarray(r.axes), int(tip), np.asarray(off, dtype=float))
+        return self._chain_consts
+
+    def evaluate_batch_numpy(self, Q: ArrayLike) -> ImageEval:
+        """``evaluate_batch`` with numpy only (any robot): ``Robot.pose_and_jacobian``, then the camera."""
         Tc, Jb = self.robot.pose_and_jacobian(_as_batch(Q, self.robot.dof), offset=self._eTc)
         R, pc = Tc[:, :3, :3], Tc[:, :3, 3]
         Xc = (self._points_b[None] - pc[:, None]) @ R  # (M, n, 3)
@@ -173,3 +210,81 @@ def _check_pose(T: ArrayLike, name: str) -> Array:
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError(f"{name} is not a rigid transform (rotation not orthonormal or last row not 0 0 0 1)")
     return T
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _evaluate_chain(Q: Array, O: Array, OK: Array, OK2: Array, axes: Array, tip: int, off: Array, P: Array,
+                    fx: float, s: float, u0: float, fy: float, v0: float) -> tuple[Array, Array, Array]:
+    """``evaluate_batch`` for a serial revolute chain, per row of Q (M, dof):
+    T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²), bTc = T_tip·off;
+    camera-origin Jacobian columns [z_k × (p_c − o_k); z_k] (k <= tip) rotated into the
+    camera frame; X_c = R_bcᵀ·(P_j − p_c); pixels and L·J as ``Camera.interaction_from_normalized``."""
+    M, dof = Q.shape
+    n = P.shape[0]
+    uv = np.empty((M, n, 2))
+    Jout = np.zeros((M, 2 * n, dof))
+    Zout = np.empty((M, n))
+    T = np.empty((dof, 4, 4))
+    A = np.empty((4, 4))
+    L = np.empty((4, 4))
+    Tc = np.empty((4, 4))
+    Jc = np.zeros((6, dof))
+    l0 = np.empty(6)
+    l1 = np.empty(6)
+    for m in range(M):
+        for r in range(4):
+            for c in range(4):
+                A[r, c] = 1.0 if r == c else 0.0
+        for k in range(dof):
+            sk, c1 = np.sin(Q[m, k]), 1.0 - np.cos(Q[m, k])
+            for r in range(4):
+                for c in range(4):
+                    L[r, c] = O[k, r, c] + sk * OK[k, r, c] + c1 * OK2[k, r, c]
+            for r in range(4):
+                for c in range(4):
+                    T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]
+            for r in range(4):
+                for c in range(4):
+                    A[r, c] = T[k, r, c]
+        for r in range(4):
+            for c in range(4):
+                Tc[r, c] = T[tip, r, 0] * off[0, c] + T[tip, r, 1] * off[1, c] + T[tip, r, 2] * off[2, c] + T[tip, r, 3] * off[3, c]
+        px, py, pz = Tc[0, 3], Tc[1, 3], Tc[2, 3]
+        for k in range(dof):
+            if k > tip:
+                for i in range(6):
+                    Jc[i, k] = 0.0
+                continue
+            zx = T[k, 0, 0] * axes[k, 0] + T[k, 0, 1] * axes[k, 1] + T[k, 0, 2] * axes[k, 2]
+            zy = T[k, 1, 0] * axes[k, 0] + T[k, 1, 1] * axes[k, 1] + T[k, 1, 2] * axes[k, 2]
+            zz = T[k, 2, 0] * axes[k, 0] + T[k, 2, 1] * axes[k, 1] + T[k, 2, 2] * axes[k, 2]
+            dx, dy, dz = px - T[k, 0, 3], py - T[k, 1, 3], pz - T[k, 2, 3]
+            vx, vy, vz = zy * dz - zz * dy, zz * dx - zx * dz, zx * dy - zy * dx
+            for i in range(3):
+                Jc[i, k] = Tc[0, i] * vx + Tc[1, i] * vy + Tc[2, i] * vz
+                Jc[3 + i, k] = Tc[0, i] * zx + Tc[1, i] * zy + Tc[2, i] * zz
+        for j in range(n):
+            ex, ey, ez = P[j, 0] - px, P[j, 1] - py, P[j, 2] - pz
+            X = ex * Tc[0, 0] + ey * Tc[1, 0] + ez * Tc[2, 0]
+            Y = ex * Tc[0, 1] + ey * Tc[1, 1] + ez * Tc[2, 1]
+            Z = ex * Tc[0, 2] + ey * Tc[1, 2] + ez * Tc[2, 2]
+            Zout[m, j] = Z
+            x, y = X / Z, Y / Z
+            uv[m, j, 0] = fx * x + s * y + u0
+            uv[m, j, 1] = fy * y + v0
+            iz = 1.0 / Z
+            xy = x * y
+            l0[0], l0[1], l0[2], l0[3], l0[4], l0[5] = -iz, 0.0, x * iz, xy, -(1.0 + x * x), y
+            l1[0], l1[1], l1[2], l1[3], l1[4], l1[5] = 0.0, -iz, y * iz, 1.0 + y * y, -xy, -x
+            for i in range(6):
+                l0[i] = fx * l0[i] + s * l1[i] if s != 0.0 else fx * l0[i]
+                l1[i] = fy * l1[i]
+            for k in range(dof):
+                a = 0.0
+                b = 0.0
+                for i in range(6):
+                    a += l0[i] * Jc[i, k]
+                    b += l1[i] * Jc[i, k]
+                Jout[m, 2 * j, k] = a
+                Jout[m, 2 * j + 1, k] = b
+    return uv, Jout, Zout

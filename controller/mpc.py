@@ -102,6 +102,7 @@ class Mpc:
         reps = np.ones(s.Nc)
         reps[-1] = max(self.H - s.Nc + 1, 1)
         self.w_diag = np.repeat(s.W * reps, dof)
+        self._w_mat = np.diag(self.w_diag)
         self.joint = JointLimits(task.robot.lower, task.robot.upper, s.Nc)
         self.velocity = VelocityLimits(task.robot.velocity_limit, s.Nc)
 
@@ -198,7 +199,7 @@ class Mpc:
         for n_iter in range(1, self.s.max_iter + 1):
             G = it.duv[:, keep, :]
             e = (it.uv - desired).reshape(self.H, -1)[:, keep]
-            Hm = self.s.Q * np.einsum("hrn,hrm->nm", G, G) + np.diag(self.w_diag)
+            Hm = self.s.Q * np.einsum("hrn,hrm->nm", G, G) + self._w_mat
             g = self.s.Q * np.einsum("hr,hrn->n", e, G) + self.w_diag * u
             A, lo, hi, _ = self._rows(pieces, it)
             blo = np.concatenate([lb - u, lo])
