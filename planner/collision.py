@@ -255,18 +255,19 @@ class CollisionWorld:
         the joints between the two bodies only."""
         q = np.asarray(q, dtype=float)
         P0, P1 = self.segments(q)
-        b = self._base_sel
-        per_body = kernels.body_minima(
-            P0, P1, self._rad, self._shape_body, self.n_bodies,
-            self._kind, self._oR, self._ot, self._opar, self._orad,
-            self._pa[b], self._pb[b], self._pbody[b], True,
-        )
-        if not self.body_pairs:
-            return per_body, np.zeros(0)
-        m = self._moving_sel
-        pa, pb = self._pa[m], self._pb[m]
-        d = kernels.segment_segment(P0[pa], P1[pa], P0[pb], P1[pb]) - self._rad[pa] - self._rad[pb]
-        return per_body, np.minimum.reduceat(d, self._group_start)
+        c = self._channel_consts()
+        per_body, pairs = _channels(P0, P1, self._rad, self._shape_body, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad, *c)
+        return per_body, pairs
+
+    def _channel_consts(self) -> tuple[Array, ...]:
+        """The self pairs ``distance_channels`` splits: with the base (per body), between moving bodies (per body pair)."""
+        if not hasattr(self, "_channel_split"):
+            b, m = self._base_sel, self._moving_sel
+            self._channel_split = (
+                self._pa[b], self._pb[b], self._pbody[b], self._pa[m], self._pb[m],
+                np.asarray(self._group_start, dtype=np.int64) if self.body_pairs else np.zeros(0, dtype=np.int64),
+            )
+        return self._channel_split
 
     def distance(self, q: Array) -> float | Array:
         """Smallest robot-obstacle (and, if enabled, self) distance [m]; negative when overlapping.
@@ -317,3 +318,28 @@ def _segments(q: Array, O: Array, OK: Array, OK2: Array, body: Array, ends: Arra
             P0[i] = ends[i, 0]
             P1[i] = ends[i, 1]
     return P0, P1
+
+
+@numba.njit(cache=True, nogil=True)
+def _channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind: Array, oR: Array, ot: Array, opar: Array, orad: Array,
+              ba: Array, bb: Array, bbody: Array, ma: Array, mb: Array, group_start: Array) -> tuple[Array, Array]:
+    """``CollisionWorld.distance_channels`` from the posed segments in one compiled call: the
+    per-body minima (obstacles, pairs with the base) and, per moving body pair group, the
+    smallest segment distance minus both radii (the groups are contiguous from ``group_start``)."""
+    per_body = kernels.body_minima(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, ba, bb, bbody, True)
+    G = group_start.shape[0]
+    pairs = np.empty(G)
+    n = ma.shape[0]
+    for g in range(G):
+        lo = group_start[g]
+        hi = group_start[g + 1] if g + 1 < G else n
+        if hi <= lo:
+            hi = lo + 1
+        best = np.inf
+        for i in range(lo, hi):
+            a, c = ma[i], mb[i]
+            d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c]
+            if i == lo or d < best or d != d:  # NaN propagates, as np.minimum does
+                best = d
+        pairs[g] = best
+    return per_body, pairs
