@@ -46,9 +46,19 @@ class Constraint(Protocol):
         """(A, lo, hi) on δ, or None."""
 
 
+_STEPS: list = [None, None]
+
+
+def _steps(B: Array) -> Array:
+    """(H, dof) diagonal of each B_i (i·dt when Nc = 1), kept for the last B asked (the MPC's is fixed)."""
+    if _STEPS[0] is not B:
+        _STEPS[0], _STEPS[1] = B, np.einsum("hjj->hj", B)
+    return _STEPS[1]
+
+
 def _box_on_path(it: Iterate, lo: Array, hi: Array, single_input: bool) -> tuple[tuple[Array, Array] | None, tuple[Array, Array, Array] | None]:
     if single_input:
-        steps = np.einsum("hjj->hj", it.B)  # (H, dof): i·dt
+        steps = _steps(it.B)
         lb = np.max((lo - it.q0) / steps, axis=0)
         ub = np.min((hi - it.q0) / steps, axis=0)
         return (lb, ub), None
@@ -117,17 +127,24 @@ class FieldOfView:
         if keep is None:
             return None
         H = it.uv.shape[0]
-        uv = it.uv.reshape(H, -1)[:, keep]
-        A = it.duv[:, keep, :].reshape(-1, it.duv.shape[-1])
+        if lo.shape[1] == 2 * it.uv.shape[1]:  # every feature tracked
+            uv = it.uv.reshape(H, -1)
+            A = it.duv.reshape(-1, it.duv.shape[-1])
+        else:
+            uv = it.uv.reshape(H, -1)[:, keep]
+            A = it.duv[:, keep, :].reshape(-1, it.duv.shape[-1])
         return A, (lo - uv).ravel(), (hi - uv).ravel()
 
     def _limits(self, it: Iterate) -> tuple[Array | None, Array, Array]:
         """(row mask, lower, upper pixel bounds (H, kept rows)) for the iterate's tracked set
         and horizon; they depend on nothing else, so they are kept for the next iterate."""
-        key = (it.uv.shape, it.tracked.tobytes())
         cached = getattr(self, "_cached", None)
-        if cached is not None and cached[0] == key:
-            return cached[1]
+        if cached is not None and cached[0] is it.tracked and cached[1] == it.uv.shape:
+            return cached[3]
+        key = (it.uv.shape, it.tracked.tobytes())
+        if cached is not None and cached[2] == key:
+            self._cached = (it.tracked, it.uv.shape, key, cached[3])
+            return cached[3]
         keep = np.repeat(it.tracked, 2)
         if not keep.any():
             out: tuple[Array | None, Array, Array] = (None, np.zeros(0), np.zeros(0))
@@ -141,12 +158,16 @@ class FieldOfView:
                 hi = np.maximum(hi, cur[None])
             H = it.uv.shape[0]
             out = (keep, lo.reshape(H, -1)[:, keep], hi.reshape(H, -1)[:, keep])
-        self._cached = (key, out)
+        self._cached = (it.tracked, it.uv.shape, key, out)
         return out
 
     def violation(self, it: Iterate) -> float:
         """Largest excursion [px] of a tracked predicted feature outside the (relaxed) bounds."""
-        rows = self.rows(it)
+        return self.excess(self.rows(it))
+
+    @staticmethod
+    def excess(rows: tuple[Array, Array, Array] | None) -> float:
+        """``violation`` from the piece's ``rows(it)``."""
         if rows is None:
             return 0.0
         _, lo, hi = rows

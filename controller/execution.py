@@ -58,7 +58,8 @@ BRAKE_S1 = 1.875
 
 def brake_time(v0: Array, accel: Array) -> float:
     """T_b of a brake from v0 whose peak deceleration per joint is ``accel``."""
-    return float(BRAKE_S1 * np.max(np.abs(v0) / accel)) if np.any(v0) else 0.0
+    v0 = np.asarray(v0)
+    return float(BRAKE_S1 * (np.abs(v0) / accel).max()) if v0.any() else 0.0
 
 
 def brake_accel(accel: Array, velocity_margin: float) -> Array:

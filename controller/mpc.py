@@ -115,7 +115,7 @@ class Mpc:
 
     def cost(self, it: Iterate, desired: Array) -> float:
         e = (it.uv - desired)[:, it.tracked]
-        return 0.5 * (self.s.Q * float(np.sum(e * e)) + float(self.w_diag @ (it.u * it.u)))
+        return 0.5 * (self.s.Q * float((e * e).sum()) + float(self.w_diag @ (it.u * it.u)))
 
     def gradient(self, it: Iterate, desired: Array) -> Array:
         keep = np.repeat(it.tracked, 2)
@@ -152,7 +152,7 @@ class Mpc:
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
             return self._result(it, desired, first, d, "no_features", 0, t0)
         lb, ub = self._bounds(pieces, self._linear_iterate(q0, tracked))
-        if np.any(lb > ub + 1e-12):
+        if (lb > ub + 1e-12).any():
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
             return self._result(it, desired, first, d, "infeasible", 0, t0, active=[p.name for p in pieces])
         u = np.clip(u, lb, ub)
@@ -165,18 +165,27 @@ class Mpc:
         empty = np.zeros((self.H, 0, 2))
         return Iterate(np.zeros(self.nu), q0, np.broadcast_to(q0, (self.H, self.dof)), self.B, empty, np.zeros((self.H, 0, self.nu)), np.zeros((self.H, 0)), tracked)
 
-    def _bounds(self, pieces: list[Constraint], it: Iterate) -> tuple[Array, Array]:
+    def _bounds(self, pieces: list[Constraint], it: Iterate, found: list | None = None) -> tuple[Array, Array]:
+        """The intersection of the pieces' simple bounds (``found``: their ``bounds(it)``, if already asked)."""
         lb, ub = np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
-        for p in pieces:
-            b = p.bounds(it)
+        for b in found if found is not None else (p.bounds(it) for p in pieces):
             if b is not None:
                 lb, ub = np.maximum(lb, b[0]), np.minimum(ub, b[1])
         return lb, ub
 
+    def _piece_rows(self, pieces: list[Constraint], it: Iterate) -> list:
+        """Every piece's ``rows(it)``; kept for the last iterate asked (the SQP asks for the
+        accepted trial's rows again in its next iteration, and ``_result`` at the end)."""
+        last = getattr(self, "_last_rows", None)
+        if last is not None and last[0] is it and last[1] is pieces:
+            return last[2]
+        rows = [p.rows(it) for p in pieces]
+        self._last_rows = (it, pieces, rows)
+        return rows
+
     def _rows(self, pieces: list[Constraint], it: Iterate) -> tuple[Array, Array, Array, list[tuple[str, int]]]:
         A, lo, hi, owners = [], [], [], []
-        for p in pieces:
-            r = p.rows(it)
+        for p, r in zip(pieces, self._piece_rows(pieces, it)):
             if r is not None and len(r[0]):
                 A.append(r[0])
                 lo.append(r[1])
@@ -184,11 +193,13 @@ class Mpc:
                 owners.append((p.name, len(r[0])))
         if not A:
             return np.zeros((0, self.nu)), np.zeros(0), np.zeros(0), owners
+        if len(A) == 1:
+            return A[0], lo[0], hi[0], owners
         return np.vstack(A), np.concatenate(lo), np.concatenate(hi), owners
 
     def _merit(self, it: Iterate, desired: Array, pieces: list[Constraint]) -> float:
         _, lo, hi, _ = self._rows(pieces, it)
-        excess = float(np.sum(np.maximum(lo, 0.0)) + np.sum(np.maximum(-hi, 0.0))) if len(lo) else 0.0
+        excess = float(np.maximum(lo, 0.0).sum() + np.maximum(-hi, 0.0).sum()) if len(lo) else 0.0
         return self.cost(it, desired) + self.s.merit_weight * excess
 
     def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
@@ -207,7 +218,7 @@ class Mpc:
             if sense is None or len(sense) != len(blo):
                 sense = np.zeros(len(blo), dtype=np.int32)
             delta, _, flag, _ = daqp.solve(Hm, g, A if len(A) else np.zeros((0, self.nu)), bhi, blo, sense)
-            if flag < 0 or not np.all(np.isfinite(delta)):
+            if flag < 0 or not np.isfinite(delta).all():
                 if n_iter == 1:
                     return it, "infeasible", n_iter
                 status = "ok"
@@ -219,7 +230,7 @@ class Mpc:
                 if m <= merit + 1e-12 or alpha < 1e-3:
                     break
                 alpha *= 0.5
-            step = np.max(np.abs(trial.u - u))
+            step = np.abs(trial.u - u).max()
             gain = merit - m
             u, it, merit = trial.u, trial, m
             if step < self.s.tol or gain <= self.s.rel_tol * abs(merit):
@@ -270,14 +281,14 @@ class Mpc:
         excess = 0.0
         act = list(active or [])
         if pieces is not None:
-            for p in pieces:
+            for p, r in zip(pieces, self._piece_rows(pieces, it)):
                 if isinstance(p, FieldOfView):
-                    excess = p.violation(it)
-            lb, ub = self._bounds(pieces, it)
+                    excess = p.excess(r)
+            found = [p.bounds(it) for p in pieces]
+            lb, ub = self._bounds(pieces, it, found)
             tight = (np.abs(it.u - lb) < 1e-9) | (np.abs(it.u - ub) < 1e-9)
             if tight.any():
-                for p in pieces:
-                    b = p.bounds(it)
+                for p, b in zip(pieces, found):
                     if b is not None and np.any(tight & ((np.abs(it.u - b[0]) < 1e-9) | (np.abs(it.u - b[1]) < 1e-9))):
                         act.append(p.name)
             A, lo, hi, owners = self._rows(pieces, it)

@@ -137,6 +137,9 @@ class Dcc:
         channels = np.asarray(channels, dtype=float)
         n = channels.shape[-1] - len(self._pair_body)
         e = channels[..., :n].copy()
+        if e.ndim == 1:
+            np.minimum.at(e, self._pair_body, channels[n:])
+            return e
         for i, b in enumerate(self._pair_body):
             e[..., b] = np.minimum(e[..., b], channels[..., n + i])
         return e
@@ -189,9 +192,9 @@ class Dcc:
         if self._needs_limits and not (self.robot.within_limits(qa, 1e-12) and self.robot.within_limits(qb, 1e-12)):
             return self._result(False, [], q0, "limits", 0.0, 0.0)
         ea, eb = self.eta_channels(qa), self.eta_channels(qb)
-        if np.any(ea <= 0):
+        if (ea <= 0).any():
             return self._result(False, [], q0, "endpoint", 0.0, 0.0)
-        if not prefix and np.any(eb <= 0):
+        if not prefix and (eb <= 0).any():
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
         lam = self.motion_channels(dq)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
@@ -200,7 +203,7 @@ class Dcc:
 
         def push(t0: float, t1: float, e0: Array, e1: Array, lk: Array) -> None:
             nonlocal counter
-            pri = t0 if prefix else -float(np.max(lk - e0 - e1))
+            pri = t0 if prefix else -float((lk - e0 - e1).max())
             heapq.heappush(heap, (pri, counter, t0, t1, e0, e1, lk))
             counter += 1
 
@@ -209,16 +212,16 @@ class Dcc:
         certified_to = 0.0
         while heap:
             _, _, t0, t1, e0, e1, lk = heapq.heappop(heap)
-            if np.all(lk < e0 + e1):
+            if (lk < e0 + e1).all():
                 done.append((t0, t1, e0, e1, lk))
                 if prefix:
                     certified_to = t1
                 continue
-            if np.max(lk) < self.min_motion:
+            if lk.max() < self.min_motion:
                 return self._fail(qa, dq, done, q0, "resolution", (t0 + t1) / 2, certified_to if prefix else self._prefix(done))
             tm = (t0 + t1) / 2.0
             em = self.eta_channels(qa + tm * dq)
-            if np.any(em <= 0):
+            if (em <= 0).any():
                 return self._fail(qa, dq, done, q0, "collision", tm, certified_to if prefix else self._prefix(done))
             half = lk / 2.0
             push(t0, tm, e0, em, half)
@@ -230,7 +233,7 @@ class Dcc:
         channel c, e_j ∝ 1 / r_j."""
         q = np.asarray(q, dtype=float)
         e = self.eta_channels(q)
-        if np.any(e <= 0):
+        if (e <= 0).any():
             return None
         grow = self._grow(2.0 * e)
         return self._clip(q - grow, q + grow)
@@ -253,12 +256,12 @@ class Dcc:
         """
         lo = np.asarray(lo, dtype=float)
         hi = np.asarray(hi, dtype=float)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+        if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
             raise ValueError("certify_box: lo and hi must be finite with lo <= hi")
         slack = self.eta((lo + hi) / 2.0) - self.motion((hi - lo) / 2.0)
         if floor is not None:
             slack = slack - floor
-        return bool(np.all(slack > 0.0)), slack
+        return bool((slack > 0.0).all()), slack
 
     def certify_polyline(self, points: Array, inflate: Array, max_boxes: int = 8, floor: Array | None = None) -> BoxCover:
         """Certified boxes whose union contains every q within ``inflate`` (per joint) of the
@@ -312,7 +315,7 @@ class Dcc:
         w, load = self._grow_w, self._grow_load
         with np.errstate(divide="ignore", invalid="ignore"):
             c = np.where(load > 0, slack / load, np.inf)
-        cmin = np.min(c, axis=1)
+        cmin = c.min(axis=1)
         cmin = np.where(np.isfinite(cmin), cmin, 0.0)
         return np.maximum(cmin, 0.0)[:, None] * w * (1.0 - 1e-9)
 
