@@ -114,7 +114,7 @@ class Mpc:
         return Iterate(u, q0, q, self.B, ev.uv + d, duv, ev.depths, tracked)
 
     def cost(self, it: Iterate, desired: Array) -> float:
-        e = (it.uv - desired)[:, it.tracked]
+        e = it.uv - desired if it.tracked.all() else (it.uv - desired)[:, it.tracked]
         return 0.5 * (self.s.Q * float((e * e).sum()) + float(self.w_diag @ (it.u * it.u)))
 
     def gradient(self, it: Iterate, desired: Array) -> Array:
@@ -204,14 +204,16 @@ class Mpc:
 
     def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
         keep = np.repeat(tracked, 2)
+        every = bool(keep.all())  # then the row selections below are the whole arrays
         it = self.iterate(u, q0, d, tracked)
         merit = self._merit(it, desired, pieces)
         status, n_iter, sense = "max_iter", 0, None
         for n_iter in range(1, self.s.max_iter + 1):
-            G = it.duv[:, keep, :]
-            e = (it.uv - desired).reshape(self.H, -1)[:, keep]
-            Hm = self.s.Q * np.einsum("hrn,hrm->nm", G, G) + self._w_mat
-            g = self.s.Q * np.einsum("hr,hrn->n", e, G) + self.w_diag * u
+            G = (it.duv if every else it.duv[:, keep, :]).reshape(-1, self.nu)  # Σ_i G_iᵀ·G_i = GᵀG over the stacked rows
+            e = (it.uv - desired).reshape(self.H, -1)
+            e = (e if every else e[:, keep]).reshape(-1)
+            Hm = self.s.Q * (G.T @ G) + self._w_mat
+            g = self.s.Q * (e @ G) + self.w_diag * u
             A, lo, hi, _ = self._rows(pieces, it)
             blo = np.concatenate([lb - u, lo])
             bhi = np.concatenate([ub - u, hi])
