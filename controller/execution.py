@@ -199,8 +199,8 @@ class ExecutionModel:
         k = -H_VEL_MIN
         qp = np.clip(qp, -v, v)
         dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        lo = np.maximum.reduce([-v, (-v + k * qp) / (1.0 + k), qp - dv])
-        hi = np.minimum.reduce([v, (v + k * qp) / (1.0 + k), qp + dv])
+        lo = np.maximum(np.maximum(-v, (-v + k * qp) / (1.0 + k)), qp - dv)
+        hi = np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
         return lo, hi
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:

@@ -56,7 +56,11 @@ class ServoTask:
 
     def image_error(self, features: Array) -> float:
         """Mean pixel distance of the tracked features to the desired ones (nan if none tracked)."""
-        ok = np.all(np.isfinite(features), axis=1)
-        if not ok.any():
+        ok = np.isfinite(features).all(axis=1)
+        if ok.all():
+            d = features - self.desired
+        elif not ok.any():
             return float("nan")
-        return float(np.linalg.norm(features[ok] - self.desired[ok], axis=1).mean())
+        else:
+            d = features[ok] - self.desired[ok]
+        return float(np.sqrt((d * d).sum(axis=1)).mean())  # np.linalg.norm(d, axis=1), without its dispatch
