@@ -151,19 +151,23 @@ class Mpc:
         if not tracked.any():
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
             return self._result(it, desired, first, d, "no_features", 0, t0)
-        lb, ub = self._bounds(pieces, self._linear_iterate(q0, tracked))
+        lin = self._linear_iterate(q0, tracked)
+        found = [p.bounds(lin) for p in pieces]  # the simple bounds depend on q0 only: fixed over the solve
+        lb, ub = self._bounds(pieces, lin, found)
         if (lb > ub + 1e-12).any():
             it = self.iterate(np.zeros(self.nu), q0, d, tracked)
             return self._result(it, desired, first, d, "infeasible", 0, t0, active=[p.name for p in pieces])
         u = np.clip(u, lb, ub)
         solve = self._solve_slsqp if self.s.solver == "slsqp" else self._solve_sqp
         it, status, n_iter = solve(u, q0, d, tracked, desired, pieces, lb, ub)
-        return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces)
+        return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces, found=found)
 
     def _linear_iterate(self, q0: Array, tracked: Array) -> Iterate:
         """The prediction at u = 0 without the image model: enough for the linear pieces' bounds."""
-        empty = np.zeros((self.H, 0, 2))
-        return Iterate(np.zeros(self.nu), q0, np.broadcast_to(q0, (self.H, self.dof)), self.B, empty, np.zeros((self.H, 0, self.nu)), np.zeros((self.H, 0)), tracked)
+        if not hasattr(self, "_no_image"):
+            self._no_image = (np.zeros((self.H, 0, 2)), np.zeros((self.H, 0, self.nu)), np.zeros((self.H, 0)))
+        uv, duv, depth = self._no_image
+        return Iterate(np.zeros(self.nu), q0, q0[None].repeat(self.H, axis=0), self.B, uv, duv, depth, tracked)
 
     def _bounds(self, pieces: list[Constraint], it: Iterate, found: list | None = None) -> tuple[Array, Array]:
         """The intersection of the pieces' simple bounds (``found``: their ``bounds(it)``, if already asked)."""
@@ -276,7 +280,8 @@ class Mpc:
         return it, status, int(res.nit)
 
     def _result(self, it: Iterate, desired: Array, first: tuple[Array, Array], d: Array, status: str, n_iter: int, t0: float,
-                pieces: list[Constraint] | None = None, active: list[str] | None = None) -> MpcResult:
+                pieces: list[Constraint] | None = None, active: list[str] | None = None, found: list | None = None) -> MpcResult:
+        """The answer at the final iterate; ``found``: the pieces' simple bounds (they depend on q0 only)."""
         q_pred = np.vstack([it.q0[None], it.q])
         uv_pred = np.concatenate([first[0][None], it.uv])
         depth_pred = np.vstack([first[1][None], it.depth])
@@ -286,17 +291,17 @@ class Mpc:
             for p, r in zip(pieces, self._piece_rows(pieces, it)):
                 if isinstance(p, FieldOfView):
                     excess = p.excess(r)
-            found = [p.bounds(it) for p in pieces]
+            found = found if found is not None else [p.bounds(it) for p in pieces]
             lb, ub = self._bounds(pieces, it, found)
             tight = (np.abs(it.u - lb) < 1e-9) | (np.abs(it.u - ub) < 1e-9)
             if tight.any():
                 for p, b in zip(pieces, found):
-                    if b is not None and np.any(tight & ((np.abs(it.u - b[0]) < 1e-9) | (np.abs(it.u - b[1]) < 1e-9))):
+                    if b is not None and (tight & ((np.abs(it.u - b[0]) < 1e-9) | (np.abs(it.u - b[1]) < 1e-9))).any():
                         act.append(p.name)
             A, lo, hi, owners = self._rows(pieces, it)
             start = 0
             for name, n in owners:
-                if np.any(np.minimum(-lo[start : start + n], hi[start : start + n]) < 1e-6):
+                if (np.minimum(-lo[start : start + n], hi[start : start + n]) < 1e-6).any():
                     act.append(name)
                 start += n
         return MpcResult(
