@@ -131,6 +131,25 @@ def test_batched_equals_looped(robot: Robot, camera: Camera) -> None:
         np.testing.assert_allclose(model.points_in_camera_batch(Q)[i], model.points_in_camera(q))
 
 
+def test_compiled_chain_equals_numpy_path(robot: Robot) -> None:
+    """The compiled pass (serial revolute chains) and the numpy one give the same pixels,
+    Jacobians and depths up to rounding, with a skewed camera too, and follow a new mount."""
+    rng = np.random.default_rng(11)
+    skewed = Camera(0.0048, 1 / 4.65e-6, 1 / 4.4e-6, 500, 390, 1024, 768, math.radians(89.0))
+    for cam in (Camera(0.0048, 1 / 4.65e-6, 1 / 4.65e-6, 512, 384, 1024, 768), skewed):
+        model = model_with_points(robot, cam, n=9, seed=3)
+        assert model._chain() is not None
+        Q = sample_q(robot, rng, 40)
+        model.bTo = target_in_front(model, Q[0], rng)
+        for _ in range(2):
+            a, b = model.evaluate_batch(Q), model.evaluate_batch_numpy(Q)
+            for x, y in zip(a, b):
+                assert x.shape == y.shape
+                np.testing.assert_allclose(x, y, rtol=1e-11, atol=1e-9 * np.abs(y).max())
+            model.eTc = model.eTc @ make_transform(rot_z(0.1), [0.01, 0.0, 0.0])
+        np.testing.assert_allclose(model.evaluate_batch(Q[:1]).uv[0], model.features(Q[0]), rtol=1e-12)
+
+
 def test_target_estimate_is_settable(robot: Robot, camera: Camera) -> None:
     rng = np.random.default_rng(7)
     model = model_with_points(robot, camera)
