@@ -46,14 +46,18 @@ class Constraint(Protocol):
         """(A, lo, hi) on δ, or None."""
 
 
-_STEPS: list = [None, None]
+_STEPS: tuple = (None, None)  # (B, its diagonal), replaced whole: threads see one consistent pair
 
 
 def _steps(B: Array) -> Array:
-    """(H, dof) diagonal of each B_i (i·dt when Nc = 1), kept for the last B asked (the MPC's is fixed)."""
-    if _STEPS[0] is not B:
-        _STEPS[0], _STEPS[1] = B, np.einsum("hjj->hj", B)
-    return _STEPS[1]
+    """(H, dof) diagonal of each B_i (i·dt when Nc = 1), kept for the last B asked (an MPC's is fixed)."""
+    global _STEPS
+    last = _STEPS
+    if last[0] is B:
+        return last[1]
+    steps = np.einsum("hjj->hj", B)
+    _STEPS = (B, steps)
+    return steps
 
 
 def _box_on_path(it: Iterate, lo: Array, hi: Array, single_input: bool) -> tuple[tuple[Array, Array] | None, tuple[Array, Array, Array] | None]:

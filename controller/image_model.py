@@ -155,28 +155,32 @@ class ImageModel:
         if chain is None:
             return self.evaluate_batch_numpy(Q)
         O, OK, OK2, axes, tip, off = chain
-        if getattr(self, "_offset_of", None) is not self._eTc:
-            self._offset_of, self._offset = self._eTc, off @ self._eTc
+        eTc, points = self._eTc, self._points_b
+        offset = getattr(self, "_offset", None)  # (eTc, tip offset·eTc), replaced whole
+        if offset is None or offset[0] is not eTc:
+            offset = self._offset = (eTc, off @ eTc)
         c = self.camera
-        uv, J, Z = _evaluate_chain(np.ascontiguousarray(Q), O, OK, OK2, axes, tip, self._offset, self._points_b, c.fx, c._s, c.u0, c.fy, c.v0)
+        uv, J, Z = _evaluate_chain(np.ascontiguousarray(Q), O, OK, OK2, axes, tip, offset[1], points, c.fx, c._s, c.u0, c.fy, c.v0)
         return ImageEval(uv, J, Z)
 
     def _chain(self) -> tuple[Array, Array, Array, Array, int, Array] | None:
         """The serial revolute chain's constants for ``_evaluate_chain`` (None for other robots):
         O_k, O_k·K_k, O_k·K_k², the axes, the tip body and the tip link's offset in it."""
         r = self.robot
-        if getattr(self, "_chain_robot", None) is not r:
-            self._chain_robot = r
-            self._chain_consts = None
-            if getattr(r, "_simple", False):
-                K = np.zeros((r.n_bodies, 4, 4))
-                for k, (x, y, z) in enumerate(r.axes):
-                    K[k, :3, :3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
-                O = np.ascontiguousarray(r.joint_origins)
-                tip, off = r.frames[r.tip_link]
-                if tip >= 0:
-                    self._chain_consts = (O, O @ K, O @ K @ K, np.ascontiguousarray(r.axes), int(tip), np.asarray(off, dtype=float))
-        return self._chain_consts
+        cached = getattr(self, "_chain_cache", None)  # (robot, constants), replaced whole
+        if cached is not None and cached[0] is r:
+            return cached[1]
+        consts = None
+        if getattr(r, "_simple", False):
+            K = np.zeros((r.n_bodies, 4, 4))
+            for k, (x, y, z) in enumerate(r.axes):
+                K[k, :3, :3] = [[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]]
+            O = np.ascontiguousarray(r.joint_origins)
+            tip, off = r.frames[r.tip_link]
+            if tip >= 0:
+                consts = (O, O @ K, O @ K @ K, np.ascontiguousarray(r.axes), int(tip), np.asarray(off, dtype=float))
+        self._chain_cache = (r, consts)
+        return consts
 
     def evaluate_batch_numpy(self, Q: ArrayLike) -> ImageEval:
         """``evaluate_batch`` with numpy only (any robot): ``Robot.pose_and_jacobian``, then the camera."""

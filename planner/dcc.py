@@ -309,13 +309,14 @@ class Dcc:
 
     def _grow_many(self, slack: Array) -> Array:
         """``_grow`` of every row of ``slack`` (P, channels) at once: (P, dof)."""
-        if not hasattr(self, "_grow_w"):
-            self._grow_w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
-            load = 2.0 * (self._grow_w @ self.Rx)
-            self._grow_pos = np.flatnonzero(load > 0)  # channels a growth loads; the others never bind
-            self._grow_load = load[self._grow_pos]
-        w, pos = self._grow_w, self._grow_pos
-        cmin = (slack[:, pos] / self._grow_load).min(axis=1) if len(pos) else np.full(len(slack), np.inf)
+        consts = getattr(self, "_grow_consts", None)
+        if consts is None:
+            w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
+            load = 2.0 * (w @ self.Rx)
+            pos = np.flatnonzero(load > 0)  # channels a growth loads; the others never bind
+            consts = self._grow_consts = (w, pos, load[pos])
+        w, pos, load = consts
+        cmin = (slack[:, pos] / load).min(axis=1) if len(pos) else np.full(len(slack), np.inf)
         cmin = np.where(np.isfinite(cmin), cmin, 0.0)
         return np.maximum(cmin, 0.0)[:, None] * w * (1.0 - 1e-9)
 
