@@ -58,7 +58,8 @@ BRAKE_S1 = 1.875
 
 def brake_time(v0: Array, accel: Array) -> float:
     """T_b of a brake from v0 whose peak deceleration per joint is ``accel``."""
-    return float(BRAKE_S1 * np.max(np.abs(v0) / accel)) if np.any(v0) else 0.0
+    v0 = np.asarray(v0)
+    return float(BRAKE_S1 * (np.abs(v0) / accel).max()) if v0.any() else 0.0
 
 
 def brake_accel(accel: Array, velocity_margin: float) -> Array:
@@ -198,8 +199,8 @@ class ExecutionModel:
         k = -H_VEL_MIN
         qp = np.clip(qp, -v, v)
         dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        lo = np.maximum.reduce([-v, (-v + k * qp) / (1.0 + k), qp - dv])
-        hi = np.minimum.reduce([v, (v + k * qp) / (1.0 + k), qp + dv])
+        lo = np.maximum(np.maximum(-v, (-v + k * qp) / (1.0 + k)), qp - dv)
+        hi = np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
         return lo, hi
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
