@@ -272,7 +272,7 @@ class CollisionWorld:
         """
         q = np.asarray(q, dtype=float)
         if q.ndim == 2:
-            return np.array([self.body_distances(x).min() for x in q])
+            return self._batch_minima(q, exhaustive=False)
         return float(self.body_distances(q).min())
 
     def collides(self, q: Array, exhaustive: bool = False) -> bool | Array:
@@ -280,8 +280,20 @@ class CollisionWorld:
         Q (M, dof) gives (M,)."""
         q = np.asarray(q, dtype=float)
         if q.ndim == 2:
-            return np.array([bool(self.body_distances(x, exhaustive).min() <= 0.0) for x in q], dtype=bool)
+            return self._batch_minima(q, exhaustive) <= 0.0
         return bool(self.body_distances(q, exhaustive).min() <= 0.0)
+
+    def _batch_minima(self, Q: Array, exhaustive: bool) -> Array:
+        """min over bodies of ``body_distances(q)`` for each row of Q (M, dof): one compiled
+        pass for serial revolute chains (the same kernels, so the same numbers), else row by row."""
+        r = self.robot
+        if not r._simple or not len(self.shapes):
+            return np.array([self.body_distances(x, exhaustive).min() for x in Q], dtype=float).reshape(len(Q))
+        return _batch_minima(
+            np.ascontiguousarray(Q, dtype=float), r.joint_origins, r._sin_coeff, r._vers_coeff, self._shape_body, self._ends,
+            self._rad, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
+            self._pa, self._pb, self._pbody, not exhaustive,
+        )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -340,3 +352,17 @@ def _channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind
                 best = d
         pairs[g] = best
     return per_body, pairs
+
+
+@numba.njit(cache=True, nogil=True)
+def _batch_minima(
+    Q: Array, origin: Array, sin_coeff: Array, vers_coeff: Array, body: Array, ends: Array,
+    rad: Array, n_bodies: int, kind: Array, oR: Array, ot: Array, opar: Array, orad: Array,
+    pa: Array, pb: Array, pbody: Array, prune: bool,
+) -> Array:
+    """``min(body_minima(_segments(q)))`` for every row q of Q: the per-row kernels in one call."""
+    out = np.empty(Q.shape[0])
+    for m in range(Q.shape[0]):
+        P0, P1 = _segments(Q[m], origin, sin_coeff, vers_coeff, body, ends)
+        out[m] = kernels.body_minima(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, pa, pb, pbody, prune).min()
+    return out

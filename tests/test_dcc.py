@@ -74,13 +74,14 @@ def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generato
             continue
         free += 1
         assert not _dense_collision(world, dcc, a, b), "DCC called a colliding segment free"
+        samples = []
         for lo, hi in zip(res.boxes_lo, res.boxes_hi):
             boxes += 1
-            inside = rng.uniform(lo, hi, size=(3, robot.dof))
-            corners = np.where(rng.random((2, robot.dof)) < 0.5, lo, hi)
-            for q in np.vstack([inside, corners]):
-                box_samples += 1
-                assert world.distance(q) > world.margin - 1e-4, "a configuration inside a certified box is not free"
+            samples += [rng.uniform(lo, hi, size=(3, robot.dof)), np.where(rng.random((2, robot.dof)) < 0.5, lo, hi)]
+        if samples:
+            Q = np.vstack(samples)
+            box_samples += len(Q)
+            assert np.all(world.distance(Q) > world.margin - 1e-4), "a configuration inside a certified box is not free"
     print(f"DCC soundness: {tried} segments, {free} certified free, {boxes} boxes, {box_samples} box samples: 0 exceptions")
     assert tried >= 1500 and free > 300 and tried - free > 100
 
