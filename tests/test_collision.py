@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from planner.cell import load_cell
 from planner.collision import CollisionWorld
 from planner.robot import Robot
 from planner.shapes import Shape
@@ -340,3 +341,16 @@ def test_world_rejects_unknown_obstacle_kind(tmp_path: Path) -> None:
     robot = one_link(tmp_path, '<sphere radius="0.1"/>')
     with pytest.raises(ValueError, match="unsupported shape kind"):
         CollisionWorld(robot, [Shape("mesh", (1.0, 1.0, 1.0), np.eye(4), "scan")])
+
+
+@pytest.mark.parametrize("name", ["paper-experiment", "ur5-shelf"])
+def test_batch_queries_equal_row_by_row(name: str) -> None:
+    """The compiled batch path of distance/collides gives exactly the per-configuration answers."""
+    world = CollisionWorld.from_cell(load_cell(name))
+    rng = np.random.default_rng(3)
+    Q = rng.uniform(world.robot.lower, world.robot.upper, (300, world.robot.dof))
+    rows = np.array([world.body_distances(q).min() for q in Q])
+    assert np.array_equal(world.distance(Q), rows)
+    assert np.array_equal(world.collides(Q), rows <= 0.0)
+    assert np.array_equal(world.collides(Q, exhaustive=True), np.array([world.body_distances(q, True).min() <= 0.0 for q in Q]))
+    assert 0 < int((rows <= 0.0).sum()) < len(Q)
