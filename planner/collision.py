@@ -287,8 +287,19 @@ class CollisionWorld:
         """min over bodies of ``body_distances(q)`` for each row of Q (M, dof): one compiled
         pass for serial revolute chains (the same kernels, so the same numbers), else row by row."""
         r = self.robot
-        if not r._simple or not len(self.shapes):
-            return np.array([self.body_distances(x, exhaustive).min() for x in Q], dtype=float).reshape(len(Q))
+        if not len(self.shapes):
+            return np.full(len(Q), np.inf)
+        if not r._simple:  # the general forward kinematics, vectorised over the rows
+            n = len(self._shape_body)
+            M = r.body_transforms(np.asarray(Q, dtype=float))[:, self._shape_body]
+            P0 = np.broadcast_to(self._ends[:, 0], (len(Q), *self._ends[:, 0].shape)).copy()
+            P1 = np.broadcast_to(self._ends[:, 1], (len(Q), *self._ends[:, 1].shape)).copy()
+            P0[:, :n] = np.einsum("mnij,nj->mni", M[..., :3, :3], self._ends[:n, 0]) + M[..., :3, 3]
+            P1[:, :n] = np.einsum("mnij,nj->mni", M[..., :3, :3], self._ends[:n, 1]) + M[..., :3, 3]
+            return _posed_minima(
+                P0, P1, self._rad, self._shape_body, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
+                self._pa, self._pb, self._pbody, not exhaustive,
+            )
         return _batch_minima(
             np.ascontiguousarray(Q, dtype=float), r.joint_origins, r._sin_coeff, r._vers_coeff, self._shape_body, self._ends,
             self._rad, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
@@ -365,4 +376,16 @@ def _batch_minima(
     for m in range(Q.shape[0]):
         P0, P1 = _segments(Q[m], origin, sin_coeff, vers_coeff, body, ends)
         out[m] = kernels.body_minima(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, pa, pb, pbody, prune).min()
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _posed_minima(
+    P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind: Array, oR: Array, ot: Array, opar: Array,
+    orad: Array, pa: Array, pb: Array, pbody: Array, prune: bool,
+) -> Array:
+    """``min(body_minima(P0[m], P1[m]))`` for every row m of already posed segment ends (M, n_all, 3)."""
+    out = np.empty(P0.shape[0])
+    for m in range(P0.shape[0]):
+        out[m] = kernels.body_minima(P0[m], P1[m], rad, body, n_bodies, kind, oR, ot, opar, orad, pa, pb, pbody, prune).min()
     return out

@@ -178,3 +178,14 @@ def test_telescope_kinematics_match_pinocchio(telescope: Robot, rng: np.random.G
         T, J = telescope.pose_and_jacobian(q, "tool")
         np.testing.assert_allclose(T, data.oMf[fid].homogeneous, atol=1e-12)
         np.testing.assert_allclose(J, J_ref, atol=1e-12)
+
+
+def test_batch_distances_of_a_tree_robot_equal_row_by_row(rng: np.random.Generator) -> None:
+    """The vectorised general-kinematics batch path (mimic finger, prismatic joint) gives the per-configuration answers."""
+    robot = Robot.from_urdf(PANDA, "panda_link0", "panda_leftfinger")
+    world = CollisionWorld(robot, _obstacles(np.array([0.45, 0.0, 0.5]), 0.3, rng), margin=0.01)
+    Q = rng.uniform(robot.lower, robot.upper, (300, robot.dof))
+    rows = np.array([world.body_distances(q).min() for q in Q])
+    np.testing.assert_allclose(world.distance(Q), rows, rtol=0, atol=1e-12)
+    assert np.array_equal(world.collides(Q), world.distance(Q) <= 0.0)
+    assert 0 < int((rows <= 0.0).sum()) < len(Q)
