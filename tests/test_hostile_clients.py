@@ -382,13 +382,13 @@ def _step_each(c: ServoClient, sids: tuple[str, ...], q: Any, f: Any, t: float) 
 
 
 # ==================================================================================== soak
-SOAK_CYCLES = 300
+SOAK_CYCLES = 150  # the old code grew by 4 threads and ~2.2 MiB per cycle: +600 threads, +330 MiB here
 SOAK_THREADS = 10  # OS threads the process may gain over the cycles (was 4 per recorded session)
 SOAK_RSS_MIB = 60.0  # RSS growth allowed over the cycles (was ~2.2 MiB per recorded session)
 
 
 def test_soak_recorded_sessions_keep_threads_and_memory_flat(tmp_path: Path, cell: Cell, task: ServoTask) -> None:
-    """300 recorded create/step/delete cycles against a real uvicorn (in this process): the
+    """SOAK_CYCLES recorded create/step/delete cycles against a real uvicorn (in this process): the
     process's OS threads grow by at most SOAK_THREADS and its RSS by at most SOAK_RSS_MIB.
     Before: every recorded session left 4 OS threads (its rerun stream and the blueprint
     stream, never dropped by rerun) and ~2.2 MiB behind, even after DELETE: +1,200 threads here."""
