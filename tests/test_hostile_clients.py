@@ -391,7 +391,7 @@ def test_soak_recorded_sessions_keep_threads_and_memory_flat(tmp_path: Path, cel
     """SOAK_CYCLES recorded create/step/delete cycles against a real uvicorn (in this process): the
     process's OS threads grow by at most SOAK_THREADS and its RSS by at most SOAK_RSS_MIB.
     Before: every recorded session left 4 OS threads (its rerun stream and the blueprint
-    stream, never dropped by rerun) and ~2.2 MiB behind, even after DELETE: +1,200 threads here."""
+    stream, never dropped by rerun) and ~2.2 MiB behind, even after DELETE: +600 threads here."""
     q, f = cell.q0, task.model.features(cell.q0)
     with running(recordings_dir=tmp_path / "rec", recorder_factory="default", max_sessions=4, watchdog_s=60) as url, ServoClient(url, timeout=60) as c:
 
