@@ -18,8 +18,10 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/servoplan demo
 
+# pytest-xdist workers (default: this 2-core machine's cores), a test file per worker at a time; the slowest tests listed at the end
+TEST_WORKERS ?= 2
 test: $(STAMP)
-	$(VENV)/bin/python -m pytest
+	$(VENV)/bin/python -m pytest -n $(TEST_WORKERS) --dist loadfile --durations=15
 
 bench: $(STAMP)
 	$(VENV)/bin/servoplan bench
