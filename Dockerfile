@@ -12,7 +12,8 @@
 # /data/roadmaps: *.npz roadmaps (servoplan roadmap build CELL --out FILE), loaded and
 #   verified at start-up; a bad file is skipped. /data/recordings: one .rrd per session.
 # Other settings: SERVOPLAN_MAX_SESSIONS (16), SERVOPLAN_WATCHDOG_S (5), SERVOPLAN_BODY_LIMIT (262144).
-# The RUN line also compiles the numba distance kernels once, into the image's cache.
+# The RUN line also compiles the servo step's numba kernels once, into the image's cache
+# (controller/warmup.py: one step of each paper cell), so the first request does not wait.
 # tests/test_service_docker.py runs this file's COPY, pip install, ENTRYPOINT and
 # HEALTHCHECK commands in a fresh virtual environment, so keep them on one line each.
 
@@ -28,7 +29,7 @@ COPY service ./service
 COPY clients ./clients
 COPY sim ./sim
 COPY bench ./bench
-RUN pip install . && python -c "from planner.cell import load_cell; from planner.collision import CollisionWorld; c = load_cell('paper-experiment'); load_cell('paper-simulation'); CollisionWorld.from_cell(c).body_distances(c.q0)"
+RUN pip install . && python -m controller.warmup
 
 RUN useradd --create-home --uid 10001 --shell /usr/sbin/nologin servoplan && mkdir -p /data/roadmaps /data/recordings && chown -R servoplan /data
 USER servoplan
