@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike
 
 from controller.camera import Array, Camera
 from planner.robot import Robot
+from planner.serial_fk import serial_frames_into
 from planner.transforms import inv_transform
 
 
@@ -229,27 +230,12 @@ def _evaluate_chain(Q: Array, O: Array, OK: Array, OK2: Array, axes: Array, tip:
     Jout = np.zeros((M, 2 * n, dof))
     Zout = np.empty((M, n))
     T = np.empty((dof, 4, 4))
-    A = np.empty((4, 4))
-    L = np.empty((4, 4))
     Tc = np.empty((4, 4))
     Jc = np.zeros((6, dof))
     l0 = np.empty(6)
     l1 = np.empty(6)
     for m in range(M):
-        for r in range(4):
-            for c in range(4):
-                A[r, c] = 1.0 if r == c else 0.0
-        for k in range(dof):
-            sk, c1 = np.sin(Q[m, k]), 1.0 - np.cos(Q[m, k])
-            for r in range(4):
-                for c in range(4):
-                    L[r, c] = O[k, r, c] + sk * OK[k, r, c] + c1 * OK2[k, r, c]
-            for r in range(4):
-                for c in range(4):
-                    T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]
-            for r in range(4):
-                for c in range(4):
-                    A[r, c] = T[k, r, c]
+        serial_frames_into(Q[m], O, OK, OK2, T)
         for r in range(4):
             for c in range(4):
                 Tc[r, c] = T[tip, r, 0] * off[0, c] + T[tip, r, 1] * off[1, c] + T[tip, r, 2] * off[2, c] + T[tip, r, 3] * off[3, c]

@@ -31,6 +31,7 @@ import numpy as np
 from planner import distance as kernels
 from planner.cell import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M, Cell
 from planner.robot import BodyShape, Robot
+from planner.serial_fk import serial_frames_into
 from planner.shapes import Shape
 from planner.transforms import Array
 
@@ -312,19 +313,8 @@ def _segments(q: Array, origin: Array, sin_coeff: Array, vers_coeff: Array, body
     """T_k = T_{k-1}·(O_k + sin q_k·O_k·K_k + (1 − cos q_k)·O_k·K_k²) with ``origin`` O,
     ``sin_coeff`` O·K and ``vers_coeff`` O·K²; moving ends posed by their body's frame, the
     base's (rows past ``len(body)``) as they are."""
-    dof = q.shape[0]
-    T = np.empty((dof, 4, 4))
-    A = np.eye(4)
-    L = np.empty((4, 4))
-    for k in range(dof):
-        s, c1 = np.sin(q[k]), 1.0 - np.cos(q[k])
-        for r in range(4):
-            for c in range(4):
-                L[r, c] = origin[k, r, c] + s * sin_coeff[k, r, c] + c1 * vers_coeff[k, r, c]
-        for r in range(4):
-            for c in range(4):
-                T[k, r, c] = A[r, 0] * L[0, c] + A[r, 1] * L[1, c] + A[r, 2] * L[2, c] + A[r, 3] * L[3, c]
-        A = T[k]
+    T = np.empty((q.shape[0], 4, 4))
+    serial_frames_into(q, origin, sin_coeff, vers_coeff, T)
     n_all = ends.shape[0]
     P0 = np.empty((n_all, 3))
     P1 = np.empty((n_all, 3))
