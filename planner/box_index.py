@@ -1,139 +1,195 @@
 """Which of many axis-aligned joint-space boxes contain a configuration q.
 
-``BoxIndex`` answers ``containing(q)``, the indices ``b`` with ``lo[b] <= q <= hi[b]``
-in every joint, exactly (the same set as a scan of every box), among the 10^4-10^5
-boxes of a roadmap, within a servo step's budget.
+``BoxIndex`` answers ``containing(q)``, the indices ``b`` (ascending) with
+``lo[b] <= q <= hi[b]`` in every joint, exactly (the same set as a scan of every box),
+among the 10^4-10^6 boxes of a roadmap, within a few microseconds.
 
-Layout: per-joint slab bitsets. Each joint's range is cut into ``slabs`` equal slabs;
-for every (joint, slab) a bitset marks the boxes whose interval in that joint meets
-the slab. A query ANDs one bitset per joint, which leaves the boxes that meet q's grid
-cell in every joint (typically one or two), and tests those exactly.
+Layout: a bounding-volume hierarchy. The boxes are permuted so that every node of a
+complete binary tree of depth ``L`` owns a contiguous run of them: node ``p`` of depth
+``d`` (heap index ``2^d - 1 + p``) owns the boxes at positions ``[p n / 2^d, (p+1) n / 2^d)``
+(integer division), and each node splits its run at the median of the box centres along
+the axis where they spread most. A node stores the componentwise min of its boxes' ``lo``
+and max of their ``hi``; these are the same floating-point numbers as the boxes' own
+bounds, so the pruning test ``node_lo <= q <= node_hi`` never drops a box that contains
+q (on faces included). A leaf holds at most ``leaf`` boxes, each tested exactly.
 
-Why bitsets: roadmap boxes range from slivers near obstacles to whole joint ranges,
-and in six dimensions any grid that files a box by cells (uniform or multi-level)
-either replicates big boxes into thousands of cells or hands each query hundreds of
-candidates. Bitsets cost n/8 bytes per (joint, slab): 5 MB for 100k boxes at 64 slabs.
-
-Each (joint, slab) row also lists its non-zero words, so a query walks only the
-non-zero words of its sparsest row, ANDs the other joints' rows at those words, and tests
-the surviving candidates exactly: one compiled loop (numba). ``servoplan bench --only regions`` measures it against the
-brute-force scan on the same queries and counts mismatches (there must be none).
-A non-finite q is contained in no box.
+Per query: one compiled call (numba) with four arguments, no allocation in the compiled
+code (the traversal stack and the answer live in a scratch buffer owned by the index),
+called through the compiled entry point of its one signature, so the dispatcher's type
+resolution is skipped; the arguments' types are enforced here before the call. The answer
+is copied out of the scratch buffer. ``servoplan bench --only regions`` measures it against
+the brute-force scan on the same queries and counts mismatches (there must be none).
+A non-finite q is contained in no box. The scratch buffer makes ``containing`` not
+thread-safe: one index per thread (the compiled code releases the GIL, so a shared index
+used from two threads could interleave).
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 from numba import njit
 
 from planner.transforms import Array
 
-_ONE = np.uint64(1)
+_STACK = 64  # traversal stack slots at the head of the scratch buffer; a tree of depth L needs L + 1
+_F64 = np.dtype(np.float64)
+
+
+@njit("int64(float64[:], float64[:, ::1], int64[::1], int64[::1])", cache=True, nogil=True)
+def _containing(q: Array, bounds: Array, perm: Array, scratch: Array) -> int:  # pragma: no cover - compiled
+    """Write the ascending indices of the boxes containing q to ``scratch[_STACK:]`` and
+    return how many there are; if that exceeds the room, only the count is meaningful.
+
+    ``bounds`` rows ``[0, n_nodes)`` are the tree's nodes, rows ``[n_nodes, n_nodes + n)``
+    the boxes in tree order; each row is ``(lo_0..lo_{dof-1}, hi_0..hi_{dof-1})``."""
+    dof = q.shape[0]
+    for j in range(dof):
+        if not np.isfinite(q[j]):
+            return 0
+    n = perm.shape[0]
+    n_nodes = bounds.shape[0] - n
+    first_leaf = n_nodes // 2
+    depth = 0
+    while (1 << depth) - 1 < first_leaf:
+        depth += 1
+    room = scratch.shape[0] - _STACK
+    count = 0
+    scratch[0] = 0
+    sp = 1
+    while sp > 0:
+        sp -= 1
+        k = scratch[sp]
+        inside = True
+        for j in range(dof):
+            if not (bounds[k, j] <= q[j] <= bounds[k, dof + j]):
+                inside = False
+                break
+        if not inside:
+            continue
+        if k < first_leaf:
+            scratch[sp] = 2 * k + 2
+            scratch[sp + 1] = 2 * k + 1
+            sp += 2
+            continue
+        p = k - first_leaf
+        for i in range((p * n) >> depth, ((p + 1) * n) >> depth):
+            r = n_nodes + i
+            inside = True
+            for j in range(dof):
+                if not (bounds[r, j] <= q[j] <= bounds[r, dof + j]):
+                    inside = False
+                    break
+            if inside:
+                if count < room:
+                    scratch[_STACK + count] = perm[i]
+                count += 1
+    if count <= room:
+        scratch[_STACK : _STACK + count].sort()
+    return count
 
 
 @njit(cache=True, nogil=True)
-def _containing(q: Array, origin: Array, scale: Array, top: int, bits: Array, ptr: Array, words: Array, lo: Array, hi: Array, order: Array) -> Array:  # pragma: no cover - compiled
-    dof = q.shape[0]
-    slabs = top + 1
-    cells = np.empty(dof, dtype=np.int64)
-    for d in range(dof):
-        if not np.isfinite(q[d]):
-            return np.empty(0, dtype=np.int64)
-        f = (q[d] - origin[d]) * scale[d]
-        if f <= 0.0:
-            cells[d] = 0
-        elif f >= top:
-            cells[d] = top
-        else:
-            cells[d] = int(f)
-    sparsest = 0
-    fewest = ptr[cells[0] + 1] - ptr[cells[0]]
-    for d in range(1, dof):
-        r = d * slabs + cells[d]
-        if ptr[r + 1] - ptr[r] < fewest:
-            fewest = ptr[r + 1] - ptr[r]
-            sparsest = d
-    row = sparsest * slabs + cells[sparsest]
-    out = np.empty(16, dtype=np.int64)
-    n = 0
-    n_boxes = lo.shape[0]
-    for i in range(ptr[row], ptr[row + 1]):
-        w = words[i]
-        acc = bits[sparsest, cells[sparsest], w]
-        d = 0
-        while d < dof and acc != 0:
-            acc &= bits[d, cells[d], w]
-            d += 1
-        k = 0
-        while acc != 0:
-            if acc & _ONE:
-                b = w * 64 + k
-                if b < n_boxes:
-                    inside = True
-                    for j in range(dof):
-                        if not (lo[b, j] <= q[j] <= hi[b, j]):
-                            inside = False
-                            break
-                    if inside:
-                        if n == out.shape[0]:
-                            grown = np.empty(2 * n, dtype=np.int64)
-                            grown[:n] = out
-                            out = grown
-                        out[n] = order[b]
-                        n += 1
-            acc >>= _ONE
-            k += 1
-    return np.sort(out[:n])
+def _build(lo: Array, hi: Array, depth: int) -> tuple[Array, Array]:  # pragma: no cover - compiled
+    """The tree of depth ``depth`` over the boxes: ``(bounds, perm)`` as ``_containing`` reads them.
+
+    Level by level, each node's run of boxes is sorted (stably) by the centre coordinate
+    along the joint where its centres spread most, so its two children split it at the median."""
+    n, dof = lo.shape
+    perm = np.arange(n)
+    for d in range(depth):
+        for p in range(1 << d):
+            s, e = (p * n) >> d, ((p + 1) * n) >> d
+            axis, widest = 0, -1.0
+            for j in range(dof):
+                mn, mx = np.inf, -np.inf
+                for i in range(s, e):
+                    c = lo[perm[i], j] + hi[perm[i], j]
+                    mn = min(mn, c)
+                    mx = max(mx, c)
+                if mx - mn > widest:
+                    axis, widest = j, mx - mn
+            key = np.empty(e - s)
+            for i in range(s, e):
+                key[i - s] = lo[perm[i], axis] + hi[perm[i], axis]
+            perm[s:e] = perm[s:e][np.argsort(key, kind="mergesort")]
+    first_leaf = (1 << depth) - 1
+    n_nodes = 2 * first_leaf + 1
+    bounds = np.empty((n_nodes + n, 2 * dof))
+    for i in range(n):
+        for j in range(dof):
+            bounds[n_nodes + i, j] = lo[perm[i], j]
+            bounds[n_nodes + i, dof + j] = hi[perm[i], j]
+    for p in range(first_leaf + 1):
+        k = first_leaf + p
+        bounds[k, :dof] = np.inf
+        bounds[k, dof:] = -np.inf
+        for i in range((p * n) >> depth, ((p + 1) * n) >> depth):
+            for j in range(dof):
+                bounds[k, j] = min(bounds[k, j], bounds[n_nodes + i, j])
+                bounds[k, dof + j] = max(bounds[k, dof + j], bounds[n_nodes + i, dof + j])
+    for k in range(first_leaf - 1, -1, -1):
+        for j in range(dof):
+            bounds[k, j] = min(bounds[2 * k + 1, j], bounds[2 * k + 2, j])
+            bounds[k, dof + j] = max(bounds[2 * k + 1, dof + j], bounds[2 * k + 2, dof + j])
+    return bounds, perm
+
+
+def _entry(dispatcher: Callable[..., int]) -> Callable[..., int]:
+    """The compiled function of a one-signature dispatcher, callable without type dispatch
+    (the dispatcher itself if this numba keeps it elsewhere)."""
+    try:
+        return dispatcher.overloads[dispatcher.signatures[0]].entry_point  # type: ignore[attr-defined]
+    except (AttributeError, IndexError, KeyError):
+        return dispatcher
 
 
 class BoxIndex:
     """Exact containment queries over the boxes ``[lo[b], hi[b]]`` (each ``(n, dof)``)."""
 
-    def __init__(self, lo: Array, hi: Array, slabs: int = 64) -> None:
+    def __init__(self, lo: Array, hi: Array, leaf: int = 8) -> None:
         lo = np.ascontiguousarray(lo, dtype=float)
         hi = np.ascontiguousarray(hi, dtype=float)
         if lo.shape != hi.shape or lo.ndim != 2:
             raise ValueError(f"box bounds must be two arrays of the same (n, dof) shape, got {lo.shape} and {hi.shape}")
+        if np.isnan(lo).any() or np.isnan(hi).any():
+            raise ValueError("box bounds must not be NaN (a NaN bound would hide its neighbours in the tree)")
+        if leaf < 2:
+            raise ValueError(f"leaf must be at least 2 boxes, got {leaf}")
         self.n = len(lo)
         self.dof = lo.shape[1]
+        self._shape = (self.dof,)
         self._empty = np.zeros(0, dtype=np.int64)
+        self._empty.flags.writeable = False
         if self.n == 0:
             return
-        self.origin = lo.min(axis=0)
-        self.scale = slabs / np.maximum(hi.max(axis=0) - self.origin, 1e-12)
-        self._top = slabs - 1
-        # boxes stored in slab order of their centres (joint 1 first, then 2, 3), so boxes
-        # that meet one slab share words, and a row's non-zero words are few
-        centre_cells = np.clip(((0.5 * (lo + hi) - self.origin) * self.scale).astype(np.int64), 0, self._top)
-        self._order = np.lexsort(centre_cells[:, :3].T[::-1]).astype(np.int64)
-        lo, hi = np.ascontiguousarray(lo[self._order]), np.ascontiguousarray(hi[self._order])
-        self._lo, self._hi = lo, hi
-        a = np.clip(((lo - self.origin) * self.scale).astype(np.int64), 0, self._top)
-        b = np.clip(((hi - self.origin) * self.scale).astype(np.int64), 0, self._top)
-        words = (self.n + 63) // 64
-        s = np.arange(slabs)[:, None]
-        self._bits = np.zeros((self.dof, slabs, words), dtype=np.uint64)
-        for d in range(self.dof):
-            meets = (a[:, d] <= s) & (s <= b[:, d])
-            packed = np.packbits(np.pad(meets, ((0, 0), (0, words * 64 - self.n))), axis=1, bitorder="little")
-            self._bits[d] = packed.view(np.uint64)
-        # for every (joint, slab) row, the words that hold any box: a query walks only the
-        # non-zero words of its sparsest row
-        nonzero = (self._bits != 0).reshape(self.dof * slabs, words)
-        self._ptr = np.zeros(self.dof * slabs + 1, dtype=np.int64)
-        np.cumsum(nonzero.sum(axis=1), out=self._ptr[1:])
-        self._words = np.nonzero(nonzero)[1].astype(np.int64)
+        n = self.n
+        # depth L with at most `leaf` boxes per leaf and 2^L <= n (no empty node)
+        self.depth = 0
+        while (n + (1 << self.depth) - 1) >> self.depth > leaf:
+            self.depth += 1
+        self._bounds, self._perm = _build(lo, hi, self.depth)
+        self._scratch = np.zeros(_STACK + 64, dtype=np.int64)
+        self._call = _entry(_containing)
 
     @property
     def nbytes(self) -> int:
-        return 0 if self.n == 0 else int(self._bits.nbytes + self._order.nbytes + self._ptr.nbytes + self._words.nbytes + self._lo.nbytes + self._hi.nbytes)
+        return 0 if self.n == 0 else int(self._bounds.nbytes + self._perm.nbytes + self._scratch.nbytes)
 
     def containing(self, q: Array) -> Array:
-        """Indices (ascending) of the boxes with lo <= q <= hi in every joint."""
+        """Indices (ascending) of the boxes with lo <= q <= hi in every joint: a new array,
+        or a shared read-only empty one when no box contains q."""
         if self.n == 0:
             return self._empty
-        if type(q) is not np.ndarray or q.dtype != np.float64:
+        if type(q) is not np.ndarray or q.dtype is not _F64 or q.shape != self._shape:
             q = np.asarray(q, dtype=float)
-        if q.shape != (self.dof,):
-            raise ValueError(f"q must have {self.dof} joint values, got shape {q.shape}")
-        return _containing(q, self.origin, self.scale, self._top, self._bits, self._ptr, self._words, self._lo, self._hi, self._order)
+            if q.shape != self._shape:
+                raise ValueError(f"q must have {self.dof} joint values, got shape {q.shape}")
+        count = self._call(q, self._bounds, self._perm, self._scratch)
+        if count == 0:
+            return self._empty
+        if count > len(self._scratch) - _STACK:
+            self._scratch = np.zeros(_STACK + 2 * count, dtype=np.int64)
+            count = self._call(q, self._bounds, self._perm, self._scratch)
+        return self._scratch[_STACK : _STACK + count].copy()
