@@ -71,11 +71,17 @@ class Regions:
                 dcc.remember(q, d)
 
     def containing(self, q: Array) -> list[Region]:
-        """The roadmap boxes that contain q."""
-        if self.index is None or self.roadmap is None:
+        """The roadmap boxes that contain q (``lo <= q <= hi`` in every joint), in ascending
+        box order; none for a non-finite q. Raises ValueError if q has the wrong length."""
+        if self.index is None:
+            return []
+        found = self.index.containing(q)
+        if not len(found):
             return []
         rm = self.roadmap
-        return [Region(rm.boxes_lo[b], rm.boxes_hi[b], "roadmap", int(b), int(rm.box_edge[b])) for b in self.index.containing(q)]
+        assert rm is not None
+        lo, hi, edge = rm.boxes_lo, rm.boxes_hi, rm.box_edge
+        return [Region(lo[b], hi[b], "roadmap", b, int(edge[b])) for b in found.tolist()]
 
     def at(self, q: Array) -> list[Region]:
         """Roadmap boxes containing q; else the box from q's clearance alone; else nothing."""
