@@ -263,6 +263,27 @@ def test_box_index_matches_brute_force(small_roadmap: tuple[Roadmap, Path], rng:
     assert len(BoxIndex(np.zeros((0, 6)), np.zeros((0, 6))).containing(np.zeros(6))) == 0
 
 
+
+def test_regions_containing_is_the_brute_force_set(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
+    rm, _ = small_roadmap
+    regions = Regions(Dcc(experiment_world), rm)
+    picks = rng.integers(0, len(rm.boxes_lo), 200)
+    Q = np.vstack([rm.milestones[rng.integers(0, len(rm.milestones), 200)] + rng.normal(0, 0.05, (200, rm.dof)),
+                   rng.uniform(rm.boxes_lo.min(0), rm.boxes_hi.max(0), (200, rm.dof)),
+                   np.where(rng.random((200, rm.dof)) < 0.5, rm.boxes_lo[picks], rm.boxes_hi[picks])])
+    misses = 0
+    for q in Q:
+        brute = np.nonzero(np.all((rm.boxes_lo <= q) & (q <= rm.boxes_hi), axis=1))[0].tolist()
+        got = regions.containing(q)
+        assert [r.box for r in got] == brute
+        assert all(r.source == "roadmap" and r.edge == rm.box_edge[r.box] for r in got)
+        assert all(np.array_equal(r.lo, rm.boxes_lo[r.box]) and np.array_equal(r.hi, rm.boxes_hi[r.box]) for r in got)
+        misses += not brute
+    assert 0 < misses < len(Q)
+    assert regions.containing(np.full(rm.dof, np.nan)) == []
+    with pytest.raises(ValueError, match="joint values"):
+        regions.containing(np.zeros(rm.dof + 1))
+
 def test_regions_and_corridor(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, experiment_cell) -> None:
     from planner.ik import goal_configuration
 
