@@ -13,9 +13,10 @@ from bench.section import BenchContext, Figure, NoGc, pct, ratio, section
 
 @section("regions", "Region lookup among the roadmap's boxes", shares=("roadmaps",))
 def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
-    """BoxIndex.containing (compiled, planner/box_index.py) among the boxes of the largest
-    roadmap of this run (or one built here), against a numpy scan of every box, on the same
-    queries; the index is compiled before timing (numba caches it on disk)."""
+    """BoxIndex.containing (compiled, planner/box_index.py) and Regions.containing (what the
+    controller calls) among the boxes of the largest roadmap of this run (or one built here),
+    against a numpy scan of every box on the same queries, plus untimed queries on box faces
+    and corners; the index is compiled before timing (numba caches it on disk)."""
     from planner.box_index import BoxIndex
 
     roadmaps = ctx.cache.get("roadmaps") or {}
@@ -67,6 +68,22 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
             t_idx[i] = clock() - t0
             found.append(r)
     t_idx *= 1e-3  # ns -> µs
+    hits = np.array([len(r) for r in found])
+    inside = hits > 0
+
+    ctx.status(f"Regions.containing (the controller's call) on the same {n_q} queries")
+    from planner.dcc import Dcc
+    from planner.regions import Regions
+
+    regions = Regions(Dcc(ctx.world()), rm)
+    regions.containing(Q[0])
+    t_reg = np.zeros(n_q)
+    with NoGc():
+        for i, q in enumerate(Q):
+            t0 = clock()
+            regions.containing(q)
+            t_reg[i] = clock() - t0
+    t_reg *= 1e-3
 
     n_bf = 300 if quick else 1000
     ctx.status(f"brute force on {n_bf} of the same queries")
@@ -78,25 +95,45 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
             t0 = clock()
             r = np.nonzero(np.all((lo <= q) & (q <= hi), axis=1))[0]
             t_bf[i] = clock() - t0
-            if not np.array_equal(np.sort(found[i]), r):
+            if not np.array_equal(found[i], r) or [g.box for g in regions.containing(q)] != r.tolist():
                 mismatches += 1
     t_bf *= 1e-3
-    hits = np.array([len(r) for r in found])
+    # untimed: points on the faces and corners of boxes, and one ulp outside a face
+    n_face = 30 if quick else 100
+    picks = rng.integers(B, size=n_face)
+    corner = np.where(rng.random((n_face, dof)) < 0.5, lo[picks], hi[picks])
+    j = rng.integers(dof, size=n_face)
+    face = rng.uniform(lo[picks], hi[picks])
+    face[np.arange(n_face), j] = corner[np.arange(n_face), j]
+    outside = corner.copy()
+    outside[np.arange(n_face), j] = np.where(corner[np.arange(n_face), j] == lo[picks, j], np.nextafter(lo[picks, j], -np.inf), np.nextafter(hi[picks, j], np.inf))
+    for q in np.vstack([corner, face, outside]):
+        if not np.array_equal(idx.containing(q), np.nonzero(np.all((lo <= q) & (q <= hi), axis=1))[0]):
+            mismatches += 1
+    compared = n_bf + 3 * n_face
     return [
         Figure("boxes indexed", B, "boxes", detail=origin),
-        Figure("index build", build_ms, "ms", detail=f"BoxIndex over {B} boxes"),
+        Figure("index build", build_ms, "ms", detail=f"BoxIndex over {B} boxes, a tree of depth {idx.depth}"),
         Figure("index memory", idx.nbytes / 1e6, "MB"),
         Figure(
             "lookup p50",
             np.median(t_idx),
             "µs",
             5.0,
-            detail=f"{n_q} queries: half milestone + N(0, 0.05 rad), half uniform in the boxes' span; {np.mean(hits > 0):.0%} inside a box, mean {hits[hits > 0].mean() if np.any(hits) else 0:.1f} boxes per hit",
+            detail=f"BoxIndex.containing, {n_q} queries: half milestone + N(0, 0.05 rad), half uniform in the boxes' span; {np.mean(inside):.0%} inside a box, mean {hits[inside].mean() if np.any(inside) else 0:.1f} boxes per hit",
         ),
         Figure("lookup p99", pct(t_idx, 99), "µs", 20.0),
+        Figure("lookup p50, q inside a box", np.median(t_idx[inside]) if np.any(inside) else float("nan"), "µs", detail=f"the {int(inside.sum())} queries of the same run that some box contains"),
+        Figure("lookup p99, q inside a box", pct(t_idx[inside], 99), "µs"),
+        Figure("Regions.containing p50", np.median(t_reg), "µs", detail="the controller's call on the same queries: the lookup and a Region per box found"),
+        Figure("Regions.containing p99", pct(t_reg, 99), "µs"),
         Figure("brute force p50", np.median(t_bf), "µs", detail=f"numpy scan of all {B} boxes, first {n_bf} of the same queries"),
         Figure("speed-up brute/index", ratio(np.median(t_bf), np.median(t_idx[:n_bf])), "×", detail="ratio of medians on the same queries"),
-        Figure("mismatches vs brute force", mismatches, "queries", 0.0, detail=f"of {n_bf} queries compared"),
+        Figure(
+            "mismatches vs brute force",
+            mismatches,
+            "queries",
+            0.0,
+            detail=f"of {compared}: the first {n_bf} timed queries (BoxIndex and Regions), and {3 * n_face} on box corners, on faces, one ulp outside a face",
+        ),
     ]
-
-

@@ -13,15 +13,13 @@ and max of their ``hi``; these are the same floating-point numbers as the boxes'
 bounds, so the pruning test ``node_lo <= q <= node_hi`` never drops a box that contains
 q (on faces included). A leaf holds at most ``leaf`` boxes, each tested exactly.
 
-Per query: one compiled call (numba) with four arguments, no allocation in the compiled
-code (the traversal stack and the answer live in a scratch buffer owned by the index),
-called through the compiled entry point of its one signature, so the dispatcher's type
-resolution is skipped; the arguments' types are enforced here before the call. The answer
-is copied out of the scratch buffer. ``servoplan bench --only regions`` measures it against
-the brute-force scan on the same queries and counts mismatches (there must be none).
-A non-finite q is contained in no box. The scratch buffer makes ``containing`` not
-thread-safe: one index per thread (the compiled code releases the GIL, so a shared index
-used from two threads could interleave).
+Per query: one allocation (a small buffer holding the traversal stack and the answer,
+of which the answer is returned as a view, so threads sharing an index never share a
+buffer) and one compiled call (numba, releasing the GIL) with four arguments, made through
+the compiled entry point of its one signature so the dispatcher's type resolution is
+skipped; the arguments' types are therefore enforced here before the call.
+``servoplan bench --only regions`` measures it against the brute-force scan on the same
+queries and counts mismatches (there must be none). A non-finite q is contained in no box.
 """
 
 from __future__ import annotations
@@ -34,6 +32,7 @@ from numba import njit
 from planner.transforms import Array
 
 _STACK = 64  # traversal stack slots at the head of the scratch buffer; a tree of depth L needs L + 1
+_ROOM = 64  # answers the first call has room for; a larger answer is recomputed into a buffer that fits
 _F64 = np.dtype(np.float64)
 
 
@@ -170,12 +169,11 @@ class BoxIndex:
         while (n + (1 << self.depth) - 1) >> self.depth > leaf:
             self.depth += 1
         self._bounds, self._perm = _build(lo, hi, self.depth)
-        self._scratch = np.zeros(_STACK + 64, dtype=np.int64)
         self._call = _entry(_containing)
 
     @property
     def nbytes(self) -> int:
-        return 0 if self.n == 0 else int(self._bounds.nbytes + self._perm.nbytes + self._scratch.nbytes)
+        return 0 if self.n == 0 else int(self._bounds.nbytes + self._perm.nbytes)
 
     def containing(self, q: Array) -> Array:
         """Indices (ascending) of the boxes with lo <= q <= hi in every joint: a new array,
@@ -186,10 +184,11 @@ class BoxIndex:
             q = np.asarray(q, dtype=float)
             if q.shape != self._shape:
                 raise ValueError(f"q must have {self.dof} joint values, got shape {q.shape}")
-        count = self._call(q, self._bounds, self._perm, self._scratch)
+        scratch = np.empty(_STACK + _ROOM, dtype=np.int64)
+        count = self._call(q, self._bounds, self._perm, scratch)
         if count == 0:
             return self._empty
-        if count > len(self._scratch) - _STACK:
-            self._scratch = np.zeros(_STACK + 2 * count, dtype=np.int64)
-            count = self._call(q, self._bounds, self._perm, self._scratch)
-        return self._scratch[_STACK : _STACK + count].copy()
+        if count > _ROOM:
+            scratch = np.empty(_STACK + count, dtype=np.int64)
+            self._call(q, self._bounds, self._perm, scratch)
+        return scratch[_STACK : _STACK + count]

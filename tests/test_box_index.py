@@ -3,6 +3,8 @@ slivers, points on faces and one ulp outside, queries of every array flavour, no
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import pytest
 
@@ -115,3 +117,26 @@ def test_nan_bounds_are_refused() -> None:
     lo[2, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         BoxIndex(lo, hi)
+
+
+def test_threads_sharing_one_index_get_their_own_answers() -> None:
+    """Sessions share a roadmap's index across the service's threads (the lookup releases the GIL)."""
+    rng = np.random.default_rng(8)
+    lo, hi = _chains(rng, 100, 40, 6)
+    idx = BoxIndex(lo, hi)
+    Q = np.vstack([0.5 * (lo[::7] + hi[::7]), rng.uniform(-4, 4, (200, 6))])
+    want = [_brute(lo, hi, q) for q in Q]
+    wrong: list[int] = []
+
+    def worker(offset: int) -> None:
+        for _ in range(30):
+            for i in range(offset, len(Q), 3):
+                if idx.containing(Q[i]).tolist() != want[i]:
+                    wrong.append(i)
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert wrong == []
