@@ -145,7 +145,10 @@ def _entry(dispatcher: Callable[..., int]) -> Callable[..., int]:
 
 
 class BoxIndex:
-    """Exact containment queries over the boxes ``[lo[b], hi[b]]`` (each ``(n, dof)``)."""
+    """Exact containment queries over the boxes ``[lo[b], hi[b]]`` (each ``(n, dof)``).
+
+    Bounds may be infinite; a box with ``lo > hi`` in some joint contains nothing (as in
+    the scan); NaN bounds are refused. ``leaf`` (>= 2) is the most boxes a leaf holds."""
 
     def __init__(self, lo: Array, hi: Array, leaf: int = 8) -> None:
         lo = np.ascontiguousarray(lo, dtype=float)
@@ -161,11 +164,11 @@ class BoxIndex:
         self._shape = (self.dof,)
         self._empty = np.zeros(0, dtype=np.int64)
         self._empty.flags.writeable = False
+        self.depth = 0
         if self.n == 0:
             return
         n = self.n
         # depth L with at most `leaf` boxes per leaf and 2^L <= n (no empty node)
-        self.depth = 0
         while (n + (1 << self.depth) - 1) >> self.depth > leaf:
             self.depth += 1
         self._bounds, self._perm = _build(lo, hi, self.depth)
@@ -176,8 +179,9 @@ class BoxIndex:
         return 0 if self.n == 0 else int(self._bounds.nbytes + self._perm.nbytes)
 
     def containing(self, q: Array) -> Array:
-        """Indices (ascending) of the boxes with lo <= q <= hi in every joint: a new array,
-        or a shared read-only empty one when no box contains q."""
+        """Indices (ascending) of the boxes with lo <= q <= hi in every joint: an array no
+        other answer shares memory with, or a shared read-only empty one when no box contains
+        q. Raises ValueError unless q has ``dof`` values."""
         if self.n == 0:
             return self._empty
         if type(q) is not np.ndarray or q.dtype is not _F64 or q.shape != self._shape:

@@ -99,8 +99,10 @@ def test_query_flavours_and_independent_answers() -> None:
     want = _brute(lo, hi, q)
     wide = np.zeros((6, 2))
     wide[:, 0] = q
-    for flavour in (q.tolist(), wide[:, 0], q.astype(">f8"), tuple(q)):
-        assert idx.containing(flavour).tolist() == want  # list, strided view, big-endian, tuple
+    frozen = q.copy()
+    frozen.flags.writeable = False
+    for flavour in (q.tolist(), wide[:, 0], q.astype(">f8"), tuple(q), frozen):
+        assert idx.containing(flavour).tolist() == want  # list, strided view, big-endian, tuple, read-only
     whole = np.rint(q).astype(int)
     assert idx.containing(whole).tolist() == _brute(lo, hi, whole.astype(float))
     first = idx.containing(q)
@@ -117,6 +119,12 @@ def test_nan_bounds_are_refused() -> None:
     lo[2, 3] = np.nan
     with pytest.raises(ValueError, match="NaN"):
         BoxIndex(lo, hi)
+    lo[2, 3] = np.inf  # an inverted box contains nothing, and hides nothing
+    lo[1] = -np.inf
+    hi[1] = np.inf
+    idx = BoxIndex(lo, hi)
+    assert idx.containing(np.full(6, 0.5)).tolist() == [0, 1, 3]
+    assert idx.containing(np.full(6, -1e300)).tolist() == [1]
 
 
 def test_threads_sharing_one_index_get_their_own_answers() -> None:
