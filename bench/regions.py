@@ -42,6 +42,7 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
     hi = np.ascontiguousarray(rm.boxes_hi)
     B, dof = lo.shape
     ctx.status(f"indexing {B} boxes")
+    BoxIndex(lo[:64], hi[:64]).containing(np.zeros(dof))  # compile (or load from numba's cache) before timing
     t0 = time.perf_counter()
     idx = BoxIndex(lo, hi)
     build_ms = (time.perf_counter() - t0) * 1e3
