@@ -10,9 +10,15 @@
             send_joint_velocities(answer["qdot"])             # zero on a stop; see answer["reason"]
         c.delete(sid)
 
-One ``httpx.Client`` is reused, so steps go over one kept-alive connection. Every error
-answer (and a service that cannot be reached) raises ``ServiceError(status, message)``
-with the server's message; ``status`` is 0 when there was no HTTP answer at all.
+Steps go over a kept-alive connection of a ``urllib3.HTTPConnectionPool`` (bodies encoded
+and decoded with orjson): per step it costs the client about half the CPU of an
+``httpx.Client``, which the other calls (create, state, delete, recording) still use.
+A connection the service closed (idle keep-alive timeout, ``Connection: close``, a restart)
+is noticed before it is reused and replaced by a new one; a step is never sent twice. One
+``ServoClient`` may be shared by threads (each step takes a connection of its own from the
+pool). Every error answer (and a service that cannot be reached) raises
+``ServiceError(status, message)`` with the server's message; ``status`` is 0 when there was
+no HTTP answer at all.
 
 ``RemoteServo`` makes a service session look like an in-process controller
 (``.step(q, features, t) -> StepResult``, ``.reset()``, ``.name``), so
@@ -25,10 +31,12 @@ import json
 import math
 from pathlib import Path
 from typing import Any
+from urllib.parse import quote, urlsplit
 
 import httpx
 import numpy as np
 import orjson
+import urllib3
 
 from controller.step import StepResult
 
@@ -46,10 +54,30 @@ class ServiceError(RuntimeError):
 
 def _pixels(features: Any) -> list[list[float] | None]:
     """(n, 2) with NaN rows → [[u, v] | None]."""
-    out: list[list[float] | None] = []
-    for row in np.asarray(features, dtype=float).reshape(-1, 2):
-        out.append(None if not np.all(np.isfinite(row)) else [float(row[0]), float(row[1])])
-    return out
+    uv = np.asarray(features, dtype=float).reshape(-1, 2)
+    return [row if ok else None for row, ok in zip(uv.tolist(), np.isfinite(uv).all(axis=1).tolist())]
+
+
+def _step_body(q: Any, features: Any, t: float) -> bytes:
+    """The step request as JSON bytes (orjson). Non-finite q or t raise ``ValueError`` before
+    anything is sent, as ``json.dumps(allow_nan=False)`` did (orjson would write null)."""
+    qs = np.asarray(q, dtype=float).ravel()
+    t = float(t)
+    if not (np.isfinite(qs).all() and math.isfinite(t)):
+        raise ValueError("Out of range float values are not JSON compliant: q and t must be finite")
+    return orjson.dumps({"q": qs.tolist(), "features": _pixels(features), "t": t})
+
+
+def _service_error(status: int, content: bytes, reason: str) -> ServiceError:
+    """The ``ServiceError`` of an error answer: the server's JSON message (or its text)."""
+    text = content.decode("utf-8", errors="replace")
+    try:
+        data = orjson.loads(content)
+        message = str(data.get("message") or data.get("detail") or text)
+        code = data.get("error")
+    except (ValueError, AttributeError):
+        data, message, code = text, text or reason, None
+    return ServiceError(status, message, code, data)
 
 
 def _cell_payload(cell: Any) -> Any:
@@ -71,10 +99,19 @@ class ServoClient:
         self.token = token
         self.timeout = timeout
         self._http = httpx.Client(base_url=self.base_url, headers=headers, timeout=timeout, transport=transport)
+        # steps: urllib3 (unless a transport was given: then everything goes through it)
+        self._steps: urllib3.HTTPConnectionPool | None = None
+        if transport is None:
+            self._steps = urllib3.connection_from_url(self.base_url, maxsize=8, block=False, retries=False,
+                                                      timeout=urllib3.Timeout(connect=timeout, read=timeout))
+            self._prefix = urlsplit(self.base_url).path.rstrip("/")
+            self._step_headers = headers | {"Content-Type": "application/json"}
 
     # --------------------------------------------------------------- plumbing
     def close(self) -> None:
         self._http.close()
+        if self._steps is not None:
+            self._steps.close()
 
     def __enter__(self) -> ServoClient:
         return self
@@ -92,13 +129,7 @@ class ServoClient:
         except httpx.HTTPError as exc:
             raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {type(exc).__name__}: {exc}") from None
         if r.status_code not in ok:
-            try:
-                data = r.json()
-                message = str(data.get("message") or data.get("detail") or r.text)
-                code = data.get("error")
-            except (ValueError, AttributeError):
-                data, message, code = r.text, r.text or r.reason_phrase, None
-            raise ServiceError(r.status_code, message, code, data)
+            raise _service_error(r.status_code, r.content, r.reason_phrase)
         return r
 
     # -------------------------------------------------------------------- API
@@ -130,8 +161,26 @@ class ServoClient:
         return self._request("POST", "/v1/sessions", body=body, ok=(201,)).json()
 
     def step(self, session_id: str, q: Any, features: Any, t: float) -> dict[str, Any]:
-        body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
-        return orjson.loads(self._request("POST", f"/v1/sessions/{session_id}/step", body=body).content)  # type: ignore[no-any-return]
+        """One step (``POST /v1/sessions/{id}/step``): the answer body. ``ValueError`` for a
+        non-finite q or t (nothing sent); ``ServiceError`` for an error answer or no answer."""
+        body = _step_body(q, features, t)
+        path = f"/v1/sessions/{quote(str(session_id), safe='')}/step"
+        if self._steps is None:
+            try:
+                r = self._http.request("POST", path, content=body, headers={"Content-Type": "application/json"})
+            except httpx.HTTPError as exc:
+                raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {type(exc).__name__}: {exc}") from None
+            status, content, reason = r.status_code, r.content, r.reason_phrase
+        else:
+            try:
+                u = self._steps.urlopen("POST", self._prefix + path, body=body, headers=self._step_headers, retries=False, redirect=False,
+                                        assert_same_host=False)
+            except (urllib3.exceptions.HTTPError, OSError) as exc:
+                raise ServiceError(0, f"cannot reach the servoplan service at {self.base_url}: {type(exc).__name__}: {exc}") from None
+            status, content, reason = u.status, u.data, u.reason or ""
+        if status != 200:
+            raise _service_error(status, content, reason)
+        return orjson.loads(content)  # type: ignore[no-any-return]
 
     def stream(self, session_id: str) -> StepStream:
         """Open the session's WebSocket stream (``WS /v1/sessions/{id}/stream``): the same
@@ -187,8 +236,7 @@ class StepStream:
         self.timeout = timeout
 
     def step(self, q: Any, features: Any, t: float) -> dict[str, Any]:
-        body = {"q": [float(x) for x in np.asarray(q, dtype=float).ravel()], "features": _pixels(features), "t": float(t)}
-        return self.send_raw(json.dumps(body, allow_nan=False))
+        return self.send_raw(_step_body(q, features, t).decode())
 
     def send_raw(self, frame: str | bytes) -> dict[str, Any]:
         """Send one frame as is and return the answer (for tests and tools)."""
