@@ -23,13 +23,13 @@ import time
 from collections.abc import AsyncIterator
 from typing import Any
 
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from planner.version import version
 from service import http_errors
 from service.admission import Pools, StepAdmission
-from service.auth import TokenGate, require_token
+from service.auth import TokenGate
 from service.cells import CellRegistry
 from service.live import live_router
 from service.logs import log_event
@@ -172,7 +172,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
 
     http_errors.install(app, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     app.include_router(health.router)
-    v1 = APIRouter(prefix="/v1", dependencies=[Depends(require_token)], responses={401: {"model": ErrorBody, "description": "missing or wrong bearer token"}})
+    # the token of every /v1 request is checked once, by TokenGate
+    v1 = APIRouter(prefix="/v1", responses={401: {"model": ErrorBody, "description": "missing or wrong bearer token"}})
     v1.include_router(roadmaps_routes.router)
     v1.include_router(cells_routes.router)
     v1.include_router(sessions_routes.router)

@@ -12,6 +12,7 @@ is answered 403, so ``create_app`` served on 0.0.0.0 by another ASGI server stay
 
 from __future__ import annotations
 
+import functools
 import hmac
 import json
 from typing import Any
@@ -40,11 +41,21 @@ async def require_token(request: Request) -> None:
     check_token(request.app.state.settings.token, request.headers.get("authorization"))
 
 
+def route_path(scope: Any) -> str:
+    """The path the app's routes match: the scope's ``path`` less its ``root_path`` (as
+    Starlette's router does), so ``/api/v1/...`` under ``--root-path /api`` is a ``/v1`` path."""
+    path: str = scope.get("path", "")
+    root: str = scope.get("root_path", "")
+    if root and path.startswith(root) and (len(path) == len(root) or path[len(root)] == "/"):
+        return path[len(root):]
+    return path
+
+
 class TokenGate:
-    """ASGI middleware: with a token configured, a ``/v1`` request without the right bearer
-    token is answered 401 before anything reads its body (the ``require_token`` dependency
-    alone runs only after FastAPI has parsed the body, so an unauthenticated request with a
-    malformed or oversized body got 422 or 413 instead of 401)."""
+    """ASGI middleware: with a token configured, a ``/v1`` request (HTTP or WebSocket) without
+    the right bearer token is answered 401 before anything reads its body. It is the one check
+    of the token on ``create_app``'s ``/v1`` routes (they carry no ``require_token`` dependency
+    of their own, which ran on every request again after FastAPI had parsed the body)."""
 
     def __init__(self, app: Any, token: str | None, on_reject: Any = None) -> None:
         self.app = app
@@ -59,7 +70,7 @@ class TokenGate:
         try:
             if self.loopback_only:
                 check_local(scope.get("server"), self.token)
-            path = scope.get("path", "")
+            path = route_path(scope)
             if self.token and (path == "/v1" or path.startswith("/v1/")):
                 header = None
                 for name, value in scope.get("headers", []):
@@ -87,10 +98,13 @@ class TokenGate:
         await self.app(scope, receive, send)
 
 
+_is_loopback = functools.lru_cache(maxsize=256)(is_loopback)  # per request: the few local addresses of the service's sockets
+
+
 def check_local(server: Any, token: str | None) -> None:
     """Raise ``LoopbackOnly`` when a request arrived on a non-loopback address (``server``: the
     ASGI scope's (host, port); None for a Unix socket, which is local)."""
-    if server is None or is_loopback(str(server[0])):
+    if server is None or _is_loopback(str(server[0])):
         return
     why = "no token" if not token else f"a token shorter than {MIN_TOKEN_LENGTH} characters"
     raise LoopbackOnly(

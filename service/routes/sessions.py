@@ -13,7 +13,7 @@ from typing import Annotated, Any
 
 import anyio.to_thread
 import pydantic_core
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import FileResponse, JSONResponse
 from starlette.background import BackgroundTask
 
@@ -71,10 +71,15 @@ async def create_session(body: SessionCreate, sessions: Sessions, pools: Annotat
 
 
 @router.post("/{session_id}/step", response_model=StepResponse, response_class=StepJSONResponse, responses=_errors(404, 409, 410, 413, 422, 503))
-async def step(session_id: str, body: StepRequest, sessions: Sessions, pools: Annotated[Pools, Depends(deps.pools)],
-               admission: Annotated[StepAdmission, Depends(deps.admission)]) -> StepJSONResponse:
+async def step(session_id: str, body: StepRequest, request: Request) -> StepJSONResponse:
     """One servo step: the certified command, or a stop with a reason. A session has at most one step in
     flight: a step sent while the session's previous one is still being answered gets 409 at once."""
+    # app.state read here rather than by three Depends: FastAPI's dependency solving of each costs
+    # more per step than the lookup (service.routes.deps has the same objects for the other routes)
+    state = request.app.state
+    sessions: deps.Sessions = state.sessions
+    pools: Pools = state.pools
+    admission: StepAdmission = state.admission
     later: list[Any] = []
     with admission.one_at_a_time(session_id):
         out = await anyio.to_thread.run_sync(functools.partial(_step_json, sessions, session_id, body, later), limiter=pools.steps)
