@@ -102,7 +102,7 @@ class ServoClient:
         # steps: urllib3 (unless a transport was given: then everything goes through it)
         self._steps: urllib3.HTTPConnectionPool | None = None
         if transport is None:
-            self._steps = urllib3.connection_from_url(self.base_url, maxsize=8, block=False, retries=False,
+            self._steps = urllib3.connection_from_url(self.base_url, maxsize=16, block=False, retries=False,
                                                       timeout=urllib3.Timeout(connect=timeout, read=timeout))
             self._prefix = urlsplit(self.base_url).path.rstrip("/")
             self._step_headers = headers | {"Content-Type": "application/json"}
