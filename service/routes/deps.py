@@ -1,7 +1,8 @@
 """What the routes are given (``Depends``): the objects ``create_app`` puts on ``app.state``.
 
 Each is ``async def``: FastAPI runs a plain ``def`` dependency in its thread pool, one
-thread hop per dependency per request (four on a step) for an attribute lookup."""
+thread hop per dependency per request for an attribute lookup. The step route, the hot
+path, takes none of them: it reads ``request.app.state`` itself (service/routes/sessions.py)."""
 
 from __future__ import annotations
 
