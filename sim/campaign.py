@@ -1,8 +1,15 @@
 """``servoplan campaign``: randomized episodes, the same for every controller.
 
-Each episode draws, from the campaign seed and its index:
+Each episode draws, from the campaign seed and its index ``i`` alone (``rng =
+default_rng([seed, i])``, so episode ``i`` is the same in a 1- and a 100-episode campaign):
 
-- a start configuration near the cell's, collision-free with every actual feature in view;
+- a start configuration near the cell's (``q0 + N(0, 0.12 rad)`` per joint), by rejection
+  sampling: a draw is kept only if every joint lies at least ``START_LIMIT_MARGIN`` inside
+  its limits, the arm is clear of the collision margin by 1 cm (FCL, self-collision
+  included when the cell checks it) and every actual feature is in view 25 px inside the
+  image with positive depth. Draws are never clipped onto the limits: a start on a limit
+  would leave the realistic plant's vibration measuring joint-limit violations while the
+  arm holds still, and would start the MPC inside its own limit inset;
 - the controller's estimate of the target pose: the actual pose moved by up to ±3 cm per
   axis and turned by up to 15° about a random axis;
 - the controller's camera: the real one with focal length off by up to ±5 % and the
@@ -17,7 +24,9 @@ executes q += dt·q̇ and tells the controller so.
 Every controller runs the same episodes (``mpc``: online DCC; ``mpc-roadmap``: with the
 cell's roadmap and its corridor; ``ibvs``: the baseline). Ground truth comes from the
 simulated plant: convergence, steps, final error, smallest clearance (dense FCL) and
-violation counts. Each (episode, controller) run is a pure task (``EpisodeTask``) mapped
+violation counts. An episode ends unconverged after ``max_time_s`` simulated seconds
+(``ceil(max_time_s / cell.mpc.dt)`` commands, the same time on a 10 Hz and a 100 Hz cell)
+unless ``max_steps`` overrides it. Each (episode, controller) run is a pure task (``EpisodeTask``) mapped
 over an executor: serial by default, a Dask cluster from the CLI (``clients.cluster``);
 same seed, same rows, whatever runs them.
 """
@@ -39,6 +48,9 @@ if TYPE_CHECKING:
     from planner.roadmap import Mapper
 
 CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
+START_LIMIT_MARGIN = 0.1  # rad: start joints this far inside the limits (beyond the MPC's inset on the bundled cells)
+MAX_TIME_S = 200.0  # simulated seconds per episode
+START_TRIES = 2000
 
 
 @dataclass(frozen=True)
@@ -55,7 +67,11 @@ def _pose_string(R: np.ndarray) -> str:
     return f"Rx({x:.6f}) Ry({y:.6f}) Rz({z:.6f})"
 
 
-def draw_episodes(cell: Cell, n: int, seed: int, world: Any) -> list[Episode]:
+def draw_episodes(cell: Cell, n: int, seed: int, world: Any, limit_margin: float = START_LIMIT_MARGIN) -> list[Episode]:
+    """Episodes ``0 .. n-1`` of campaign ``seed`` (see the module docstring); episode ``i``
+    depends on ``(seed, i)`` only. Raises ``RuntimeError`` naming the episode if
+    ``START_TRIES`` draws give no valid start (a cell whose start lies within
+    ``limit_margin`` of a limit on every draw, or with the target out of view)."""
     from controller.camera import Camera
     from controller.image_model import ImageModel
     from planner.transforms import inv_transform
@@ -66,18 +82,23 @@ def draw_episodes(cell: Cell, n: int, seed: int, world: Any) -> list[Episode]:
     real_cam = cell.actual_camera or cell.camera
     real_model = ImageModel(robot, Camera.from_config(real_cam), inv_transform(real_cam.mount.matrix()), bTo, cell.target.points)
     umin, umax, vmin, vmax = real_cam.bounds
+    if not (math.isfinite(limit_margin) and limit_margin >= 0.0 and np.all(robot.upper - robot.lower > 2.0 * limit_margin)):
+        raise ValueError(f"limit_margin must be finite, >= 0 and less than half of every joint range, got {limit_margin}")
+    lo, hi = robot.lower + limit_margin, robot.upper - limit_margin
     out = []
     for i in range(n):
         rng = np.random.default_rng([seed, i])
-        for _ in range(2000):
-            q = np.clip(cell.q0 + rng.normal(0.0, 0.12, robot.dof), robot.lower, robot.upper)
+        for _ in range(START_TRIES):
+            q = cell.q0 + rng.normal(0.0, 0.12, robot.dof)
+            if not (np.all(q > lo) and np.all(q < hi)):
+                continue
             uv = real_model.features(q)
             m = 25.0
             if (np.all((uv[:, 0] > umin + m) & (uv[:, 0] < umax - m) & (uv[:, 1] > vmin + m) & (uv[:, 1] < vmax - m))
                     and np.all(real_model.depths(q) > 0.05) and world.distance(q) > cell.collision.margin + 0.01):
                 break
         else:
-            raise RuntimeError(f"episode {i}: no start configuration with the target in view")
+            raise RuntimeError(f"episode {i}: no start configuration {limit_margin} rad inside the joint limits, clear of collision and with the target in view in {START_TRIES} draws")
         axis = rng.normal(size=3)
         axis /= np.linalg.norm(axis)
         angle = np.radians(rng.uniform(0.0, 15.0))
@@ -173,14 +194,17 @@ def run_campaign(
     out_dir: Path | None,
     roadmap_path: Path | None,
     executor: Mapper | None = None,
-    max_steps: int = 2000,
+    max_steps: int | None = None,
     noise_px: float = 0.3,
     dropout: float = 0.01,
     progress: Any = None,
     plant: str = "realistic",
+    max_time_s: float = MAX_TIME_S,
 ) -> dict[str, Any]:
     """Every controller on the same ``episodes`` episodes; ``executor`` maps the runs
-    (``planner.roadmap.Mapper``: serial ``map`` by default, or ``clients.cluster``'s Dask one)."""
+    (``planner.roadmap.Mapper``: serial ``map`` by default, or ``clients.cluster``'s Dask one).
+    Each episode runs for at most ``max_steps`` commands, by default
+    ``ceil(max_time_s / cell.mpc.dt)``."""
     from planner.collision import CollisionWorld
     from planner.roadmap import Roadmap
     from sim.plant import PLANTS
@@ -190,6 +214,12 @@ def run_campaign(
     unknown = [c for c in controllers if c not in CONTROLLERS]
     if unknown:
         raise ValueError(f"unknown controller(s) {unknown}; choose from {', '.join(CONTROLLERS)}")
+    if max_steps is None:
+        if not (math.isfinite(max_time_s) and max_time_s > 0.0):
+            raise ValueError(f"max_time_s must be a positive number of seconds, got {max_time_s}")
+        max_steps = int(math.ceil(max_time_s / cell.mpc.dt - 1e-9))
+    elif max_steps < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
     world = CollisionWorld.from_cell(cell)
     eps = draw_episodes(cell, episodes, seed, world)
     roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
@@ -202,7 +232,7 @@ def run_campaign(
             progress(len(rows), len(jobs))
     rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
     summary = summarize(rows, controllers)
-    summary.update(cell=cell.name, episodes=episodes, seed=seed, plant=rows[0]["plant"] if rows else {"kind": plant})
+    summary.update(cell=cell.name, episodes=episodes, seed=seed, max_steps=max_steps, max_time_s=max_steps * cell.mpc.dt, plant=rows[0]["plant"] if rows else {"kind": plant})
     if out_dir is not None:
         write_outputs(rows, summary, out_dir)
     return {"summary": summary, "rows": rows}
