@@ -54,6 +54,7 @@ H_POS = _extreme(_h, "abs")  # 16/81
 H_VEL_MIN = _extreme(_h.deriv(), "min")  # −0.512
 H_ACC = _extreme(_h.deriv(2), "abs")  # 3.940
 BRAKE_S1 = 1.875
+STOP_SHARE = 0.75  # share of the budget's velocity change per period that ExecutionModel.stoppable plans to brake with
 
 
 def brake_time(v0: Array, accel: Array) -> float:
@@ -201,6 +202,37 @@ class ExecutionModel:
         lo = np.maximum.reduce([-v, (-v + k * qp) / (1.0 + k), qp - dv])
         hi = np.minimum.reduce([v, (v + k * qp) / (1.0 + k), qp + dv])
         return lo, hi
+
+    def stoppable(self, q: Array, lo_q: Array, hi_q: Array, lo: Array, hi: Array, horizon: int) -> tuple[Array, Array]:
+        """The command bounds (lo, hi) tightened so that, from q, the arm can keep a
+        ``horizon``-step constant-input prediction inside [lo_q, hi_q] at every later period
+        while it lowers its command by δ = STOP_SHARE·(1 − margin)·a·dt / H_ACC per period
+        (a share of the budget's largest change, so every later budget allows it).
+
+        A period's reference travels exactly dt·v_1 (h(1) = 0). Toward a bound at distance d,
+        commands v, v − δ, v − 2δ, … are at distance d_k = d − dt·(k·v − δ·k(k−1)/2) before
+        the k-th, and the MPC's constraint at that period, H·dt·(v − kδ) <= d_k, reads
+        v <= g_k(d) = (d/dt + δ·(H·k + k(k−1)/2)) / (H + k); for k past the stop (v − kδ < 0)
+        it holds by itself. So v <= B(d) = min_k g_k(d) (k = 0 is the horizon constraint
+        itself) makes the whole sequence feasible, and after the command v the sequence's
+        tail shows B(d − dt·v) >= v − δ: the bound is recursively feasible, and the
+        arm never has to leave the bounds to brake, however short the horizon (a cell at
+        100 Hz with Np = 5 sees 0.04 s, less than a brake). A narrower box than the
+        budget's is never asked for (the bounds are clipped into [lo, hi]). Without the PID
+        loop (``ideal``) any command can stop at once: (lo, hi) unchanged."""
+        if not self.pid:
+            return lo, hi
+        q = np.asarray(q, dtype=float)
+        H = max(int(horizon), 1)
+        delta = STOP_SHARE * (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
+        k = np.arange(int(np.ceil(np.max(self.velocity_limit / delta))) + 2, dtype=float)[:, None]
+        ramp = delta * (H * k + k * (k - 1.0) / 2.0)
+
+        def bound(d: Array) -> Array:
+            return np.min((np.maximum(d, 0.0) / self.dt + ramp) / (H + k), axis=0)
+
+        v_lo, v_hi = bound(q - lo_q), bound(hi_q - q)
+        return np.minimum(np.maximum(lo, -v_lo), hi), np.maximum(np.minimum(hi, v_hi), lo)
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
         """The command within ``budget``: qp + s·(q̇ − qp) with the largest s in [0, 1]

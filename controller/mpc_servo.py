@@ -12,7 +12,9 @@ q read at t − L_q, image captured at t − L_f, the command effective at t_e =
    ``_recover``; it needs no features); farther out: stop ``out_of_limits``. Stop on too
    few features, or when converged. Stops answer the measured q (never clipped) and q̇ = 0;
 3. plan: solve the MPC from q_e with the first input inside the execution budget
-   (velocity and acceleration the quintic-PID loop can follow). If DCC certifies the
+   (velocity and acceleration the quintic-PID loop can follow) and one the arm can still
+   brake from before the joint limits' inset (``ExecutionModel.stoppable``: a horizon of
+   Np·dt shorter than the brake cannot see it). If DCC certifies the
    predicted motion (the polyline q_0 → q_1 → … → q_Nc → q_H: the inputs change at
    q_1 … q_Nc and are held after), keep it; otherwise collect certified boxes that contain
    q_e (roadmap boxes, DCC's bisection along the prediction, the box from q_e's clearance),
@@ -315,9 +317,11 @@ class MpcServo:
             if np.any(q_f != q_e):
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
-        budget = [_FirstInput(*ex.budget(qp), self.mpc.s.Nc)]
         # the prediction stays limit_inset inside the limits; a joint already in that band may not go farther out
-        self.mpc.joint = JointLimits(np.minimum(robot.lower + self.limit_inset, q_e), np.maximum(robot.upper - self.limit_inset, q_e), self.mpc.s.Nc)
+        lo_q, hi_q = np.minimum(robot.lower + self.limit_inset, q_e), np.maximum(robot.upper - self.limit_inset, q_e)
+        self.mpc.joint = JointLimits(lo_q, hi_q, self.mpc.s.Nc)
+        # and the first input is one the arm can still brake from before those bounds (a short horizon cannot see it)
+        budget = [_FirstInput(*ex.stoppable(q_e, lo_q, hi_q, *ex.budget(qp), self.mpc.H), self.mpc.s.Nc)]
         free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget)
         timings["solve_free_ms"] = free.solve_ms
         if free.status == "infeasible":
