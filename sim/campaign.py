@@ -63,7 +63,7 @@ class Episode:
 
 
 def _pose_string(R: np.ndarray) -> str:
-    x, y, z = Rotation.from_matrix(R).as_euler("xyz", degrees=True)
+    x, y, z = Rotation.from_matrix(R).as_euler("XYZ", degrees=True)  # intrinsic: R = Rx(x)·Ry(y)·Rz(z), the order Pose.rot reads
     return f"Rx({x:.6f}) Ry({y:.6f}) Rz({z:.6f})"
 
 

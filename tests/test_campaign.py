@@ -8,8 +8,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
 
-from sim.campaign import draw_episodes
+from sim.campaign import START_LIMIT_MARGIN, draw_episodes, run_campaign
 from planner.cell import load_cell
 from planner.collision import CollisionWorld
 
@@ -26,6 +28,39 @@ def test_episodes_repeat_and_are_valid() -> None:
         assert world.distance(np.array(e.q0)) > cell.collision.margin
         assert np.all(np.abs(np.array(e.estimate.xyz) - actual[:3, 3]) <= 0.03 + 1e-12)
         assert abs(e.camera.f / (cell.actual_camera.f) - 1) <= 0.05 + 1e-12
+
+
+@pytest.mark.parametrize("name", ["paper-simulation", "paper-experiment"])
+def test_episode_draw_is_what_the_docstring_says(name: str) -> None:
+    """Starts strictly inside the limits by the margin (paper-simulation's start lies 0.089 rad
+    from joint 3's lower limit, so clipping put many starts onto it); the estimate within
+    ±3 cm and 15° of the actual pose, measured as the rotation angle between the matrices;
+    episode i the same whatever the campaign's size."""
+    cell = load_cell(name)
+    world = CollisionWorld.from_cell(cell)
+    eps = draw_episodes(cell, 12, 7, world)
+    r = world.robot
+    actual = cell.target.actual.matrix()
+    for e in eps:
+        q = np.array(e.q0)
+        assert np.all(q > r.lower + START_LIMIT_MARGIN) and np.all(q < r.upper - START_LIMIT_MARGIN), (e.index, q)
+        R = e.estimate.matrix()[:3, :3]
+        angle = np.degrees(Rotation.from_matrix(actual[:3, :3].T @ R).magnitude())
+        assert angle <= 15.0 + 1e-3, (e.index, angle)
+        assert np.all(np.abs(e.estimate.matrix()[:3, 3] - actual[:3, 3]) <= 0.03 + 1e-9)
+    assert draw_episodes(cell, 3, 7, world) == eps[:3]
+
+
+def test_episode_cap_is_simulated_time() -> None:
+    """200 s by default: 2000 commands at paper-experiment's 10 Hz, 20000 at paper-simulation's 100 Hz."""
+    for name, steps in (("paper-experiment", 2000), ("paper-simulation", 20000)):
+        cell = load_cell(name)
+        out = run_campaign(cell, 1, 7, ["ibvs"], None, None, max_time_s=0.05 if name == "paper-simulation" else 0.3)
+        assert out["summary"]["max_steps"] == (5 if name == "paper-simulation" else 3)
+        assert out["rows"][0]["steps"] <= out["summary"]["max_steps"]
+        assert int(np.ceil(200.0 / cell.mpc.dt - 1e-9)) == steps
+    with pytest.raises(ValueError, match="max_time_s"):
+        run_campaign(load_cell("paper-experiment"), 1, 7, ["ibvs"], None, None, max_time_s=float("nan"))
 
 
 def test_campaign_cli(tmp_path: Path) -> None:
