@@ -34,6 +34,7 @@ same seed, same rows, whatever runs them.
 from __future__ import annotations
 
 import csv
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -203,10 +204,14 @@ def run_campaign(
 ) -> dict[str, Any]:
     """Every controller on the same ``episodes`` episodes; ``executor`` maps the runs
     (``planner.roadmap.Mapper``: serial ``map`` by default, or ``clients.cluster``'s Dask one).
+    With ``out_dir``, ``episodes.jsonl`` receives each row as it arrives, in job order
+    (episode-major), so an interrupted campaign leaves its completed prefix there
+    (``summarize(rows, controllers)`` of its first k episodes is that prefix's summary).
     Each episode runs for at most ``max_steps`` commands, by default
     ``ceil(max_time_s / cell.mpc.dt)``."""
     from planner.collision import CollisionWorld
     from planner.roadmap import Roadmap
+    from sim.episode import json_safe
     from sim.plant import PLANTS
 
     if plant not in PLANTS:
@@ -226,10 +231,21 @@ def run_campaign(
     task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout, plant)
     rows: list[dict[str, Any]] = []
     jobs = [(ep, c) for ep in eps for c in controllers]
-    for row in (executor or map)(task, jobs):
-        rows.append(row)
-        if progress is not None:
-            progress(len(rows), len(jobs))
+    partial = None
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        partial = open(out_dir / "episodes.jsonl", "w")
+    try:
+        for row in (executor or map)(task, jobs):
+            rows.append(row)
+            if partial is not None:
+                partial.write(json.dumps(json_safe(row)) + "\n")
+                partial.flush()
+            if progress is not None:
+                progress(len(rows), len(jobs))
+    finally:
+        if partial is not None:
+            partial.close()
     rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
     summary = summarize(rows, controllers)
     summary.update(cell=cell.name, episodes=episodes, seed=seed, max_steps=max_steps, max_time_s=max_steps * cell.mpc.dt, plant=rows[0]["plant"] if rows else {"kind": plant})
