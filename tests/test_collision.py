@@ -149,13 +149,15 @@ def _obstacles(cell) -> list[Shape]:
 
 @pytest.mark.parametrize("cell_name", ["paper-experiment", "paper-simulation"])
 def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
-    """Both bundled A465 cells ship with self-collision on; the start is clear of it by more
-    than the margin, and 400 random configurations are not all colliding (with every
-    non-adjacent pair checked, all 400 were)."""
+    """With self-collision on (paper-experiment ships with it on; paper-simulation, like the
+    paper's Section III, off), the start is clear of it by more than the margin, and 400
+    random configurations are not all colliding (with every non-adjacent pair checked, all
+    400 were)."""
     from planner.cell import load_cell
 
     cell = load_cell(cell_name)
-    assert cell.collision.self_collision
+    if not cell.collision.self_collision:
+        cell = cell.model_copy(update={"collision": cell.collision.model_copy(update={"self_collision": True})})
     world = CollisionWorld.from_cell(cell)
     assert world.self_collision and world.self_pairs
     assert world.self_pair_distances(cell.q0).min() > cell.collision.margin
@@ -170,7 +172,8 @@ def test_a_folded_arm_truly_self_collides(simulation_cell) -> None:
     """Shoulder back, elbow and wrist folded: the gripper is pushed into the base column.
     Checked on the URDF's own shapes (the gripper's box inside the base cylinder), not only
     on their bounding capsules."""
-    world = CollisionWorld.from_cell(simulation_cell)  # no obstacles: only self-collision (on in this cell)
+    cell = simulation_cell.model_copy(update={"collision": simulation_cell.collision.model_copy(update={"self_collision": True})})
+    world = CollisionWorld.from_cell(cell)  # no obstacles: only self-collision
     q = np.radians([0.0, -90.0, -110.0, 0.0, -70.0, 0.0])
     assert world.robot.within_limits(q)
     assert world.collides(q) and world.distance(q) < -0.05

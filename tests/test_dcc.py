@@ -150,7 +150,7 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     (a pair channel without its motion bound fails here: wrist-only and one-joint motions
     then look free)."""
     cell = simulation_cell.model_copy(update={"collision": simulation_cell.collision.model_copy(update={"self_collision": True})})
-    world = CollisionWorld.from_cell(cell)  # no obstacles: the self pairs only
+    world = CollisionWorld.from_cell(cell)  # paper-simulation ships with self-collision off
     assert not world.obstacles and world.self_pairs
     dcc = Dcc(world)
     robot = world.robot
