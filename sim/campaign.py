@@ -5,7 +5,7 @@ default_rng([seed, i])``, so episode ``i`` is the same in a 1- and a 100-episode
 
 - a start configuration near the cell's (``q0 + N(0, 0.12 rad)`` per joint), by rejection
   sampling: a draw is kept only if every joint lies at least ``START_LIMIT_MARGIN`` inside
-  its limits, the arm is clear of the collision margin by 1 cm (FCL, self-collision
+  its limits, the arm is clear of the collision margin by 1 cm (``CollisionWorld.distance``, self-collision
   included when the cell checks it) and every actual feature is in view 25 px inside the
   image with positive depth. Draws are never clipped onto the limits: a start on a limit
   would leave the realistic plant's vibration measuring joint-limit violations while the
