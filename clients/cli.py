@@ -19,8 +19,8 @@ roadmap_app = typer.Typer(no_args_is_help=True, help="Build and inspect collisio
 app.add_typer(roadmap_app, name="roadmap")
 robot_app = typer.Typer(no_args_is_help=True, help="Robot model tools.")
 app.add_typer(robot_app, name="robot")
-console = Console()
-err = Console(stderr=True)
+console = Console(soft_wrap=True)  # a path or an id in a message is never wrapped inside it
+err = Console(stderr=True, soft_wrap=True)
 
 
 def _say_error(msg: object) -> None:

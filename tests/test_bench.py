@@ -20,10 +20,10 @@ load_sections()
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _servoplan(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+def _servoplan(*args: str, timeout: float = 300, columns: int | None = None) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).parent / "servoplan"
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "clients.cli"]
-    env = {**os.environ, "COLUMNS": "40"}  # a narrow terminal: an error naming a path must not be wrapped inside it
+    env = {**os.environ, "COLUMNS": str(columns)} if columns else None
     return subprocess.run([*cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False, env=env)
 
 
@@ -281,5 +281,6 @@ def test_bench_table_check_fails_on_a_stale_readme(tmp_path: Path) -> None:
     out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), "--check", timeout=60)
     assert out.returncode == 0 and "matches" in out.stdout, out.stdout + out.stderr
     readme.write_text("# no block\n", encoding="utf-8")
-    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60)
+    # a narrow terminal: the error names the file on one line, never wrapped inside the path
+    out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60, columns=40)
     assert out.returncode == 2 and f"{readme}: " in out.stderr and "bench:begin" in out.stderr, out.stderr
