@@ -20,10 +20,10 @@ load_sections()
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _servoplan(*args: str, timeout: float = 300, columns: int | None = None) -> subprocess.CompletedProcess:
+def _servoplan(*args: str, timeout: float = 300, columns: int = 200) -> subprocess.CompletedProcess:
     exe = Path(sys.executable).parent / "servoplan"
     cmd = [str(exe)] if exe.is_file() else [sys.executable, "-m", "clients.cli"]
-    env = {**os.environ, "COLUMNS": str(columns)} if columns else None
+    env = {**os.environ, "COLUMNS": str(columns)}  # the tables' width does not depend on the caller's terminal
     return subprocess.run([*cmd, *args], cwd=ROOT, capture_output=True, text=True, timeout=timeout, check=False, env=env)
 
 
