@@ -30,8 +30,17 @@ q read at t − L_q, image captured at t − L_f, the command effective at t_e =
 The cell controller must stop the arm (brake) if no new command has taken effect by
 ``valid_until``; the brake from the commanded velocity is inside the certified boxes.
 
-Stalls (the error stops falling) switch to the corridor when one is known: intermediate
-image goals from the next corridor waypoint, back to the final image once past them.
+Corridor (``planner.corridor``): with a roadmap and a goal configuration the servo plans,
+at its first step after ``reset`` (or ``plan``), a corridor of certified boxes from q
+through the roadmap's milestones whose image keeps every feature in view
+(``_admissible``) to the goal, unless DCC certifies the straight segment q → goal (then
+it servos as without a roadmap). Following it: the image goal is the feature vector at
+the point ``lookahead`` [rad] ahead of q's projection on the corridor's joint path (the
+final image once that point is the goal), and when the free prediction is not certified
+the MPC's region is the corridor box that contains q and keeps most of the prediction.
+The arm farther than ``leave_tolerance`` from the path, or no progress along it for
+``stall_steps``, replans from q (at most ``max_replans`` times, then the final image
+goal). Without a planned corridor a stall (the error stops falling) plans one from q.
 """
 
 from __future__ import annotations
@@ -47,7 +56,8 @@ from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
 from planner.dcc import BoxCover, Dcc
-from planner.regions import Corridor, Region, Regions
+from planner.corridor import Corridor, plan_corridor
+from planner.regions import Region, Regions
 from planner.transforms import Array
 
 
@@ -90,6 +100,9 @@ class MpcServo:
         recovery_limit: float = 0.05,
         recovery_tolerance: float = 1e-3,
         max_boxes: int = 8,
+        lookahead: float = 0.1,
+        leave_tolerance: float = 0.25,
+        max_replans: int = 3,
     ) -> None:
         self.task = task
         self.regions = regions or Regions(Dcc(task.world))
@@ -103,6 +116,9 @@ class MpcServo:
         self.recovery_limit = float(recovery_limit)
         self.recovery_tolerance = float(recovery_tolerance)
         self.max_boxes = int(max_boxes)
+        self.lookahead = float(lookahead)
+        self.leave_tolerance = float(leave_tolerance)
+        self.max_replans = int(max_replans)
         self.nominal = Nominal(self.execution.brake_accel)
         self.limit_inset = self._limit_inset()
         self.reset()
@@ -120,31 +136,94 @@ class MpcServo:
         self._warm: Array | None = None
         self._errors: deque[float] = deque(maxlen=self.stall_steps)
         self._corridor: Corridor | None = None
-        self._waypoint = 0
+        self._plan_pending = self.regions.roadmap is not None and self.goal_q is not None
+        self._progress = 0.0
+        self._progress_log: deque[float] = deque(maxlen=self.stall_steps)
+        self._replans = 0
+        self._corridor_box: int | None = None
+        self.corridor_events: list[str] = []
         self.last_region: Region | None = None
         self.nominal.reset()
 
     # ----------------------------------------------------------------- helpers
-    def _subgoal(self, q: Array, error: float) -> tuple[Array, str]:
-        """The image goal: the final one, or the corridor's next waypoint after a stall."""
+    @property
+    def corridor(self) -> Corridor | None:
+        """The corridor being followed (None: servoing straight to the final image)."""
+        return self._corridor
+
+    def _admissible(self, Q: Array) -> Array:
+        """(M,) bool: every feature in the image by ``fov_margin_px`` + 10 px, depth > 5 cm (this task's model)."""
+        ev = self.task.model.evaluate_batch(np.atleast_2d(Q))
+        umin, umax, vmin, vmax = self.task.camera.bounds
+        m = self.mpc.s.fov_margin_px + 10.0
+        uv = ev.uv
+        ok = (uv[..., 0] > umin + m) & (uv[..., 0] < umax - m) & (uv[..., 1] > vmin + m) & (uv[..., 1] < vmax - m) & (ev.depths > 0.05)
+        return np.all(ok, axis=1)
+
+    def plan(self, q: Array, why: str = "start") -> Corridor | None:
+        """Plan the corridor from q to ``goal_q`` through the roadmap (``plan_corridor``) and
+        follow it; a direct (certified straight) corridor is not followed: the final image
+        goal leads there as without a roadmap."""
+        self._plan_pending = False
+        if self.goal_q is None:
+            return None
+        c = plan_corridor(q, self.goal_q, self.dcc, self.regions.roadmap, admissible=self._admissible)
+        self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms"))
+        self._corridor = c if c is not None and c.milestones else None
+        self._progress = 0.0
+        self._progress_log.clear()
+        self._errors.clear()
+        return self._corridor
+
+    def _subgoal(self, q: Array, error: float, features: Array) -> tuple[Array, str]:
+        """The image goal: the final one, or the features at the corridor point q_c ``lookahead``
+        ahead of q, as this camera would see them: s_model(q_c) + (features − s_model(q)) (the
+        present model error carried over, so the goal leads to q_c, not to where the model's
+        image of q_c would be seen)."""
+        if self._plan_pending:
+            self.plan(q)
+        c = self._corridor
+        if c is not None:
+            s, dist = c.project(q)
+            self._progress = max(self._progress, s)
+            self._progress_log.append(self._progress)
+            lost = dist > self.leave_tolerance
+            stuck = len(self._progress_log) == self._progress_log.maxlen and self._progress_log[-1] - self._progress_log[0] < 0.01
+            if (lost or stuck) and self._progress + self.lookahead < c.length:
+                if self._replans < self.max_replans:
+                    self._replans += 1
+                    c = self.plan(q, "left the corridor" if lost else "no progress along the corridor")
+                else:
+                    self._corridor = c = None
+                    self.corridor_events.append("given up: final image goal")
+            if c is not None:
+                target = self._progress + self.lookahead
+                if target < c.length:
+                    seg = int(np.searchsorted(c.cumulative, target, side="right") - 1)
+                    ev = self.task.model.evaluate_batch(np.vstack([c.point_at(target), q]))
+                    bias = np.nan_to_num(features - ev.uv[1])
+                    return ev.uv[0] + bias, f"corridor:{seg}"
+                self._corridor = None
+                self.corridor_events.append("final image goal at the last box")
+                self._errors.clear()
         self._errors.append(error)
         stalled = len(self._errors) == self._errors.maxlen and self._errors[0] - self._errors[-1] < 0.02 * max(self._errors[0], 1.0)
-        if stalled and self._corridor is None and self.goal_q is not None:
-            self._corridor = self.regions.corridor(q, self.goal_q)
-            self._waypoint = 1
-            self._errors.clear()
-        c = self._corridor
-        if c is not None and self._waypoint < len(c.waypoints) - 1:
-            wp = c.waypoints[self._waypoint]
-            if np.max(np.abs(wp - q)) < 0.02:
-                self._waypoint += 1
-                self._errors.clear()
-            if self._waypoint < len(c.waypoints) - 1:
-                return self.task.model.features(c.waypoints[self._waypoint]), f"corridor:{self._waypoint}"
+        if stalled and self.goal_q is not None and self.regions.roadmap is not None and self._replans < self.max_replans:
+            self._replans += 1
+            if self.plan(q, "stalled") is not None:
+                return self._subgoal(q, error, features)
         return self.task.desired, "final"
 
     def _choose_region(self, q: Array, free: MpcResult) -> tuple[Region | None, int]:
         q_end = free.q_pred[-1]
+        c = self._corridor
+        if c is not None:
+            inside = c.containing(q)
+            if len(inside):
+                kept = [kept_fraction(q, q_end, c.boxes_lo[b], c.boxes_hi[b]) for b in inside]
+                b = int(inside[max(range(len(inside)), key=lambda i: (kept[i], i))])
+                self._corridor_box = b
+                return Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b), 0
         candidates = list(self.regions.containing(q))
         queries = 0
         along = self.dcc.check(q, q_end, prefix=True)
@@ -279,6 +358,67 @@ class MpcServo:
         reason = "out_of_limits" if outside else "no_region"
         return self._stop(q, t_e, reason, f"no certified retreat ({kind})", error)
 
+    # ----------------------------------------------------------------- corridor
+    def _follow(self, q: Array, pre: list[Array], q_e: Array, qp: Array, t_e: float, feats: Array, tracked: Array,
+                error: float, timings: dict[str, float], t0: float, goal_kind: str) -> StepResult | None:
+        """One step along the corridor in joint space: towards q_c, the corridor point
+        ``lookahead`` ahead of q's progress, at the largest speed the execution budget allows
+        (no faster than reaching q_c in one period), kept inside the corridor box that
+        contains q_e and keeps most of the step; certified like every step (``_execute``)
+        and the image checked at q_ref. None (the caller solves the MPC on the corridor's
+        image subgoal instead) when no corridor box contains q_e, the motion is not
+        certified or a tracked feature would leave the image.
+
+        Why not the image MPC on the subgoal alone: far from the target the image of the
+        few target points barely tells a camera translation from a rotation, and the
+        descent settles on subgoal images a few pixels away from q_c while q stays put."""
+        c = self._corridor
+        assert c is not None
+        ex = self.execution
+        inside = c.containing(q_e)
+        q_c = c.point_at(self._progress + self.lookahead)
+        if len(inside):
+            # along the path: towards q_c within the furthest box holding q_e, into its overlap with the next
+            b = int(inside[-1])
+            lo, hi = c.boxes_lo[b], c.boxes_hi[b]
+            if b + 1 < len(c.boxes_lo):
+                lo2, hi2 = np.maximum(lo, c.boxes_lo[b + 1]), np.minimum(hi, c.boxes_hi[b + 1])
+                if np.all(lo2 <= hi2):
+                    lo, hi = lo2, hi2
+        else:
+            # back into the nearest box
+            b = int(np.argmin(np.linalg.norm(np.clip(q_e, c.boxes_lo, c.boxes_hi) - q_e, axis=1)))
+            lo, hi = c.boxes_lo[b], c.boxes_hi[b]
+        inset = np.minimum(0.25 * (hi - lo), 2e-3)
+        dq = np.clip(q_c, lo + inset, hi - inset) - q_e
+        self._corridor_box = b
+        blo, bhi = ex.budget(qp)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            scale = np.where(dq > 0, bhi / dq, np.where(dq < 0, blo / dq, np.inf))
+        v = dq * float(min(np.min(scale), 1.0 / self.dt))
+        if not np.any(v):
+            return None
+        tx = time.perf_counter()
+        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True)
+        timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
+        if got is None:
+            return None
+        cmd, cover, lam, n = got
+        q_ref = q_e + self.dt * cmd
+        ev = self.task.model.evaluate_batch(np.vstack([q_ref, q_e]))
+        uv1 = ev.uv[0] + np.where(tracked[:, None], feats - ev.uv[1], 0.0)
+        umin, umax, vmin, vmax = self.task.camera.bounds
+        m = self.mpc.s.fov_margin_px
+        ok = (uv1[:, 0] >= umin + m) & (uv1[:, 0] <= umax - m) & (uv1[:, 1] >= vmin + m) & (uv1[:, 1] <= vmax - m) & (ev.depths[0] > 0)
+        if not np.all(ok[tracked]):
+            return None
+        self._warm = None
+        region = Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b)
+        self.last_region = region
+        timings["total_ms"] = (time.perf_counter() - t0) * 1e3
+        extra = {"goal": goal_kind, "corridor_box": b, "corridor_progress_rad": self._progress, "corridor_length_rad": c.length, "dcc_queries": n}
+        return self._answer("moving", "shortened_to_certified" if lam < 1.0 else "", q_e, cmd, cover, t_e, error, lam, region, None, timings, extra)
+
     # -------------------------------------------------------------------- step
     def step(self, q: Array, features: Array, t: float = 0.0) -> StepResult:
         t0 = time.perf_counter()
@@ -306,8 +446,6 @@ class MpcServo:
             return self._stop(q, t_e, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
         if error < task.cell.mpc.converged_px:
             return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
-        desired, goal_kind = self._subgoal(q_e, error)
-
         feats = features
         t_feat = t - ex.feature_latency
         if t_feat != t_e:
@@ -315,6 +453,11 @@ class MpcServo:
             if np.any(q_f != q_e):
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
+        desired, goal_kind = self._subgoal(q_e, error, feats)
+        if goal_kind.startswith("corridor"):
+            followed = self._follow(q, pre, q_e, qp, t_e, feats, tracked, error, timings, t0, goal_kind)
+            if followed is not None:
+                return followed
         budget = [_FirstInput(*ex.budget(qp), self.mpc.s.Nc)]
         # the prediction stays limit_inset inside the limits; a joint already in that band may not go farther out
         self.mpc.joint = JointLimits(np.minimum(robot.lower + self.limit_inset, q_e), np.maximum(robot.upper - self.limit_inset, q_e), self.mpc.s.Nc)

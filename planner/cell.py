@@ -244,6 +244,14 @@ class CollisionSpec(_Strict):
     )
 
 
+class RoadmapSpec(_Strict):
+    """How ``build_roadmap`` draws this cell's milestones (planning only; every edge is DCC-certified either way)."""
+
+    view_share: float = Field(0.0, ge=0.0, le=0.95, description="share of milestones drawn in the view set (the estimated target in the image) near the start and goal, 0 to 0.95")
+    view_pad_deg: float = Field(35.0, ge=0.0, le=360.0, description="the view-set draws lie in the joint box of the start and the goal padded by this [deg]")
+    view_margin_px: float = Field(30.0, ge=0.0, le=200.0, description="image margin [px] of the view-set draws")
+
+
 A465_ACCEL_LIMITS = (12.566, 12.566, 12.566, 24.958, 24.958, 24.958)  # rad/s², the arm's manual
 
 
@@ -324,6 +332,7 @@ class Cell(_Strict):
     mpc: MpcSpec = MpcSpec()
     collision: CollisionSpec = CollisionSpec()
     execution: ExecutionSpec = ExecutionSpec()
+    roadmap: RoadmapSpec = RoadmapSpec()
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
     _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
     _mesh_files: Any = PrivateAttr(())  # the robot's collision mesh files, hashed with its URDF

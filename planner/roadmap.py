@@ -473,6 +473,52 @@ def _sample_milestones(
     return np.array(got_q), np.array(got_e), drawn
 
 
+def _view_box(cell: Cell, world: CollisionWorld) -> tuple[Array, Array]:
+    """The joint box of the start and the goal configuration (IK of the desired camera pose;
+    the start alone when there is none), padded by ``cell.roadmap.view_pad_deg``, within the limits."""
+    from planner.ik import goal_configuration
+
+    robot = world.robot
+    pts = [cell.q0]
+    try:
+        pts.append(goal_configuration(cell, robot=robot, world=world).q)
+    except ValueError:
+        pass
+    pad = np.radians(cell.roadmap.view_pad_deg)
+    P = np.vstack(pts)
+    return np.maximum(P.min(axis=0) - pad, robot.lower), np.minimum(P.max(axis=0) + pad, robot.upper)
+
+
+def _sample_view_milestones(
+    sampler: ClearanceBatch, cell: Cell, world: CollisionWorld, n: int, rng: np.random.Generator, run: Mapper,
+) -> tuple[Array, Array, int]:
+    """The first ``n`` draws of ``rng.uniform`` over ``_view_box`` that lie in the cell's view
+    set (``planner.view.ViewSet``, margin ``view_margin_px``) with η > 0 for every body."""
+    from planner.view import ViewSet
+
+    lo, hi = _view_box(cell, world)
+    view = ViewSet.from_cell(cell, world.robot, cell.roadmap.view_margin_px)
+    got_q: list[Array] = []
+    got_e: list[Array] = []
+    drawn = 0
+    for _ in range(1000):
+        if len(got_q) >= n:
+            break
+        Q = rng.uniform(lo, hi, size=(4096, len(lo)))
+        Q = Q[view.contains(Q)]
+        batches = [Q[i : i + SAMPLE_BATCH] for i in range(0, len(Q), SAMPLE_BATCH)]
+        for qs, eta in zip(batches, run(sampler, batches)):
+            drawn += len(qs)
+            ok = np.all(eta > 0, axis=1)
+            for q, e in zip(qs[ok], eta[ok]):
+                if len(got_q) < n:
+                    got_q.append(q)
+                    got_e.append(e)
+    if len(got_q) < n:
+        raise RuntimeError(f"{cell.name}: only {len(got_q)} of {n} view-set milestones in 4M draws; lower roadmap.view_share or view_margin_px")
+    return np.array(got_q).reshape(-1, len(lo)), np.array(got_e).reshape(len(got_q), -1), drawn
+
+
 def build_roadmap(
     cell: Cell,
     milestones: int = 1000,
@@ -493,6 +539,12 @@ def build_roadmap(
     4. the certified candidates are the edges; milestones without one are dropped (as OMPL's
        ``PlannerData`` drops them), the rest keep their sampling order.
 
+    With ``cell.roadmap.view_share`` = s > 0, the last round(s·milestones) milestones are
+    drawn instead from ``default_rng([seed, 1])`` over the start-goal joint box
+    (``_view_box``) among the configurations that see the whole target
+    (``planner.view.ViewSet``): the task's view set, where a servo corridor has to run, is
+    a tiny share of the joint box (0.4 % on a465-post) and uniform draws almost never land in it.
+
     ``executor`` maps the pure functions of steps 1 and 3 over batches (``Mapper``; default
     serial, in this process, with ``world`` if given, which must be
     ``CollisionWorld.from_cell(cell)``). The same cell, seed and parameters give the same
@@ -512,7 +564,12 @@ def build_roadmap(
     timings: dict[str, float] = {}
 
     t0 = time.perf_counter()
-    Q, eta, drawn = _sample_milestones(ClearanceBatch(cell, dcc), robot.lower, robot.upper, int(milestones), rng, run, progress)
+    n_view = int(round(cell.roadmap.view_share * int(milestones)))
+    sampler = ClearanceBatch(cell, dcc)
+    Q, eta, drawn = _sample_milestones(sampler, robot.lower, robot.upper, int(milestones) - n_view, rng, run, progress)
+    if n_view:
+        Qv, etav, drawn_v = _sample_view_milestones(sampler, cell, world, n_view, np.random.default_rng([int(seed), 1]), run)
+        Q, eta, drawn = np.vstack([Q, Qv]), np.vstack([eta, etav]), drawn + drawn_v
     t1 = time.perf_counter()
     timings["milestones"] = t1 - t0
     pairs = candidate_edges(Q, int(k_neighbors))
@@ -562,6 +619,7 @@ def build_roadmap(
         "planner": "PRM",
         "connection": f"{int(k_neighbors)} nearest earlier milestones (og.PRM's rule)",
         "milestones_requested": int(milestones),
+        "view_milestones": int(n_view),
         "milestones_isolated": int(len(Q) - len(used)),
         "seed": int(seed),
         "k_neighbors": int(k_neighbors),

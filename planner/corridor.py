@@ -1,0 +1,229 @@
+"""The corridor: certified boxes in order from a configuration q0 to a goal configuration,
+through the roadmap, and the joint path (waypoints) they cover.
+
+Planning (``plan_corridor``):
+
+1. direct: if DCC certifies the segment q0 → goal, the corridor is that segment's boxes;
+2. connect: q0 and the goal to their nearest *admissible* milestones (``admissible(Q)``, e.g.
+   "every feature in view"; default: all) by DCC-certified segments, at most
+   ``connections`` each, nearest first;
+3. search: the cheapest milestone path under the edge cost
+
+       c(e) = L_e · (1 + w · s_ref / s_e),
+
+   L_e the edge's joint length, s_e its bottleneck box size (the smallest geometric-mean
+   width of the DCC boxes stored with the edge), s_ref the median of s_e over the roadmap,
+   w = ``clearance_weight``: short joint paths through large (high-clearance) boxes. The
+   search runs over the admissible milestones only (scipy's Dijkstra from every connected
+   start milestone at once; it returns the same path as A* with the joint-distance
+   heuristic, which is admissible because c(e) >= L_e);
+4. check: the path's edges are sampled (``edge_samples`` interior points each) against
+   ``admissible``; an edge that fails is removed and the search repeated (at most
+   ``max_repairs`` times).
+
+Every box of a corridor is a DCC certificate of a segment between consecutive waypoints
+(the roadmap's stored edge boxes or a connection's fresh check), so every configuration
+inside any of them is collision-free with the margin (docs/certificate.md); the
+corridor only says where the servo should go, the servo still certifies what it executes.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from planner.dcc import Dcc
+from planner.roadmap import Roadmap
+from planner.transforms import Array
+
+Admissible = Callable[[Array], Array]  # (M, dof) -> (M,) bool
+
+
+@dataclass
+class Corridor:
+    """Boxes in order from q0 to the goal; box b covers segment ``box_segment[b]``, the
+    segment from ``waypoints[i]`` to ``waypoints[i + 1]``."""
+
+    boxes_lo: Array  # (B, dof)
+    boxes_hi: Array  # (B, dof)
+    box_segment: Array  # (B,) int
+    waypoints: Array  # (W, dof): q0, milestones..., goal
+    milestones: list[int] = field(default_factory=list)
+    cost: float = 0.0
+    plan_ms: float = 0.0
+
+    @property
+    def cumulative(self) -> Array:
+        """Arc length [rad] at each waypoint, (W,)."""
+        return np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(self.waypoints, axis=0), axis=1))]
+
+    @property
+    def length(self) -> float:
+        return float(self.cumulative[-1])
+
+    def point_at(self, s: float) -> Array:
+        """The configuration at arc length s along the waypoints (clipped to [0, length])."""
+        cum = self.cumulative
+        s = float(np.clip(s, 0.0, cum[-1]))
+        i = int(min(np.searchsorted(cum, s, side="right") - 1, len(cum) - 2))
+        seg = cum[i + 1] - cum[i]
+        t = 0.0 if seg <= 0 else (s - cum[i]) / seg
+        return self.waypoints[i] + t * (self.waypoints[i + 1] - self.waypoints[i])
+
+    def project(self, q: Array) -> tuple[float, float]:
+        """(arc length of the nearest point of the waypoint polyline to q, its distance [rad])."""
+        cum = self.cumulative
+        A, B = self.waypoints[:-1], self.waypoints[1:]
+        d = B - A
+        L2 = np.maximum(np.einsum("ij,ij->i", d, d), 1e-300)
+        t = np.clip(np.einsum("ij,ij->i", q - A, d) / L2, 0.0, 1.0)
+        P = A + t[:, None] * d
+        dist = np.linalg.norm(P - q, axis=1)
+        i = int(np.argmin(dist))
+        return float(cum[i] + t[i] * np.sqrt(L2[i])), float(dist[i])
+
+    def containing(self, q: Array) -> Array:
+        """Indices of the boxes that contain q, in corridor order."""
+        return np.flatnonzero(np.all((self.boxes_lo <= q) & (q <= self.boxes_hi), axis=1))
+
+    def describe(self) -> dict:
+        """Plain data for answers and recordings."""
+        return {
+            "boxes_lo": self.boxes_lo.tolist(), "boxes_hi": self.boxes_hi.tolist(), "box_segment": self.box_segment.tolist(),
+            "waypoints": self.waypoints.tolist(), "milestones": list(self.milestones), "length_rad": self.length,
+            "cost": self.cost, "plan_ms": self.plan_ms,
+        }
+
+
+def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, Array]:
+    """Milestone tree, edge lengths, edge bottleneck sizes and CSR adjacency (edge ids) of a
+    roadmap, built once per roadmap object."""
+    cached = getattr(roadmap, "_corridor_structures", None)
+    if cached is not None:
+        return cached
+    from scipy.spatial import cKDTree
+
+    V, E = len(roadmap.milestones), roadmap.edges
+    L = np.linalg.norm(roadmap.milestones[E[:, 0]] - roadmap.milestones[E[:, 1]], axis=1)
+    g = np.exp(np.mean(np.log(np.maximum(roadmap.boxes_hi - roadmap.boxes_lo, 1e-12)), axis=1))
+    starts, ends = roadmap._edge_slices()
+    size = np.full(len(E), 1e-12)
+    has = ends > starts
+    if has.any():
+        size[has] = np.minimum.reduceat(g, starts[has])
+    roadmap._corridor_structures = (cKDTree(roadmap.milestones), L, size, np.c_[E, np.arange(len(E))])  # type: ignore[attr-defined]
+    return roadmap._corridor_structures  # type: ignore[attr-defined]
+
+
+def _connect(q: Array, dcc: Dcc, roadmap: Roadmap, tree: object, ok: Array, k: int, connections: int) -> list[tuple[int, Array, Array]]:
+    """Certified segments q → milestone for the nearest admissible milestones: (milestone, lo, hi), boxes from q."""
+    n = min(k, len(roadmap.milestones))
+    _, idx = tree.query(q, k=n)  # type: ignore[attr-defined]
+    out = []
+    for m in np.atleast_1d(idx):
+        if m >= len(roadmap.milestones) or not ok[m]:
+            continue
+        res = dcc.check(q, roadmap.milestones[m])
+        if res.free:
+            out.append((int(m), res.boxes_lo, res.boxes_hi))
+            if len(out) >= connections:
+                break
+    return out
+
+
+def plan_corridor(
+    q0: Array,
+    goal: Array,
+    dcc: Dcc,
+    roadmap: Roadmap | None,
+    *,
+    admissible: Admissible | None = None,
+    clearance_weight: float = 1.0,
+    k_connect: int = 30,
+    connections: int = 4,
+    edge_samples: int = 3,
+    max_repairs: int = 20,
+) -> Corridor | None:
+    """The corridor from q0 to goal (module docstring), or None when DCC certifies no
+    connection of q0 or the goal, or no admissible milestone path joins them.
+
+    Assumptions, checked: q0 and goal finite, of the roadmap's dof. The boxes come from DCC
+    (``dcc``) and the roadmap; the roadmap must have been built for ``dcc``'s world
+    (``Roadmap.check_cell``), which is the caller's to ensure."""
+    t0 = time.perf_counter()
+    q0 = np.asarray(q0, dtype=float)
+    goal = np.asarray(goal, dtype=float)
+    dof = dcc.robot.dof
+    for name, v in (("q0", q0), ("goal", goal)):
+        if v.shape != (dof,) or not np.all(np.isfinite(v)):
+            raise ValueError(f"{name} must be {dof} finite joint values, got {v.tolist()}")
+    direct = dcc.check(q0, goal)
+    if direct.free:
+        W = np.array([q0, goal])
+        return Corridor(direct.boxes_lo, direct.boxes_hi, np.zeros(len(direct.boxes_lo), dtype=np.int64), W, [],
+                        float(np.linalg.norm(goal - q0)), (time.perf_counter() - t0) * 1e3)
+    if roadmap is None or len(roadmap.milestones) == 0 or len(roadmap.edges) == 0:
+        return None
+    tree, L, size, adj = _structures(roadmap)
+    V = len(roadmap.milestones)
+    ok = np.ones(V, dtype=bool) if admissible is None else np.asarray(admissible(roadmap.milestones), dtype=bool)
+    starts = _connect(q0, dcc, roadmap, tree, ok, k_connect, connections)
+    if not starts:
+        return None
+    ends = _connect(goal, dcc, roadmap, tree, ok, k_connect, connections)
+    if not ends:
+        return None
+    E = roadmap.edges
+    cost = L * (1.0 + clearance_weight * float(np.median(size)) / size)
+    alive = ok[E[:, 0]] & ok[E[:, 1]]
+    src = np.array([m for m, _, _ in starts])
+    src_cost = {m: float(np.linalg.norm(roadmap.milestones[m] - q0)) for m, _, _ in starts}
+    for _ in range(max_repairs + 1):
+        keep = np.flatnonzero(alive)
+        graph = csr_matrix((np.r_[cost[keep], cost[keep]], (np.r_[E[keep, 0], E[keep, 1]], np.r_[E[keep, 1], E[keep, 0]])), shape=(V, V))
+        dist, pred, origin = dijkstra(graph, indices=src, return_predecessors=True, min_only=True)
+        best = None
+        for m, lo, hi in ends:
+            if np.isfinite(dist[m]):
+                total = dist[m] + src_cost[int(origin[m])] + np.linalg.norm(roadmap.milestones[m] - goal)
+                if best is None or total < best[0]:
+                    best = (total, m, lo, hi)
+        if best is None:
+            return None
+        total, last, end_lo, end_hi = best
+        path = [int(last)]
+        while pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        path.reverse()
+        edges = [roadmap.edge_between(a, b) for a, b in zip(path[:-1], path[1:])]
+        if admissible is not None and edges and edge_samples > 0:
+            t = np.arange(1, edge_samples + 1) / (edge_samples + 1)
+            A, B = roadmap.milestones[path[:-1]], roadmap.milestones[path[1:]]
+            S = (A[:, None] + t[None, :, None] * (B - A)[:, None]).reshape(-1, dof)
+            bad = ~np.asarray(admissible(S), dtype=bool).reshape(len(edges), edge_samples).all(axis=1)
+            if bad.any():
+                alive[[e for (e, _), b in zip(edges, bad) if b]] = False
+                continue
+        break
+    else:
+        return None
+    first = path[0]
+    start_lo, start_hi = next((lo, hi) for m, lo, hi in starts if m == first)
+    los, his, seg = [start_lo], [start_hi], [np.zeros(len(start_lo), dtype=np.int64)]
+    for i, (e, forward) in enumerate(edges, start=1):
+        lo, hi = roadmap.edge_boxes(e)
+        if not forward:
+            lo, hi = lo[::-1], hi[::-1]
+        los.append(lo)
+        his.append(hi)
+        seg.append(np.full(len(lo), i, dtype=np.int64))
+    los.append(end_lo[::-1])
+    his.append(end_hi[::-1])
+    seg.append(np.full(len(end_lo), len(path), dtype=np.int64))
+    W = np.vstack([q0, roadmap.milestones[path], goal])
+    return Corridor(np.vstack(los), np.vstack(his), np.concatenate(seg), W, path, float(total), (time.perf_counter() - t0) * 1e3)
