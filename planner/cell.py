@@ -75,7 +75,7 @@ MpcFovMargin = Annotated[float, Field(ge=0.0, le=200.0)]
 MpcSolver = Literal["sqp"]  # scipy's SLSQP (the baseline, in process only) costs 0.5-2.5 s per servo step
 MpcMaxIter = Annotated[int, Field(ge=1, le=50)]
 
-BUNDLED_CELLS = ("paper-experiment", "paper-simulation", "ur5-shelf", "a465-post")
+BUNDLED_CELLS = ("paper-experiment", "paper-simulation", "ur5-shelf", "a465-post", "a465-bin")
 
 
 class CellError(ValueError):
