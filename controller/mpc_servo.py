@@ -142,6 +142,7 @@ class MpcServo:
         self._replans = 0
         self._corridor_box: int | None = None
         self.corridor_events: list[str] = []
+        self.planned: list[Corridor] = []
         self.last_region: Region | None = None
         self.nominal.reset()
 
@@ -168,6 +169,8 @@ class MpcServo:
         if self.goal_q is None:
             return None
         c = plan_corridor(q, self.goal_q, self.dcc, self.regions.roadmap, admissible=self._admissible)
+        if c is not None:
+            self.planned.append(c)
         self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms"))
         self._corridor = c if c is not None and c.milestones else None
         self._progress = 0.0

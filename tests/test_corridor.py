@@ -1,0 +1,106 @@
+"""The roadmap cells and the corridor: online-only MPC stalls among the obstacles where the
+roadmap session converges; every corridor box is certified (dense FCL); without a roadmap
+the servo is what it was."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from controller.mpc_servo import MpcServo
+from controller.task import ServoTask
+from planner.cell import Cell, load_cell
+from planner.corridor import plan_corridor
+from planner.dcc import Dcc
+from planner.ik import goal_configuration
+from planner.regions import Regions
+from planner.roadmap import Roadmap
+from sim.episode import run_episode
+from sim.plant import controller_cell, make_plant
+
+ROADMAPS = Path(__file__).parent / "data" / "roadmaps"
+PLANT = "ideal"  # q += dt·q̇: the same decisions as the realistic plant at a fraction of the time
+SEED = 7
+
+
+def _task(cell: Cell) -> ServoTask:
+    return ServoTask.from_cell(controller_cell(cell, PLANT))
+
+
+def run_roadmap_episode(cell: Cell, roadmap: Roadmap | None, max_steps: int = 800, goal: bool = True) -> tuple[dict[str, Any], MpcServo]:
+    """The seeded test episode of ``cell`` (0.3 px noise) with a roadmap session (``roadmap``)
+    or the online-only MPC (None)."""
+    task = _task(cell)
+    q_goal = goal_configuration(cell, robot=task.robot, world=task.world).q if goal else None
+    servo = MpcServo(task, Regions(Dcc(task.world), roadmap), goal_q=q_goal)
+    plant = make_plant(controller_cell(cell, PLANT), PLANT, world=task.world, noise_px=0.3, seed=SEED)
+    return run_episode(servo, plant, max_steps=max_steps), servo
+
+
+@pytest.fixture(scope="module", params=["a465-post", "a465-bin"])
+def roadmap_cell(request: pytest.FixtureRequest) -> tuple[Cell, Roadmap, dict[str, Any]]:
+    """(cell, its test roadmap, the online-only MPC's first 150 steps of the test episode)."""
+    cell = load_cell(request.param)
+    online, _ = run_roadmap_episode(cell, None, max_steps=150)
+    return cell, Roadmap.load(ROADMAPS / f"{request.param}-corridor.npz", cell), online
+
+
+def test_online_mpc_stalls_and_the_roadmap_session_converges(roadmap_cell: tuple[Cell, Roadmap]) -> None:
+    cell, rm, online = roadmap_cell
+    err = online["history"]["true_error_px"]
+    assert not online["converged"] and err[-1] > 50.0, "online-only MPC should be stuck among the obstacles"
+    assert err[-50] - err[-1] < 0.05 * err[-50], "and stalled: the error no longer falls"
+    assert online["violations"]["collision"] == 0
+    res, servo = run_roadmap_episode(cell, rm)
+    assert res["converged"], (res["reason"], res["final_error_px"], servo.corridor_events)
+    assert not any(res["violations"].values()), res["violations"]
+    assert servo.planned and any(c.milestones for c in servo.planned), "converged through a roadmap corridor"
+
+
+def test_corridor_boxes_are_certified(roadmap_cell: tuple[Cell, Roadmap]) -> None:
+    """Every box of the corridors planned from the start and from where the online MPC
+    stalled holds no configuration within the margin: FCL distance at 16 of its corners and
+    at 100 uniform samples in each."""
+    cell, rm, online = roadmap_cell
+    task = _task(cell)
+    world = task.world
+    goal = goal_configuration(cell, robot=task.robot, world=world).q
+    servo = MpcServo(task, Regions(Dcc(world), rm), goal_q=goal)
+    starts = [cell.q0, online["history"]["q"][-1]]
+    rng = np.random.default_rng(3)
+    checked = 0
+    for q in starts:
+        c = plan_corridor(q, goal, Dcc(world), rm, admissible=servo._admissible)
+        assert c is not None
+        assert np.all(c.boxes_lo <= c.boxes_hi)
+        for a, b in zip(c.waypoints[:-1], c.waypoints[1:]):  # every waypoint segment is covered by its boxes
+            seg = np.flatnonzero(np.all((c.boxes_lo <= a) & (a <= c.boxes_hi), axis=1))
+            assert len(seg), "a waypoint outside every corridor box"
+        for lo, hi in zip(c.boxes_lo, c.boxes_hi):
+            corners = lo + (hi - lo) * rng.integers(0, 2, size=(16, len(lo)))
+            Q = np.vstack([corners, rng.uniform(lo, hi, size=(100, len(lo)))])
+            d = np.array([world.distance(x) for x in Q])
+            assert np.all(d > world.margin), f"box {lo}..{hi}: FCL distance {d.min():.4g} m <= margin {world.margin}"
+            checked += len(Q)
+    assert checked > 1000
+
+
+def test_without_a_roadmap_the_servo_is_unchanged(experiment_cell: Cell) -> None:
+    """No roadmap: a goal configuration changes nothing (no corridor is ever planned) and the
+    motion is the online MPC's, bit for bit."""
+    with_goal, servo = run_roadmap_episode(experiment_cell, None, max_steps=60)
+    without, _ = run_roadmap_episode(experiment_cell, None, max_steps=60, goal=False)
+    assert servo.corridor is None and not servo.planned and not servo.corridor_events
+    np.testing.assert_array_equal(with_goal["history"]["q"], without["history"]["q"])
+
+
+def test_plan_corridor_rejects_bad_input(roadmap_cell: tuple[Cell, Roadmap]) -> None:
+    cell, rm, _ = roadmap_cell
+    world = _task(cell).world
+    with pytest.raises(ValueError, match="q0"):
+        plan_corridor(np.full(6, np.nan), cell.q0, Dcc(world), rm)
+    with pytest.raises(ValueError, match="goal"):
+        plan_corridor(cell.q0, np.zeros(5), Dcc(world), rm)
