@@ -116,6 +116,7 @@ class SessionCreated(BaseModel):
     watchdog_s: float
     mpc: dict[str, Any]
     execution: dict[str, Any] | None = Field(None, description="the execution model every certificate of this session covers")
+    corridor: dict[str, Any] | None = Field(None, description="with a roadmap and a goal: the corridor planned at creation (milestones, boxes, length_rad, plan_ms, direct)")
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -209,6 +210,7 @@ class StepResponse(BaseModel):
         "has taken effect by valid_until"
     )
     q_start: list[float] | None = Field(None, description="the measured q extrapolated to when the command takes effect; q_ref = q_start + dt·qdot")
+    corridor: dict[str, Any] | None = Field(None, description="when the step follows a roadmap corridor: the box in use, the goal kind, progress_rad and length_rad along it")
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -274,6 +276,7 @@ class SessionState(BaseModel):
     halted_detail: str | None
     recording: bool
     mpc: dict[str, Any]
+    corridor: dict[str, Any] | None = Field(None, description="the corridor being followed: boxes_lo/hi, box_segment, waypoints, milestones, box_in_use, progress_rad, events")
 
 
 class RoadmapInfo(BaseModel):

@@ -228,6 +228,8 @@ class SessionManager:
                 log_event("session.no_goal", level="warning", cell=cell.name, reason=str(exc))
         regions = Regions(Dcc(task.world), loaded.roadmap if loaded else None)
         servo = MpcServo(task, regions, mpc, goal_q=goal_q)
+        if regions.roadmap is not None and goal_q is not None:
+            servo.plan(q0)  # the corridor from the first step (planner.corridor)
         sid = new_session_id(st.replica)
         session = Session(sid, cell, task, servo, mpc, loaded.id if loaded else None, q0, goal_q, time.time(), time.monotonic())
         if self.recording_enabled:
@@ -301,6 +303,7 @@ class SessionManager:
             "watchdog_s": self.settings.watchdog_s,
             "mpc": s.mpc_dict(),
             "execution": s.cell.execution.model_dump(mode="json"),
+            "corridor": _corridor_summary(s.servo),
         }
 
     # -------------------------------------------------------------------- step
@@ -395,6 +398,10 @@ class SessionManager:
             "boxes": None if r.boxes is None else [{"lo": _floats(lo), "hi": _floats(hi)} for lo, hi in zip(*r.boxes)],
             "valid_until": None if r.valid_until is None else float(r.valid_until),
             "q_start": None if r.q_start is None else _floats(r.q_start),
+            "corridor": None if "corridor_box" not in r.extra else {
+                "box": int(r.extra["corridor_box"]), "goal": str(r.extra.get("goal", "")),
+                "progress_rad": float(r.extra["corridor_progress_rad"]), "length_rad": float(r.extra["corridor_length_rad"]),
+            },
         }
 
     # ---------------------------------------------------------------- watchdog
@@ -457,6 +464,7 @@ class SessionManager:
             "halted_detail": s.halted_detail,
             "recording": s.recording_path is not None and (s.recorder is not None or s.recording_path.is_file()),
             "mpc": s.mpc_dict(),
+            "corridor": _corridor_state(s.servo),
         }
 
     # ----------------------------------------------------------------- delete
@@ -551,3 +559,21 @@ class SessionManager:
         if not consistent:
             log_event("recording.snapshot_torn", level="warning", session=sid)
         return Path(tmp), True
+
+
+def _corridor_summary(servo: Any) -> dict[str, Any] | None:
+    """What the session planned at creation: the corridor's size and planning time."""
+    planned = getattr(servo, "planned", None)
+    if not planned:
+        return None
+    c = planned[0]
+    return {"milestones": len(c.milestones), "boxes": int(len(c.boxes_lo)), "length_rad": c.length, "plan_ms": c.plan_ms, "direct": not c.milestones}
+
+
+def _corridor_state(servo: Any) -> dict[str, Any] | None:
+    """The corridor being followed (boxes, waypoints, the box in use), None when none is."""
+    c = getattr(servo, "corridor", None)
+    if c is None:
+        return None
+    return {**c.describe(), "box_in_use": getattr(servo, "_corridor_box", None), "progress_rad": float(getattr(servo, "_progress", 0.0)),
+            "events": list(getattr(servo, "corridor_events", []))}

@@ -104,3 +104,32 @@ def test_plan_corridor_rejects_bad_input(roadmap_cell: tuple[Cell, Roadmap]) -> 
         plan_corridor(np.full(6, np.nan), cell.q0, Dcc(world), rm)
     with pytest.raises(ValueError, match="goal"):
         plan_corridor(cell.q0, np.zeros(5), Dcc(world), rm)
+
+
+def test_a_service_session_plans_its_corridor_at_creation(tmp_path: Path) -> None:
+    """With a roadmap and a goal the session plans at creation: the 201 body sums the corridor
+    up, the session state holds its boxes, waypoints and the box in use, the step answers
+    name the box they stay in; without a roadmap there is none."""
+    import shutil
+
+    from clients.client import ServoClient
+    from tests.serving import running
+
+    cell = load_cell("a465-post")
+    rdir = tmp_path / "roadmaps"
+    rdir.mkdir()
+    shutil.copy(ROADMAPS / "a465-post-corridor.npz", rdir / "post.npz")
+    task = ServoTask.from_cell(cell)
+    with running(roadmaps_dir=rdir) as u, ServoClient(u) as c:
+        info = c.create_session_full("a465-post", roadmap="post")
+        assert info["corridor"]["milestones"] > 0 and info["corridor"]["boxes"] > 0 and not info["corridor"]["direct"]
+        q = cell.q0
+        answer = c.step(info["id"], q.tolist(), task.model.features(q).tolist(), 0.0)
+        assert answer["status"] == "moving" and answer["corridor"]["goal"].startswith("corridor")
+        state = c.state(info["id"])["corridor"]
+        assert state["box_in_use"] == answer["corridor"]["box"]
+        lo, hi = np.asarray(state["boxes_lo"]), np.asarray(state["boxes_hi"])
+        assert lo.shape == hi.shape and lo.shape[0] == info["corridor"]["boxes"]
+        np.testing.assert_allclose(state["waypoints"][0], q)
+        plain = c.create_session_full("a465-post")
+        assert plain["corridor"] is None and c.state(plain["id"])["corridor"] is None
