@@ -1,4 +1,5 @@
-"""Bench section ``regions``: region lookup among the roadmap's boxes, against a brute-force scan."""
+"""Bench section ``regions``: region lookup among the roadmap's boxes, against a brute-force
+scan; and the corridor a session plans at creation through a roadmap."""
 
 from __future__ import annotations
 
@@ -82,7 +83,7 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
                 mismatches += 1
     t_bf *= 1e-3
     hits = np.array([len(r) for r in found])
-    return [
+    return _corridor_figures(ctx, quick) + [
         Figure("boxes indexed", B, "boxes", detail=origin),
         Figure("index build", build_ms, "ms", detail=f"BoxIndex over {B} boxes"),
         Figure("index memory", idx.nbytes / 1e6, "MB"),
@@ -100,3 +101,53 @@ def bench_regions(ctx: BenchContext, quick: bool) -> list[Figure]:
     ]
 
 
+
+
+def _corridor_figures(ctx: BenchContext, quick: bool) -> list[Figure]:
+    """``plan_corridor`` as a session calls it at creation (``MpcServo.plan``: a fresh Dcc,
+    the servo's in-view test on the milestones) on a465-post, whose straight start-goal
+    segment is not free, with its view-focused roadmap: from the cell's start and from 19
+    starts near it (N(0, 0.03 rad), collision-free); the first plan also builds the
+    roadmap's search structures (once per loaded roadmap)."""
+    from controller.mpc_servo import MpcServo
+    from controller.task import ServoTask
+    from planner.cell import load_cell
+    from planner.dcc import Dcc
+    from planner.ik import goal_configuration
+    from planner.regions import Regions
+    from planner.roadmap import build_roadmap
+
+    cell = load_cell("a465-post")
+    task = ServoTask.from_cell(cell)
+    n_ms = 1000 if quick else 5000
+    last = [("", -1)]
+
+    def progress(phase: str, k: int, total: int) -> None:
+        if (phase, k) != last[0]:
+            last[0] = (phase, k)
+            ctx.status(f"building the a465-post roadmap for the corridor, {k}/{total} {phase}")
+
+    rm = build_roadmap(cell, milestones=n_ms, seed=0, progress=progress, world=task.world)
+    goal = goal_configuration(cell, robot=task.robot, world=task.world).q
+    rng = np.random.default_rng(11)
+    starts = [cell.q0]
+    while len(starts) < 20:
+        q = cell.q0 + rng.normal(0.0, 0.03, cell.q0.shape)
+        if task.world.distance(q) > cell.collision.margin + 0.005:
+            starts.append(q)
+    times, found, milestones = [], 0, []
+    for q in starts:
+        servo = MpcServo(task, Regions(Dcc(task.world), rm), goal_q=goal)
+        t0 = time.perf_counter()
+        c = servo.plan(q)
+        times.append((time.perf_counter() - t0) * 1e3)
+        if c is not None and c.milestones:
+            found += 1
+            milestones.append(len(c.milestones))
+    t = np.array(times)
+    return [
+        Figure(f"corridor at session creation p50, {n_ms} milestones", float(np.median(t[1:])), "ms", 50.0,
+               detail=f"a465-post (view-focused roadmap, {len(rm.edges)} edges, {len(rm.boxes_lo)} boxes): DCC connections, cheapest in-view path, "
+                      f"edge checks; {found}/{len(starts)} found, median {np.median(milestones) if milestones else 0:.0f} milestones"),
+        Figure(f"  corridor p99 / first plan, {n_ms} milestones", pct(t[1:], 99), "ms", detail=f"first plan {t[0]:.1f} ms (builds the roadmap's search structures once)"),
+    ]

@@ -154,12 +154,10 @@ class MpcServo:
 
     def _admissible(self, Q: Array) -> Array:
         """(M,) bool: every feature in the image by ``fov_margin_px`` + 10 px, depth > 5 cm (this task's model)."""
-        ev = self.task.model.evaluate_batch(np.atleast_2d(Q))
-        umin, umax, vmin, vmax = self.task.camera.bounds
-        m = self.mpc.s.fov_margin_px + 10.0
-        uv = ev.uv
-        ok = (uv[..., 0] > umin + m) & (uv[..., 0] < umax - m) & (uv[..., 1] > vmin + m) & (uv[..., 1] < vmax - m) & (ev.depths > 0.05)
-        return np.all(ok, axis=1)
+        P = self.task.model.points_in_camera_batch(np.atleast_2d(Q))
+        uv = self.task.camera.project(P)
+        inside = self.task.camera.in_image(uv, self.mpc.s.fov_margin_px + 10.0) & (P[..., 2] > 0.05)
+        return np.all(inside, axis=1)
 
     def plan(self, q: Array, why: str = "start") -> Corridor | None:
         """Plan the corridor from q to ``goal_q`` through the roadmap (``plan_corridor``) and

@@ -100,9 +100,9 @@ class Corridor:
         }
 
 
-def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, Array]:
-    """Milestone tree, edge lengths, edge bottleneck sizes and CSR adjacency (edge ids) of a
-    roadmap, built once per roadmap object."""
+def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, tuple[csr_matrix, Array]]:
+    """Milestone tree, edge lengths, edge bottleneck sizes s_e / s_ref and the symmetric CSR graph with
+    each stored entry's edge index, built once per roadmap object."""
     cached = getattr(roadmap, "_corridor_structures", None)
     if cached is not None:
         return cached
@@ -116,7 +116,11 @@ def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, Array]:
     has = ends > starts
     if has.any():
         size[has] = np.minimum.reduceat(g, starts[has])
-    roadmap._corridor_structures = (cKDTree(roadmap.milestones), L, size, np.c_[E, np.arange(len(E))])  # type: ignore[attr-defined]
+    # the symmetric graph once; entry k of its data belongs to edge slot[k]
+    ids = np.arange(1, len(E) + 1, dtype=float)
+    graph = csr_matrix((np.r_[ids, ids], (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(V, V))
+    slot = graph.data.astype(np.int64) - 1
+    roadmap._corridor_structures = (cKDTree(roadmap.milestones), L, size / float(np.median(size)), (graph, slot))  # type: ignore[attr-defined]
     return roadmap._corridor_structures  # type: ignore[attr-defined]
 
 
@@ -179,13 +183,14 @@ def plan_corridor(
     if not ends:
         return None
     E = roadmap.edges
-    cost = L * (1.0 + clearance_weight * float(np.median(size)) / size)
+    cost = L * (1.0 + clearance_weight / size)  # size: s_e / s_ref
     alive = ok[E[:, 0]] & ok[E[:, 1]]
     src = np.array([m for m, _, _ in starts])
     src_cost = {m: float(np.linalg.norm(roadmap.milestones[m] - q0)) for m, _, _ in starts}
+    base, slot = adj
     for _ in range(max_repairs + 1):
-        keep = np.flatnonzero(alive)
-        graph = csr_matrix((np.r_[cost[keep], cost[keep]], (np.r_[E[keep, 0], E[keep, 1]], np.r_[E[keep, 1], E[keep, 0]])), shape=(V, V))
+        graph = base.copy()
+        graph.data = np.where(alive, cost, np.inf)[slot]
         dist, pred, origin = dijkstra(graph, indices=src, return_predecessors=True, min_only=True)
         best = None
         for m, lo, hi in ends:
