@@ -119,7 +119,7 @@ def _corridor_figures(ctx: BenchContext, quick: bool) -> list[Figure]:
 
     cell = load_cell("a465-post")
     task = ServoTask.from_cell(cell)
-    n_ms = 1000 if quick else 5000
+    n_ms = 200 if quick else 5000  # quick: timing only, a corridor is rarely found
     last = [("", -1)]
 
     def progress(phase: str, k: int, total: int) -> None:
