@@ -366,6 +366,7 @@ def campaign(
     scheduler: Annotated[Optional[str], typer.Option(help="address of an existing Dask scheduler (tcp://host:port); default: a local cluster of this machine's cores")] = None,
     serial: Annotated[bool, typer.Option("--serial", help="run the episodes in this process, no cluster")] = False,
     plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
+    max_steps: Annotated[int, typer.Option(min=1, max=100_000, help="steps per episode before it ends unconverged (max_steps)")] = 2000,
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations; the episodes run on Dask."""
     from sim.campaign import CONTROLLERS, run_campaign
@@ -387,7 +388,7 @@ def campaign(
             err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
         with _progress("campaign") as bar:
             task = bar.add_task(c.name, total=episodes * len(names))
-            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done), plant=plant)
+            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done), plant=plant, max_steps=max_steps)
     summary = result["summary"]
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant")
     for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "median final error"):

@@ -16,7 +16,7 @@ import pytest
 from serving import running
 
 from clients.client import RemoteServo, ServoClient
-from planner.cell import CellError, load_cell
+from planner.cell import BUNDLED_CELLS, CellError, load_cell
 from service.cells import CellRegistry
 from service.settings import Settings
 from sim.episode import episode_ok, run_episode
@@ -53,7 +53,7 @@ def _cell_dict() -> dict[str, Any]:
 
 def test_registry_skips_bad_files_and_names_them(cells_dir: Path) -> None:
     reg = CellRegistry(cells_dir)
-    assert set(reg.items) == {"paper-experiment", "paper-simulation", "ur5-shelf", "panda-table"}
+    assert set(reg.items) == set(BUNDLED_CELLS) | {"panda-table"}
     skipped = {s["file"]: s["reason"] for s in reg.skipped}
     assert set(skipped) == {"broken.toml", "no_robot.toml", "clash.toml"}
     assert "not valid TOML" in skipped["broken.toml"]
