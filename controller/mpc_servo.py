@@ -31,16 +31,19 @@ The cell controller must stop the arm (brake) if no new command has taken effect
 ``valid_until``; the brake from the commanded velocity is inside the certified boxes.
 
 Corridor (``planner.corridor``): with a roadmap and a goal configuration the servo plans,
-at its first step after ``reset`` (or ``plan``), a corridor of certified boxes from q
-through the roadmap's milestones whose image keeps every feature in view
-(``_admissible``) to the goal, unless DCC certifies the straight segment q → goal (then
-it servos as without a roadmap). Following it: the image goal is the feature vector at
-the point ``lookahead`` [rad] ahead of q's projection on the corridor's joint path (the
-final image once that point is the goal), and when the free prediction is not certified
-the MPC's region is the corridor box that contains q and keeps most of the prediction.
-The arm farther than ``leave_tolerance`` from the path, or no progress along it for
-``stall_steps``, replans from q (at most ``max_replans`` times, then the final image
-goal). Without a planned corridor a stall (the error stops falling) plans one from q.
+at creation (``plan``, which the service calls) or its first step after ``reset``, a
+corridor of certified boxes from q through the roadmap's milestones whose image keeps
+every feature in view (``_admissible``) to the goal, unless DCC certifies the straight
+segment q → goal (then it servos as without a roadmap). Following it (``_follow``): a
+joint-space step towards the corridor point ``lookahead`` [rad] ahead of q's projection
+on the corridor's path, inside the furthest corridor box that holds q, certified and
+image-checked like every step; if that step cannot be certified or would take a feature
+out of the image, the MPC solves on the image of that point (the features there plus the
+present model error) with the corridor box that holds q as its region. Once the point
+ahead is the goal the final image goal takes over. The arm farther than
+``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
+from q (at most ``max_replans`` times, then the final image goal). Without a planned
+corridor a stall (the error stops falling) plans one from q: the after-a-stall corridor.
 """
 
 from __future__ import annotations
