@@ -133,3 +133,19 @@ def test_a_service_session_plans_its_corridor_at_creation(tmp_path: Path) -> Non
         np.testing.assert_allclose(state["waypoints"][0], q)
         plain = c.create_session_full("a465-post")
         assert plain["corridor"] is None and c.state(plain["id"])["corridor"] is None
+
+
+def test_view_set_agrees_with_the_image_model() -> None:
+    """planner.view.ViewSet (the roadmap's view-set draws) against the controller's image
+    model on 4,000 configurations near the start of a465-post: same verdict everywhere."""
+    from planner.view import ViewSet
+
+    cell = load_cell("a465-post")
+    task = ServoTask.from_cell(cell)
+    view = ViewSet.from_cell(cell, task.robot, margin_px=25.0)
+    Q = cell.q0 + np.random.default_rng(5).normal(0.0, 0.4, size=(4000, 6))
+    P = task.model.points_in_camera_batch(Q)
+    truth = np.all(task.camera.in_image(task.camera.project(P), 25.0) & (P[..., 2] > 0.05), axis=1)
+    got = view.contains(Q)
+    assert 0.05 < truth.mean() < 0.95
+    np.testing.assert_array_equal(got, truth)
