@@ -43,7 +43,8 @@ present model error) with the corridor box that holds q as its region. Once the 
 ahead is the goal the final image goal takes over. The arm farther than
 ``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
 from q (at most ``max_replans`` times, then the final image goal). Without a planned
-corridor a stall (the error stops falling) plans one from q: the after-a-stall corridor.
+corridor a stall (the error stops falling) plans one from q, the straight segment to the
+goal included: the after-a-stall corridor.
 """
 
 from __future__ import annotations
@@ -164,8 +165,9 @@ class MpcServo:
 
     def plan(self, q: Array, why: str = "start") -> Corridor | None:
         """Plan the corridor from q to ``goal_q`` through the roadmap (``plan_corridor``) and
-        follow it; a direct (certified straight) corridor is not followed: the final image
-        goal leads there as without a roadmap."""
+        follow it. A direct (certified straight) corridor is followed only when planned
+        after a stall (``why`` other than "start"): at the start the final image goal leads
+        there as without a roadmap."""
         self._plan_pending = False
         if self.goal_q is None:
             return None
@@ -173,7 +175,8 @@ class MpcServo:
         if c is not None:
             self.planned.append(c)
         self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms"))
-        self._corridor = c if c is not None and c.milestones else None
+        # a straight corridor is followed only after the image descent stalled (at the start the MPC leads there as without a roadmap)
+        self._corridor = c if c is not None and (c.milestones or why != "start") else None
         self._progress = 0.0
         self._progress_log.clear()
         self._errors.clear()
