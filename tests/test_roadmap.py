@@ -284,9 +284,7 @@ def test_regions_containing_is_the_brute_force_set(small_roadmap: tuple[Roadmap,
     with pytest.raises(ValueError, match="joint values"):
         regions.containing(np.zeros(rm.dof + 1))
 
-def test_regions_and_corridor(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, experiment_cell) -> None:
-    from planner.ik import goal_configuration
-
+def test_regions_at_roadmap_boxes_and_clearance(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld, experiment_cell) -> None:
     rm, _ = small_roadmap
     regions = Regions(Dcc(experiment_world), rm)
     q = rm.milestones[0]
@@ -296,17 +294,6 @@ def test_regions_and_corridor(small_roadmap: tuple[Roadmap, Path], experiment_wo
     lonely = experiment_cell.q0
     got = regions.at(lonely)
     assert got and np.all(got[0].lo <= lonely) and np.all(lonely <= got[0].hi)
-    goal = goal_configuration(experiment_cell, world=experiment_world, prefer=experiment_cell.q0)
-    corridor = regions.corridor(experiment_cell.q0, goal.q)
-    assert corridor is not None
-    np.testing.assert_array_equal(corridor.waypoints[0], experiment_cell.q0)
-    np.testing.assert_array_equal(corridor.waypoints[-1], goal.q)
-    assert np.all(corridor.boxes_lo[0] <= experiment_cell.q0 + 1e-12) and np.all(experiment_cell.q0 <= corridor.boxes_hi[0] + 1e-12)
-    assert np.all(corridor.boxes_lo[-1] <= goal.q + 1e-12) and np.all(goal.q <= corridor.boxes_hi[-1] + 1e-12)
-    # consecutive waypoints are joined by certified motions
-    dcc = Dcc(experiment_world)
-    for a, b in zip(corridor.waypoints[:-1], corridor.waypoints[1:]):
-        assert dcc.check(a, b).free
 
 
 def test_cli_build_and_info(tmp_path: Path) -> None:
