@@ -81,7 +81,7 @@ def robot_acm(
 
 @roadmap_app.command("build")
 def roadmap_build(
-    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
+    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf, a465-post, a465-bin; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
     out: Annotated[Path, typer.Option("--out", "-o", help="roadmap file to write (.npz)")],
     milestones: Annotated[int, typer.Option(min=2, max=200_000, help="milestones to grow the PRM to")] = 1000,
     seed: Annotated[int, typer.Option(help="OMPL random seed: same seed, same roadmap")] = 0,
@@ -184,7 +184,7 @@ def demo(
 
 @app.command()
 def sim(
-    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
+    cell: Annotated[str, typer.Argument(help="a cell name (bundled: paper-experiment, paper-simulation, ur5-shelf, a465-post, a465-bin; or one in $SERVOPLAN_CELLS) or a cell TOML file")],
     controller: Annotated[str, typer.Option(help="mpc or ibvs")] = "mpc",
     url: Annotated[Optional[str], typer.Option(help="drive a running service over REST instead of in-process")] = None,
     json_out: Annotated[Optional[Path], typer.Option("--json", help="write the summary as JSON")] = None,

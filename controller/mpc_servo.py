@@ -323,7 +323,7 @@ class MpcServo:
         Past a joint limit (by at most ``recovery_limit``): q̇ drives the offending joints
         back inside (to 1 mrad within the limit) and holds the others; accepted when the
         largest violation at q_ref is smaller than now. Inside the margin (some η_k(q) <= 0):
-        q̇ follows the finite-difference gradient of min_k η_k at q_e; accepted when FCL finds
+        q̇ follows the finite-difference gradient of min_k η_k at q_e; accepted when the exact distances give
         min_k η_k(q_ref) > min_k η_k(q) (the clearance strictly increases over the step).
 
         Either way the execution cover is certified with ``Dcc.certify_box`` against a floor:
