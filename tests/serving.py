@@ -8,7 +8,6 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
-import httpx
 import uvicorn
 
 from clients.local_service import free_port
@@ -18,23 +17,22 @@ from service.settings import Settings
 
 
 @contextlib.contextmanager
-def running(settings: Settings | None = None, recorder_factory: Any = None, **kw: Any) -> Iterator[str]:
-    """``create_app(settings)`` served on a free port; yields its URL. ``recorder_factory``
-    None records nothing, "default" records with ``service.recording``."""
-    settings = (settings or Settings()).with_(port=free_port(), **kw)
+def running(
+    settings: Settings | None = None, recorder_factory: Any = None, port: int | None = None, uvicorn_kw: dict[str, Any] | None = None, **kw: Any,
+) -> Iterator[str]:
+    """``create_app(settings)`` served on 127.0.0.1 (a free port unless ``port``: a second
+    server may take the port of a first); yields its URL. ``recorder_factory`` None records
+    nothing, "default" records with ``service.recording``; ``uvicorn_kw`` goes to uvicorn's
+    config (e.g. ``root_path``), ``kw`` to the settings."""
+    settings = (settings or Settings()).with_(port=port or free_port(), **kw)
     app = create_app(settings, recorder_factory=recorder_factory)
-    server = uvicorn.Server(config(app, settings.with_(host="127.0.0.1")))
+    server = uvicorn.Server(config(app, settings.with_(host="127.0.0.1"), **(uvicorn_kw or {})))
     th = threading.Thread(target=server.run, daemon=True)
     th.start()
     url = f"http://127.0.0.1:{settings.port}"
     deadline = time.monotonic() + 20
-    while True:
-        try:
-            if httpx.get(url + "/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            pass
-        assert time.monotonic() < deadline, "server did not come up"
+    while not server.started:
+        assert th.is_alive() and time.monotonic() < deadline, "server did not come up"
         time.sleep(0.02)
     try:
         yield url

@@ -12,42 +12,24 @@ import contextlib
 import socket
 import threading
 import time
-from collections.abc import Iterator
 
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 
 from clients.client import ServiceError, ServoClient
 from clients.local_service import free_port
 from controller.task import ServoTask
 from planner.cell import load_cell
-from service.app import create_app
-from service.server import config
 from service.settings import Settings
+from serving import running
 
 TOKEN = "test-token-0123456789abcdef"
 
 
-@contextlib.contextmanager
-def serve_on(port: int, settings: Settings | None = None, **kw: object) -> Iterator[str]:
-    """``create_app`` under uvicorn on a given 127.0.0.1 port (so a second server can take the port of a first)."""
-    settings = (settings or Settings()).with_(port=port, host="127.0.0.1")
-    server = uvicorn.Server(config(create_app(settings, recorder_factory=None), settings, **kw))
-    th = threading.Thread(target=server.run, daemon=True)
-    th.start()
-    url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert th.is_alive() and time.monotonic() < deadline, "server did not come up"
-        time.sleep(0.02)
-    try:
-        yield url
-    finally:
-        server.should_exit = True
-        th.join(20)
-        assert not th.is_alive(), "server did not shut down"
+def serve_on(port: int, settings: Settings | None = None, **uvicorn_kw: object) -> contextlib.AbstractContextManager[str]:
+    """The service on a given 127.0.0.1 port, no recording."""
+    return running(settings, port=port, uvicorn_kw=uvicorn_kw)
 
 
 @pytest.fixture(scope="module")
