@@ -25,7 +25,7 @@ import json
 import time
 import zipfile
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,11 @@ class Roadmap:
     boxes_hi: Array
     box_edge: Array
     meta: dict[str, Any] = field(default_factory=dict)
+
+    def __getstate__(self) -> dict[str, Any]:
+        """The roadmap's fields only: the query caches a process attaches (box index with its
+        compiled entry point, edge keys, search structures) are rebuilt where it is unpickled."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
 
     @property
     def dof(self) -> int:

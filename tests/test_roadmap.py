@@ -309,3 +309,19 @@ def test_cli_build_and_info(tmp_path: Path) -> None:
     assert bad.returncode == 2 and "not found" in bad.stderr
     wrong = subprocess.run([str(exe), "roadmap", "info", str(out), "--cell", "paper-simulation"], capture_output=True, text=True)
     assert wrong.returncode == 2 and "another robot" in wrong.stderr
+
+
+def test_a_queried_roadmap_pickles_without_its_caches(small_roadmap: tuple[Roadmap, Path], experiment_world: CollisionWorld) -> None:
+    """A roadmap a session has queried carries a compiled box index and edge keys; sent to a
+    Dask worker it must pickle (it did not: '_dynfunc._Closure'), and the copy answers the same."""
+    import pickle
+
+    rm, _ = small_roadmap
+    regions = Regions(Dcc(experiment_world), rm)
+    q = rm.milestones[0]
+    before = [r.box for r in regions.containing(q)]
+    rm.edge_between(*rm.edges[0])
+    copy = pickle.loads(pickle.dumps(rm))
+    assert not hasattr(copy, "_box_index") and not hasattr(copy, "_edge_keys")
+    assert [r.box for r in Regions(Dcc(experiment_world), copy).containing(q)] == before and before
+    assert all(np.array_equal(getattr(copy, n), getattr(rm, n)) for n in ("milestones", "edges", "boxes_lo", "boxes_hi"))
