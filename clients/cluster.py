@@ -71,6 +71,13 @@ class DaskMap:
         return self._run(fn, items)
 
     def _run(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Any]:
+        from distributed.protocol.pickle import dumps
+
+        try:  # distributed logs a task it cannot serialize and its futures never finish: fail here instead
+            dumps(fn)
+            dumps(items[0])
+        except Exception as exc:
+            raise TypeError(f"cannot send {type(fn).__name__} to the Dask workers: {exc}") from exc
         shared = self.client.scatter(fn, broadcast=True, hash=False)
         futures = self.client.map(_apply, [shared] * len(items), items, pure=True)
         try:

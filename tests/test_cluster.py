@@ -53,6 +53,15 @@ def test_cluster_is_local_and_sized(dask_map: DaskMap) -> None:
     assert list(dask_map(abs, [-3, 2, -1])) == [3, 2, 1], "results in the order of the items"
 
 
+def test_a_task_that_cannot_be_sent_is_an_error_not_a_hang(dask_map: DaskMap) -> None:
+    """distributed logs an unserializable task and its futures never finish; the map refuses it at once."""
+    import threading
+
+    lock = threading.Lock()
+    with pytest.raises(TypeError, match="cannot send .* to the Dask workers"):
+        list(dask_map(lambda x, lock=lock: x, [1, 2]))
+
+
 def test_roadmap_on_dask_equals_serial(dask_map: DaskMap, experiment_cell: Cell) -> None:
     serial = build_roadmap(experiment_cell, milestones=120, seed=4)
     phases: set[str] = set()
