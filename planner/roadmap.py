@@ -460,14 +460,20 @@ def _sample_milestones(
         batches = [Q[i : i + SAMPLE_BATCH] for i in range(0, size, SAMPLE_BATCH)]
         for qs, eta in zip(batches, run(sampler, batches)):
             drawn += len(qs)
-            ok = np.all(eta > 0, axis=1)
-            for q, e in zip(qs[ok], eta[ok]):
-                if len(got_q) < n:
-                    got_q.append(q)
-                    got_e.append(e)
+            _keep_valid(qs, eta, got_q, got_e, n)
             if progress is not None:
                 progress("milestones", len(got_q), n)
     return np.array(got_q), np.array(got_e), drawn
+
+
+def _keep_valid(qs: Array, eta: Array, got_q: list[Array], got_e: list[Array], n: int) -> None:
+    """Append, in draw order, the draws with η > 0 for every body until there are n."""
+    ok = np.all(eta > 0, axis=1)
+    for q, e in zip(qs[ok], eta[ok]):
+        if len(got_q) >= n:
+            return
+        got_q.append(q)
+        got_e.append(e)
 
 
 def _view_box(cell: Cell, world: CollisionWorld) -> tuple[Array, Array]:
@@ -506,11 +512,7 @@ def _sample_view_milestones(
         batches = [Q[i : i + SAMPLE_BATCH] for i in range(0, len(Q), SAMPLE_BATCH)]
         for qs, eta in zip(batches, run(sampler, batches)):
             drawn += len(qs)
-            ok = np.all(eta > 0, axis=1)
-            for q, e in zip(qs[ok], eta[ok]):
-                if len(got_q) < n:
-                    got_q.append(q)
-                    got_e.append(e)
+            _keep_valid(qs, eta, got_q, got_e, n)
     if len(got_q) < n:
         raise RuntimeError(f"{cell.name}: only {len(got_q)} of {n} view-set milestones in 4M draws; lower roadmap.view_share or view_margin_px")
     return np.array(got_q).reshape(-1, len(lo)), np.array(got_e).reshape(len(got_q), -1), drawn
