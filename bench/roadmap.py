@@ -65,18 +65,6 @@ def _status(ctx: BenchContext, what: str):  # noqa: ANN202
     return progress
 
 
-def _graph(rm) -> dict[tuple[bytes, bytes], tuple[bytes, bytes]]:  # noqa: ANN001
-    """Edges keyed by their ends' coordinates, with their boxes: a numbering-free view."""
-    out = {}
-    for e, (i, j) in enumerate(rm.edges):
-        lo, hi = rm.edge_boxes(e)
-        a, b = rm.milestones[i].tobytes(), rm.milestones[j].tobytes()
-        if a > b:
-            a, b, lo, hi = b, a, lo[::-1], hi[::-1]
-        out[(a, b)] = (np.ascontiguousarray(lo).tobytes(), np.ascontiguousarray(hi).tobytes())
-    return out
-
-
 def _worker_cpu(client) -> dict[str, float]:  # noqa: ANN001
     return client.run(time.process_time)
 
@@ -169,7 +157,7 @@ def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_check
     t0, c0 = time.perf_counter(), time.process_time()
     ompl = build_roadmap_ompl(cell, milestones=n, seed=seed, world=world)
     ompl_s, ompl_cpu = time.perf_counter() - t0, time.process_time() - c0
-    same_graph = _graph(ompl) == _graph(serial)
+    same_graph = ompl.same_graph(serial)
     got = _dask_build(ctx, n, seed, cores)
     startup_s, dask_s, main_cpu, spent = got["startup_s"], got["dask_s"], got["main_cpu"], got["spent"]
     serial_s = float(serial.meta["build_seconds"])

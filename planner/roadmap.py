@@ -82,6 +82,25 @@ class Roadmap:
         lo, hi = self._edge_slices()
         return self.boxes_lo[lo[e] : hi[e]], self.boxes_hi[lo[e] : hi[e]]
 
+    def edges_by_ends(self) -> dict[tuple[bytes, bytes], tuple[Array, Array]]:
+        """Every edge keyed by its two milestones' coordinates (smaller bytes first), with its
+        boxes ordered from the first key to the second: the graph without its numbering."""
+        out = {}
+        for e, (i, j) in enumerate(self.edges):
+            lo, hi = self.edge_boxes(e)
+            a, b = self.milestones[i].tobytes(), self.milestones[j].tobytes()
+            if a > b:
+                a, b, lo, hi = b, a, lo[::-1], hi[::-1]
+            out[(a, b)] = (lo, hi)
+        return out
+
+    def same_graph(self, other: Roadmap) -> bool:
+        """The same milestones joined by the same edges with the same boxes, numbering aside."""
+        mine, theirs = self.edges_by_ends(), other.edges_by_ends()
+        return mine.keys() == theirs.keys() and all(
+            np.array_equal(lo, theirs[k][0]) and np.array_equal(hi, theirs[k][1]) for k, (lo, hi) in mine.items()
+        )
+
     def edge_between(self, a: int, b: int) -> tuple[int, bool]:
         """(edge index, True if it runs from a to b) of the edge joining milestones a and b."""
         if not hasattr(self, "_edge_keys"):

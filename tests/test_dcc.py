@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ground_truth import dense_segment
+
 from planner.bounds import motion_bounds, paper_radii
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
@@ -46,9 +48,7 @@ def _random_free(world: CollisionWorld, rng: np.random.Generator, n: int, lo: fl
 
 def _dense_collision(world: CollisionWorld, dcc: Dcc, a: np.ndarray, b: np.ndarray, step_m: float = 0.001) -> bool:
     """Ground truth: the world at a resolution where no robot point moves more than step_m."""
-    n = int(np.ceil(dcc.motion(b - a).max() / step_m)) + 1
-    t = np.linspace(0.0, 1.0, n + 1)
-    return bool(world.collides(a + t[:, None] * (b - a)).any())
+    return bool(world.collides(dense_segment(dcc, a, b, step_m)).any())
 
 
 def test_dcc_soundness(experiment_world: CollisionWorld, rng: np.random.Generator) -> None:
@@ -178,9 +178,7 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
             if not res.free:
                 continue
             free += 1
-            n = int(np.ceil(dcc.motion(b - a).max() / 0.001)) + 1
-            t = np.linspace(0.0, 1.0, n + 1)
-            assert self_min(a + t[:, None] * (b - a)).min() > delta - 1e-9, "DCC certified a segment into self-contact"
+            assert self_min(dense_segment(dcc, a, b)).min() > delta - 1e-9, "DCC certified a segment into self-contact"
             for lo, hi in zip(res.boxes_lo, res.boxes_hi):
                 corners = np.where(rng.random((4, robot.dof)) < 0.5, lo, hi)
                 assert self_min(corners).min() > delta - 1e-9, "a certified box reaches into self-contact"

@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from ground_truth import dense_segment
+
 from planner.bounds import motion_bounds
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
@@ -104,9 +106,7 @@ def _dcc_sound(world: CollisionWorld, rng: np.random.Generator, n: int = 300) ->
         if not res.free:
             continue
         certified += 1
-        steps = int(np.ceil(dcc.motion(b - a).max() / 0.001)) + 1
-        t = np.linspace(0.0, 1.0, steps + 1)
-        assert not world.collides(a + t[:, None] * (b - a)).any(), "DCC called a colliding segment free"
+        assert not world.collides(dense_segment(dcc, a, b)).any(), "DCC called a colliding segment free"
         for lo, hi in zip(res.boxes_lo, res.boxes_hi):
             assert not world.collides(rng.uniform(lo, hi, size=(4, robot.dof))).any(), "a certified box holds a collision"
     return tried, certified

@@ -10,20 +10,7 @@ import numpy as np
 import pytest
 
 from planner.cell import Cell
-from planner.roadmap import ClearanceBatch, EdgeCertifier, Roadmap, build_roadmap, build_roadmap_ompl, candidate_edges
-
-
-def graph(rm: Roadmap) -> dict[tuple[bytes, bytes], tuple[np.ndarray, np.ndarray]]:
-    """Edges keyed by their end milestones' coordinates (numbering-free), boxes ordered from
-    the first key to the second."""
-    out = {}
-    for e, (i, j) in enumerate(rm.edges):
-        lo, hi = rm.edge_boxes(e)
-        a, b = rm.milestones[i].tobytes(), rm.milestones[j].tobytes()
-        if a > b:
-            a, b, lo, hi = b, a, lo[::-1], hi[::-1]
-        out[(a, b)] = (lo, hi)
-    return out
+from planner.roadmap import ClearanceBatch, EdgeCertifier, build_roadmap, build_roadmap_ompl, candidate_edges
 
 
 @pytest.mark.parametrize("milestones, seed, k", [(150, 3, 10), (90, 8, 4)])
@@ -38,7 +25,7 @@ def test_same_graph_as_ompl_prm(experiment_cell: Cell, experiment_world: Any, mi
     by_q = {q.tobytes(): c for q, c in zip(ompl.milestones, ompl.clearance)}
     for q, c in zip(ours.milestones, ours.clearance):
         np.testing.assert_array_equal(c, by_q[q.tobytes()])
-    g_ours, g_ompl = graph(ours), graph(ompl)
+    g_ours, g_ompl = ours.edges_by_ends(), ompl.edges_by_ends()
     assert g_ours.keys() == g_ompl.keys()
     for key, (lo, hi) in g_ours.items():
         np.testing.assert_array_equal(lo, g_ompl[key][0])

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from ground_truth import dense_segment
+
 from controller.mpc_servo import MpcServo, kept_fraction
 from controller.task import ServoTask
 from planner.cell import load_cell
@@ -25,9 +27,7 @@ def _check_invariant(task: ServoTask, dcc: Dcc, q: np.ndarray, r) -> None:  # no
     q1 = r.q_ref
     np.testing.assert_allclose(q1, q + task.dt * r.qdot, atol=1e-12)
     assert np.all(q1 >= robot.lower) and np.all(q1 <= robot.upper)
-    n = int(np.ceil(dcc.motion(q1 - q).max() / 0.001)) + 1
-    Q = q + np.linspace(0, 1, n + 1)[:, None] * (q1 - q)
-    assert not task.world.collides(Q).any(), "commanded segment collides"
+    assert not task.world.collides(dense_segment(dcc, q, q1)).any(), "commanded segment collides"
     assert task.world.distance(q1) > task.world.margin - 1e-3
     uv = task.model.features(q1)
     umin, umax, vmin, vmax = task.camera.bounds
