@@ -21,13 +21,18 @@ def _start(task: ServoTask) -> tuple[np.ndarray, np.ndarray]:
     return q, task.model.features(q) + np.array([4.0, -3.0])  # a disturbance d != 0
 
 
+def _disturbed(task: ServoTask, dropped: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(q, d, tracked) at the start: point ``dropped`` untracked, d the measured disturbance of the others."""
+    q, meas = _start(task)
+    tracked = np.ones(task.n_points, bool)
+    tracked[dropped] = False
+    return q, np.where(tracked[:, None], meas - task.model.features(q), 0.0), tracked
+
+
 @pytest.mark.parametrize("nc", [1, 3])
 def test_cost_gradient_matches_finite_differences(task: ServoTask, nc: int, rng: np.random.Generator) -> None:
     mpc = Mpc(task, MpcSettings.from_task(task, Nc=nc))
-    q, meas = _start(task)
-    tracked = np.ones(task.n_points, bool)
-    tracked[3] = False
-    d = np.where(tracked[:, None], meas - task.model.features(q), 0.0)
+    q, d, tracked = _disturbed(task, 3)
     for _ in range(5):
         u = rng.uniform(-1, 1, mpc.nu) * np.tile(task.robot.velocity_limit, nc)
         it = mpc.iterate(u, q, d, tracked)
@@ -64,10 +69,7 @@ def test_cost_is_eq12(task: ServoTask, nc: int, rng: np.random.Generator) -> Non
     9·W for Nc = 1."""
     s = MpcSettings.from_task(task, Nc=nc)
     mpc = Mpc(task, s)
-    q, meas = _start(task)
-    tracked = np.ones(task.n_points, bool)
-    tracked[2] = False
-    d = np.where(tracked[:, None], meas - task.model.features(q), 0.0)
+    q, d, tracked = _disturbed(task, 2)
     for _ in range(4):
         u = rng.uniform(-1, 1, mpc.nu) * np.tile(task.robot.velocity_limit, nc)
         want = _eq12(task, u, q, d, tracked, s.Np, nc, s.dt, s.Q, s.W)
