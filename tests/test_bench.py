@@ -166,38 +166,42 @@ def test_runner_detects_a_section_that_leaks(toy_sections, tmp_path: Path) -> No
     assert end["met"] is True
 
 
-def test_runner_catches_dasks_offload_thread(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+_OFFLOAD_PROBE = """
+import io, json, sys
+from pathlib import Path
+from rich.console import Console
+import bench.runner as runner
+from bench.section import Figure, section
+import distributed.utils as utils
+runner.SETTLE_S = 0.5
+
+def offload(ctx, quick):
+    utils._offload_executor.submit(lambda: None).result()  # what distributed does on first (de)serialisation
+    return [Figure("toy", 1.0, "x")]
+
+def after(ctx, quick):
+    return [Figure("toy", 1.0, "x")]
+
+section("toy-dask")(offload)
+section("toy-dask-after")(after)
+out = Path(sys.argv[1])
+code = runner.run_bench(Console(file=io.StringIO(), width=200), quick=True, json_out=out, only=["toy-dask", "toy-dask-after"])
+print(json.dumps({"code": code}))
+"""
+
+
+def test_runner_catches_dasks_offload_thread(tmp_path: Path) -> None:
     """The leak the roadmap section had: using ``dask.distributed`` in the bench process
     starts the ``Dask-Offload`` thread of distributed's module-level executor, which no
     public API stops. A section that does so is caught (and every later one sees it); the
-    roadmap section therefore drives its Dask build from a process of its own."""
-    import io
-
-    from rich.console import Console
-
-    import bench.runner as runner
-    from bench.section import SHARES, section
-
-    utils = pytest.importorskip("distributed.utils")
-    if any(t.name.startswith("Dask-Offload") for t in threading.enumerate()):
-        pytest.skip("an earlier test in this process already started the Dask-Offload thread")
-    monkeypatch.setattr(runner, "SETTLE_S", 0.5)
-
-    def offload(ctx, quick):  # noqa: ANN001, ANN202
-        utils._offload_executor.submit(lambda: None).result()  # noqa: SLF001 - what distributed does on first (de)serialisation
-        return [Figure("toy", 1.0, "x")]
-
-    def after(ctx, quick):  # noqa: ANN001, ANN202
-        return [Figure("toy", 1.0, "x")]
-
-    section("toy-dask")(offload)
-    section("toy-dask-after")(after)
-    try:
-        code = runner.run_bench(Console(file=io.StringIO(), width=200), quick=True, json_out=tmp_path / "b.json", only=["toy-dask", "toy-dask-after"])
-    finally:
-        for n in ("toy-dask", "toy-dask-after"):
-            SECTIONS.pop(n, None)
-            SHARES.pop(n, None)
+    roadmap section therefore drives its Dask build from a process of its own. The probe
+    runs in a fresh interpreter, so no earlier test's thread can hide the leak."""
+    pytest.importorskip("distributed.utils")
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    done = subprocess.run([sys.executable, "-c", _OFFLOAD_PROBE, str(tmp_path / "b.json")], capture_output=True, text=True, timeout=120, env=env, cwd=root)
+    assert done.returncode == 0, done.stderr[-2000:]
+    code = json.loads(done.stdout.strip().splitlines()[-1])["code"]
     doc = json.loads((tmp_path / "b.json").read_text())
     assert code == 1 and doc["leaked"] == ["toy-dask", "toy-dask-after"], doc["leaked"]
     assert any(t.startswith("Dask-Offload") for t in doc["isolation"]["toy-dask"]["left"])
