@@ -7,7 +7,7 @@ import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.console import Console
@@ -360,6 +360,49 @@ def replay(
     raise typer.Exit(run_viewer(file, web, web_port, grpc_port, lambda text: (err if text.startswith("error") else console).print(text, markup=False, highlight=False, soft_wrap=True), follow=live))
 
 
+def _grow_campaign(c: Any, episodes: int, seed: int, names: list[str], milestones: int, plant: str, max_time: float,
+                   max_steps: int | None, capacity: int, json_out: Path | None) -> int:
+    """``campaign --grow-regions``: ``sim.campaign.run_grow_comparison``, a table, the JSON."""
+    from sim.campaign import run_grow_comparison
+    from sim.episode import json_safe
+
+    names = [n for n in names if n != "ibvs"]
+    if not names:
+        _fail("--grow-regions: choose an MPC controller (mpc, mpc-roadmap); ibvs uses no regions")
+    roadmap_path = None
+    if "mpc-roadmap" in names:
+        from clients.roadmap_cache import cached_roadmap
+
+        _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err)
+        err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
+    with _progress("campaign, without and with grown regions") as bar:
+        task = bar.add_task(c.name, total=2 * episodes * len(names))
+        done = [0]
+
+        def tick(k: int, total: int) -> None:
+            done[0] += 1
+            bar.update(task, completed=done[0])
+
+        res = run_grow_comparison(c, episodes, seed, names, roadmap_path, capacity, progress=tick, plant=plant, max_steps=max_steps, max_time_s=max_time)
+    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, without / with grown regions (store of {capacity} boxes)")
+    for col in ("controller", "success", "median steps", "median steps to converge", "median wall / episode", "controller ms / step", "shorter/longer/same", "store"):
+        table.add_column(col)
+    for name, e in res["controllers"].items():
+        a, b = e["without"], e["with"]
+
+        def pair(k: str, fmt: str) -> str:
+            return " / ".join("–" if x[k] is None else format(x[k], fmt) for x in (a, b))
+
+        table.add_row(name, f"{a['successes']} / {b['successes']} of {a['episodes']}", pair("median_steps", ".0f"), pair("median_steps_to_converge", ".0f"),
+                      pair("median_wall_s", ".1f") + " s", pair("median_controller_ms_per_step", ".2f"),
+                      f"{e['episodes_shorter']}/{e['episodes_longer']}/{e['episodes_same']}", f"{b['store']['boxes']} boxes, {b['store']['evicted']} evicted")
+    console.print(table)
+    if json_out is not None:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(json.dumps(json_safe(res), indent=2) + "\n")
+    return 0
+
+
 @app.command()
 def campaign(
     cell: Annotated[str, typer.Argument(help="a cell name (bundled, or one in $SERVOPLAN_CELLS) or a cell TOML file")],
@@ -375,6 +418,8 @@ def campaign(
     plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
     max_time: Annotated[float, typer.Option(min=0.1, max=3600.0, help="simulated seconds per episode before it counts as max_steps (ceil(max_time / mpc.dt) commands)")] = 200.0,
     max_steps: Annotated[Optional[int], typer.Option(min=1, max=100_000, help="commands per episode before it ends unconverged; overrides --max-time")] = None,
+    grow_regions: Annotated[bool, typer.Option("--grow-regions", help="compare each MPC controller without and with grown regions (boxes certified online, shared by its later episodes); runs serially")] = False,
+    grow_capacity: Annotated[int, typer.Option(min=1, max=1_000_000, help="with --grow-regions: boxes the store keeps (least recently used out first)")] = 4096,
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations; the episodes run on Dask."""
     from sim.campaign import CONTROLLERS, run_campaign
@@ -387,6 +432,8 @@ def campaign(
     bad = [x for x in names if x not in CONTROLLERS]
     if bad or not names:
         _fail(f"--controllers: unknown {bad}; choose from {', '.join(CONTROLLERS)}")
+    if grow_regions:
+        raise typer.Exit(_grow_campaign(c, episodes, seed, names, milestones, plant, max_time, max_steps, grow_capacity, json_out))
     with _executor(scheduler, workers, serial) as executor:
         roadmap_path = None
         if "mpc-roadmap" in names:

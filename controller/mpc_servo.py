@@ -47,6 +47,16 @@ ahead is the goal the final image goal takes over. The arm farther than
 from q (at most ``max_replans`` times, then the final image goal). Without a planned
 corridor a stall (the error stops falling) plans one from q, the straight segment to the
 goal included: the after-a-stall corridor.
+
+Grown regions (``planner.grown_regions``, opt-in: ``Regions(..., grown=store)``): the
+boxes DCC certifies in step 3 (the pieces of a checked prediction, of the bisection along
+it, the box from q_e's clearance) are kept in a bounded store of the cell's scene
+certificate, and later steps (of this servo, or of any other sharing the store) look them
+up beside the roadmap's: a grown box that holds the whole predicted polyline certifies it
+without a distance query (the step keeps the free solution, as when DCC certifies the
+polyline), and grown boxes that contain q_e are candidates for the MPC's region. A
+box certified once stays certified while the cell does not change; the store's certificate
+says which cell. Without a store every step is as before, bit for bit.
 """
 
 from __future__ import annotations
@@ -74,6 +84,23 @@ def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
         t_hi = np.where(dq > 0, (hi - q) / dq, np.inf)
         t_lo = np.where(dq < 0, (lo - q) / dq, np.inf)
     return float(np.clip(min(t_hi.min(), t_lo.min(), 1.0), 0.0, 1.0))
+
+
+def _best_grown(q: Array, q_end: Array, lo: Array, hi: Array) -> list[Region]:
+    """The first of the boxes ``[lo[b], hi[b]]`` with the largest (kept fraction of
+    q → q_end, log volume), the score ``_choose_region`` ranks by, computed for all at once
+    (a store may hold hundreds of boxes around a q the arm lingers at); [] if none."""
+    if not len(lo):
+        return []
+    dq = q_end - q
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_hi = np.where(dq > 0, (hi - q) / dq, np.inf)
+        t_lo = np.where(dq < 0, (lo - q) / dq, np.inf)
+    kept = np.clip(np.minimum(np.minimum(t_hi.min(axis=1), t_lo.min(axis=1)), 1.0), 0.0, 1.0)
+    vol = np.sum(np.log(np.maximum(hi - lo, 1e-12)), axis=1)
+    best = np.flatnonzero(kept == kept.max())
+    b = int(best[np.argmax(vol[best])])
+    return [Region(lo[b], hi[b], "grown")]
 
 
 class _FirstInput:
@@ -233,6 +260,8 @@ class MpcServo:
                 self._corridor_box = b
                 return Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b), 0
         candidates = list(self.regions.containing(q))
+        if self.regions.grown is not None:
+            candidates += _best_grown(q, q_end, *self.regions.grown.containing(q))
         queries = 0
         along = self.dcc.check(q, q_end, prefix=True)
         queries += along.queries
@@ -242,6 +271,10 @@ class MpcServo:
         clear = self.dcc.box_at(q)
         if clear is not None:
             candidates.append(Region(clear[0], clear[1], "clearance"))
+        if self.regions.grown is not None:
+            self.regions.grow(along.boxes_lo, along.boxes_hi)
+            if clear is not None:
+                self.regions.grow(clear[0], clear[1])
         if not candidates:
             return None, queries
         score = [(kept_fraction(q, q_end, r.lo, r.hi), float(np.sum(np.log(np.maximum(r.hi - r.lo, 1e-12))))) for r in candidates]
@@ -249,14 +282,23 @@ class MpcServo:
 
     def _predicted_path(self, q_pred: Array) -> tuple[Region | None, int]:
         """DCC on the predicted motion's polyline q_0 → q_1 → … → q_Nc → q_H; the certified
-        DCC box that contains q_0 if every segment is free, else None."""
+        DCC box that contains q_0 if every segment is free, else None. With grown regions,
+        first a grown box that holds every corner (a box is convex: it holds the polyline)
+        certifies it without a distance query; otherwise the DCC boxes found are kept."""
         nc = self.mpc.s.Nc
         corners = q_pred if nc >= len(q_pred) - 1 else np.vstack([q_pred[: nc + 1], q_pred[-1:]])
+        grow = self.regions.grown is not None
+        if grow:
+            held = self.regions.grown_holding(corners)
+            if held is not None:
+                return held, 0
         queries = 0
         first: Region | None = None
         for a, b in zip(corners[:-1], corners[1:]):
             res = self.dcc.check(a, b)
             queries += res.queries
+            if grow:
+                self.regions.grow(res.boxes_lo, res.boxes_hi)
             if not res.free:
                 return None, queries
             if first is None:

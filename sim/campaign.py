@@ -177,7 +177,7 @@ def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropo
                 goal = goal_configuration(believed, robot=world.robot, world=world, prefer=np.array(ep.q0)).q
             except ValueError:
                 goal = None
-        ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap), goal_q=goal)
+        ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap, grown=_W.get("grown", {}).get(controller)), goal_q=goal)
     plant = make_plant(believed, plant_kind, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
     res = run_episode(ctrl, plant, max_steps=max_steps)
     res.pop("history", None)
@@ -314,3 +314,76 @@ def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: 
     fig.tight_layout()
     fig.savefig(out_dir / "campaign.png", dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------- grown regions
+def run_grow_comparison(
+    cell: Cell,
+    episodes: int,
+    seed: int,
+    controllers: list[str],
+    roadmap_path: Path | None,
+    capacity: int | None = None,
+    progress: Any = None,
+    **kw: Any,
+) -> dict[str, Any]:
+    """Does a store of grown regions (``planner.grown_regions``) shorten later episodes?
+
+    Each MPC controller's episodes run twice, serially in this process and in episode
+    order: without a store, then with one store per controller that its episodes share
+    (episode i sees the boxes episodes 0 .. i-1 certified; the episodes themselves are the
+    same, ``draw_episodes``). Serial because a store is one process's memory: Dask workers
+    would each grow their own and the result would depend on which worker ran which
+    episode. ``kw`` goes to ``run_campaign`` (plant, max_steps, max_time_s, noise_px,
+    dropout). Per controller and variant: the campaign summary, the steps and wall time of
+    every episode, their medians, and the store's size at the end."""
+    import time
+
+    from planner.dcc import Dcc
+    from planner.collision import CollisionWorld
+    from planner.grown_regions import DEFAULT_CAPACITY, GrownRegions, scene_certificate
+
+    mpcs = [c for c in controllers if c != "ibvs"]
+    if not mpcs:
+        raise ValueError("grown regions need an MPC controller (mpc, mpc-roadmap); ibvs uses no regions")
+    world = CollisionWorld.from_cell(cell)
+    cert = scene_certificate(Dcc(world))
+
+    def timed(task: Any, jobs: list[tuple[Episode, str]]) -> Any:
+        for job in jobs:
+            t0 = time.perf_counter()
+            row = task(job)
+            row["wall_s"] = time.perf_counter() - t0
+            yield row
+
+    out: dict[str, Any] = {"cell": cell.name, "episodes": episodes, "seed": seed, "capacity": capacity or DEFAULT_CAPACITY,
+                           "scene_certificate": cert[:12], "controllers": {}}
+    variants: dict[str, dict[str, Any]] = {}
+    for variant in ("without", "with"):
+        stores = {c: GrownRegions(cert, world.robot.lower, world.robot.upper, capacity or DEFAULT_CAPACITY) for c in mpcs} if variant == "with" else {}
+        _W["grown"] = stores
+        try:
+            res = run_campaign(cell, episodes, seed, mpcs, None, roadmap_path, executor=timed, progress=progress, **kw)
+        finally:
+            _W.pop("grown", None)
+        variants[variant] = {"result": res, "stores": stores}
+    for c in mpcs:
+        entry: dict[str, Any] = {}
+        for variant, v in variants.items():
+            rows = [r for r in v["result"]["rows"] if r["controller"] == c]
+            entry[variant] = {
+                **v["result"]["summary"]["controllers"][c],
+                "steps": [int(r["steps"]) for r in rows],
+                "wall_s": [round(float(r["wall_s"]), 3) for r in rows],
+                "controller_ms_per_step": [round(float(r["ms_per_step"]["controller"]), 3) for r in rows],
+                "median_steps": float(np.median([r["steps"] for r in rows])),
+                "median_wall_s": float(np.median([r["wall_s"] for r in rows])),
+                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in rows])),
+                "store": v["stores"][c].describe() if c in v["stores"] else None,
+            }
+        a, b = np.array(entry["without"]["steps"]), np.array(entry["with"]["steps"])
+        entry["episodes_shorter"], entry["episodes_longer"], entry["episodes_same"] = int((b < a).sum()), int((b > a).sum()), int((b == a).sum())
+        out["controllers"][c] = entry
+    out["max_steps"] = variants["with"]["result"]["summary"]["max_steps"]
+    out["plant"] = variants["with"]["result"]["summary"]["plant"]
+    return out
