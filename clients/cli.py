@@ -377,13 +377,8 @@ def _grow_campaign(c: Any, episodes: int, seed: int, names: list[str], milestone
         err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
     with _progress("campaign, without and with grown regions") as bar:
         task = bar.add_task(c.name, total=2 * episodes * len(names))
-        done = [0]
-
-        def tick(k: int, total: int) -> None:
-            done[0] += 1
-            bar.update(task, completed=done[0])
-
-        res = run_grow_comparison(c, episodes, seed, names, roadmap_path, capacity, progress=tick, plant=plant, max_steps=max_steps, max_time_s=max_time)
+        res = run_grow_comparison(c, episodes, seed, names, roadmap_path, capacity, progress=lambda k, total: bar.update(task, completed=k),
+                                  plant=plant, max_steps=max_steps, max_time_s=max_time)
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, without / with grown regions (store of {capacity} boxes)")
     for col in ("controller", "success", "median steps", "median steps to converge", "median wall / episode", "controller ms / step", "shorter/longer/same", "store"):
         table.add_column(col)

@@ -52,7 +52,7 @@ Grown regions (``planner.grown_regions``, opt-in: ``Regions(..., grown=store)``)
 boxes DCC certifies in step 3 (the pieces of a checked prediction, of the bisection along
 it, the box from q_e's clearance) are kept in a bounded store of the cell's scene
 certificate, and later steps (of this servo, or of any other sharing the store) look them
-up beside the roadmap's: a grown box that holds the whole predicted polyline certifies it
+up beside the roadmap's: grown boxes whose union covers the predicted polyline certify it
 without a distance query (the step keeps the free solution, as when DCC certifies the
 polyline), and grown boxes that contain q_e are candidates for the MPC's region. A
 box certified once stays certified while the cell does not change; the store's certificate
@@ -283,15 +283,22 @@ class MpcServo:
     def _predicted_path(self, q_pred: Array) -> tuple[Region | None, int]:
         """DCC on the predicted motion's polyline q_0 → q_1 → … → q_Nc → q_H; the certified
         DCC box that contains q_0 if every segment is free, else None. With grown regions,
-        first a grown box that holds every corner (a box is convex: it holds the polyline)
-        certifies it without a distance query; otherwise the DCC boxes found are kept."""
+        first: every segment covered by the union of grown boxes (``GrownRegions.covering``)
+        certifies the polyline without a distance query, the region is the grown box that
+        holds q_0 and reaches farthest along the first segment; otherwise the DCC boxes
+        found are kept."""
         nc = self.mpc.s.Nc
         corners = q_pred if nc >= len(q_pred) - 1 else np.vstack([q_pred[: nc + 1], q_pred[-1:]])
         grow = self.regions.grown is not None
         if grow:
-            held = self.regions.grown_holding(corners)
-            if held is not None:
-                return held, 0
+            first = None
+            for i in range(len(corners) - 1):
+                held = self.regions.grown_covering(corners[i], corners[i + 1])
+                if held is None:
+                    break
+                first = first or held
+            else:
+                return first, 0
         queries = 0
         first: Region | None = None
         for a, b in zip(corners[:-1], corners[1:]):

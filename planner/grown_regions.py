@@ -113,30 +113,31 @@ class GrownRegions:
             raise ValueError("every box must have lo <= hi in every joint")
         if (lo < self.lower).any() or (hi > self.upper).any():
             raise ValueError("every box must lie inside the joint limits")
-        kept = 0
         with self._lock:
-            for a, b in zip(lo, hi):
-                kept += self._add_one(a, b)
-        return kept
-
-    def _add_one(self, lo: Array, hi: Array) -> int:
-        n = self._n
-        L, H = self._lo[:n], self._hi[:n]
-        if n and np.any(np.all(L <= lo, axis=1) & np.all(hi <= H, axis=1)):
-            return 0
-        inner = np.flatnonzero(np.all(lo <= L, axis=1) & np.all(H <= hi, axis=1)) if n else np.zeros(0, dtype=int)
-        for i in inner[::-1]:  # highest first, so the swap from the end never moves another of them
-            self._remove(int(i))
-        if self._n == self.capacity:
-            self._remove(int(np.argmin(self._used[: self._n])))
-            self.evicted += 1
-        i = self._n
-        self._lo[i], self._hi[i] = lo, hi
-        self._tick += 1
-        self._used[i] = self._tick
-        self._n += 1
-        self.added += 1
-        return 1
+            n = self._n
+            L, H = self._lo[:n], self._hi[:n]
+            inside = np.all(L[None] <= lo[:, None], axis=2) & np.all(hi[:, None] <= H[None], axis=2)  # (B, n): new b inside held i
+            keep: list[int] = []
+            for b in np.flatnonzero(~inside.any(axis=1)):
+                if any(np.all(lo[k] <= lo[b]) and np.all(hi[b] <= hi[k]) for k in keep):
+                    continue
+                keep = [k for k in keep if not (np.all(lo[b] <= lo[k]) and np.all(hi[k] <= hi[b]))] + [int(b)]
+            if not keep:
+                return 0
+            holds = np.all(lo[keep][:, None] <= L[None], axis=2) & np.all(H[None] <= hi[keep][:, None], axis=2)
+            for i in np.flatnonzero(holds.any(axis=0))[::-1]:  # highest first: the swap from the end never moves another of them
+                self._remove(int(i))
+            for b in keep:
+                if self._n == self.capacity:
+                    self._remove(int(np.argmin(self._used[: self._n])))
+                    self.evicted += 1
+                k = self._n
+                self._lo[k], self._hi[k] = lo[b], hi[b]
+                self._tick += 1
+                self._used[k] = self._tick
+                self._n += 1
+                self.added += 1
+            return len(keep)
 
     def _remove(self, i: int) -> None:
         last = self._n - 1
@@ -144,26 +145,56 @@ class GrownRegions:
             self._lo[i], self._hi[i], self._used[i] = self._lo[last], self._hi[last], self._used[last]
         self._n = last
 
-    def holding(self, points: Array) -> tuple[Array, Array] | None:
-        """A box that contains every one of ``points`` (P, dof), the most recently used of
-        them (it then counts as used), or None. A box holds them all exactly when it holds
-        their bounding box; none holds a non-finite point."""
-        P = np.atleast_2d(np.asarray(points, dtype=float))
-        if P.ndim != 2 or P.shape[1] != self.dof:
-            raise ValueError(f"points must be (P, {self.dof}), got shape {P.shape}")
-        if not np.isfinite(P).all():
+    def covering(self, a: Array, b: Array) -> tuple[Array, Array] | None:
+        """If the boxes held cover the whole segment a → b (every point of it lies in one of
+        them): the box holding a that reaches farthest along it (it and the others used count
+        as used); else None.
+
+        Box i holds a + t·(b − a) for t in an interval [t0_i, t1_i] (slab by slab); the
+        intervals, each shrunk by 1e-9 plus a bound on the rounding of its ends (so that no
+        point outside the box is claimed), must chain from t = 0 (a box holding a, tested
+        exactly) to t = 1 (one holding b, exactly) without a gap."""
+        a = np.asarray(a, dtype=float)
+        b = np.asarray(b, dtype=float)
+        if a.shape != (self.dof,) or b.shape != (self.dof,):
+            raise ValueError(f"a and b must have {self.dof} joint values, got shapes {a.shape} and {b.shape}")
+        if not (np.isfinite(a).all() and np.isfinite(b).all()):
             return None
-        a, b = P.min(axis=0), P.max(axis=0)
+        d = b - a
         with self._lock:
             n = self._n
-            found = np.flatnonzero(np.all((self._lo[:n] <= a) & (b <= self._hi[:n]), axis=1))
-            if not len(found):
+            lo, hi = self._lo[:n], self._hi[:n]
+            at_a = np.all((lo <= a) & (a <= hi), axis=1)
+            at_b = np.all((lo <= b) & (b <= hi), axis=1)
+            if not (at_a.any() and at_b.any()):
                 return None
-            i = int(found[np.argmax(self._used[found])])
+            moving = d != 0.0
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_lo = (lo[:, moving] - a[moving]) / d[moving]
+                t_hi = (hi[:, moving] - a[moving]) / d[moving]
+            still = np.all((lo[:, ~moving] <= a[~moving]) & (a[~moving] <= hi[:, ~moving]), axis=1)
+            # the rounding of (bound − a)/d is below 1e-15·(|a| + |bound| + 1)/|d|; shrink by more
+            err = 1e-9 + 1e-15 * (np.abs(a[moving]) + np.abs(lo[:, moving]) + np.abs(hi[:, moving]) + 1.0) / np.abs(d[moving])
+            t0 = (np.minimum(t_lo, t_hi) + err).max(axis=1, initial=-np.inf)
+            t1 = (np.maximum(t_lo, t_hi) - err).min(axis=1, initial=np.inf)
+            t0 = np.where(at_a, 0.0, t0)
+            t1 = np.where(at_b, 1.0, t1)
+            use = np.flatnonzero(still & (t0 <= t1) & (t1 >= 0.0) & (t0 <= 1.0))
+            order = use[np.argsort(t0[use], kind="stable")]
+            reach = np.maximum.accumulate(t1[order])  # how far the first i intervals reach (they chain: checked next)
+            done = np.flatnonzero(reach >= 1.0)
+            if not len(done):
+                return None
+            k = int(done[0])
+            before = np.concatenate([[0.0], reach[:k]])
+            if np.any(t0[order[: k + 1]] > before):
+                return None  # a gap before the segment's end
+            first = np.flatnonzero(at_a)
+            k = int(first[np.argmax(t1[first])])
             self._tick += 1
-            self._used[i] = self._tick
+            self._used[use] = self._tick
             self.hits += 1
-            return self._lo[i].copy(), self._hi[i].copy()
+            return self._lo[k].copy(), self._hi[k].copy()
 
     def containing(self, q: Array) -> tuple[Array, Array]:
         """The boxes that contain q (``lo <= q <= hi`` in every joint), as copies ``(lo, hi)``

@@ -81,11 +81,11 @@ class Regions:
         lo, hi = self.grown.containing(q)
         return [Region(a, b, "grown") for a, b in zip(lo, hi)]
 
-    def grown_holding(self, points: Array) -> Region | None:
-        """A grown box that holds every one of ``points`` (P, dof), or None."""
+    def grown_covering(self, a: Array, b: Array) -> Region | None:
+        """If the grown boxes cover the segment a → b: the one holding a that reaches farthest along it; else None."""
         if self.grown is None:
             return None
-        got = self.grown.holding(points)
+        got = self.grown.covering(a, b)
         return None if got is None else Region(got[0], got[1], "grown")
 
     def grow(self, lo: Array, hi: Array) -> int:

@@ -84,6 +84,10 @@ class SessionCreate(StrictModel):
     mpc: MpcOverrides | None = None
     execution: ExecutionOverrides | None = None
     controller: Literal["mpc"] = Field("mpc", description="the controller: only the DCC-certified MPC is served")
+    grow_regions: bool = Field(
+        False, description="keep the boxes DCC certifies online in the service's store for this cell and certificate version, and look up "
+        "those earlier sessions kept (opted in) beside the roadmap's; never written to a roadmap file. Default false: as without a store"
+    )
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -109,6 +113,9 @@ class SessionCreated(BaseModel):
     mpc: dict[str, Any]
     execution: dict[str, Any] | None = Field(None, description="the execution model every certificate of this session covers")
     corridor: dict[str, Any] | None = Field(None, description="with a roadmap and a goal: the corridor planned at creation (milestones, boxes, length_rad, plan_ms, direct)")
+    grown_regions: dict[str, Any] | None = Field(
+        None, description="with grow_regions: the shared store this session uses, at creation (boxes, capacity, added, evicted, hits, certificate)"
+    )
 
     model_config = ConfigDict(
         json_schema_extra={
@@ -165,7 +172,7 @@ class StepRegion(BaseModel):
     lo: list[float]
     hi: list[float]
     source: str = Field(description="the certified box around q the MPC planned in: roadmap, clearance, bisection, certified-path (a DCC box of "
-                        "the certified prediction) or execution")
+                        "the certified prediction), grown (certified online earlier, grow_regions), corridor or execution")
 
 
 class Box(BaseModel):

@@ -20,6 +20,15 @@ detail. A halted session does not count against ``max_sessions``; it stays inspe
 until it is deleted (or forgotten after ``halted_ttl_s``). Halting is sticky: a cell
 controller that lost contact must stop the robot and create a new session.
 
+Grown regions (opt-in per session, ``grow_regions``): the manager keeps one
+``planner.grown_regions.GrownRegions`` store per (cell content hash, scene certificate),
+made when the first session asks for it and shared by every later one of that key (at
+most ``grown_capacity`` boxes each, at most ``grown_stores`` stores, least recently used
+store forgotten first). A store is in memory only: it is never written to a roadmap file
+and does not survive a restart. A changed cell has another key, so its sessions never see
+the boxes of the old one. The store locks itself; sessions of one cell stepping in
+parallel threads add and look up boxes through it.
+
 Validation happens before anything changes, so a rejected request (4xx) leaves the
 session exactly as it was. Most of it happens before the lock is taken; the one check that
 needs the session's history, that ``t`` does not go backwards (an earlier ``t`` than the
@@ -49,6 +58,7 @@ from controller.step import MOVING, StepResult
 from controller.task import ServoTask
 from planner.cell import Cell
 from planner.dcc import Dcc
+from planner.grown_regions import DEFAULT_CAPACITY, GrownRegions, scene_certificate
 from planner.regions import Regions
 from planner.roadmap import RoadmapError
 from service.cells import CellRegistry
@@ -115,6 +125,7 @@ class Session:
     unrecorded: collections.deque[tuple[Any, ...]] = field(default_factory=collections.deque)  # answered steps not yet handed to the recorder
     record_lock: threading.Lock = field(default_factory=threading.Lock)
     recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
+    grown: GrownRegions | None = None  # the shared store of grown regions (grow_regions), None when not opted in
 
     @property
     def dof(self) -> int:
@@ -136,8 +147,13 @@ class SessionManager:
         metrics: Metrics,
         recorder_factory: RecorderFactory | None | str = "default",
         cells: CellRegistry | None = None,
+        grown_capacity: int = DEFAULT_CAPACITY,
+        grown_stores: int = 16,
     ) -> None:
         self.settings = settings
+        self.grown_capacity = int(grown_capacity)
+        self.grown_stores = int(grown_stores)
+        self._grown: collections.OrderedDict[tuple[str, str], GrownRegions] = collections.OrderedDict()
         self.cells = cells if cells is not None else CellRegistry(settings.cells_dir)
         self.roadmaps = roadmaps
         self.metrics = metrics
@@ -226,12 +242,14 @@ class SessionManager:
                 goal_q = np.asarray(res.q, dtype=float) if res.ok else None
             except ValueError as exc:
                 log_event("session.no_goal", level="warning", cell=cell.name, reason=str(exc))
-        regions = Regions(Dcc(task.world), loaded.roadmap if loaded else None)
+        dcc = Dcc(task.world)
+        grown = self._grown_store(cell, dcc) if body.grow_regions else None
+        regions = Regions(dcc, loaded.roadmap if loaded else None, grown=grown)
         servo = MpcServo(task, regions, mpc, goal_q=goal_q)
         if regions.roadmap is not None and goal_q is not None:
             servo.plan(q0)  # the corridor from the first step (planner.corridor)
         sid = new_session_id(st.replica)
-        session = Session(sid, cell, task, servo, mpc, loaded.id if loaded else None, q0, goal_q, time.time(), time.monotonic())
+        session = Session(sid, cell, task, servo, mpc, loaded.id if loaded else None, q0, goal_q, time.time(), time.monotonic(), grown=grown)
         if self.recording_enabled:
             assert self.recordings_dir is not None and self.recorder_factory is not None
             path = self.recordings_dir / recording_name(sid)
@@ -258,9 +276,22 @@ class SessionManager:
         self._update_gauge()
         log_event(
             "session.created", session=sid, cell=cell.name, cell_source=cell_ref, roadmap=session.roadmap_id,
-            goal=goal_q is not None, mpc=session.mpc_dict(), recording=str(session.recording_path) if session.recorder else None,
+            goal=goal_q is not None, mpc=session.mpc_dict(), recording=str(session.recording_path) if session.recorder else None, grow_regions=body.grow_regions,
         )
         return session
+
+    def _grown_store(self, cell: Cell, dcc: Dcc) -> GrownRegions:
+        """The store of grown regions for this cell and certificate, made on first use."""
+        key = (cell.content_hash(), scene_certificate(dcc))
+        with self._lock:
+            store = self._grown.get(key)
+            if store is None:
+                store = self._grown[key] = GrownRegions(key[1], dcc.robot.lower, dcc.robot.upper, self.grown_capacity)
+                while len(self._grown) > self.grown_stores:
+                    self._grown.popitem(last=False)
+            else:
+                self._grown.move_to_end(key)
+        return store
 
     @staticmethod
     def _with_execution(cell: Cell, overrides: dict[str, Any]) -> Cell:
@@ -301,6 +332,7 @@ class SessionManager:
             "mpc": s.mpc_dict(),
             "execution": s.cell.execution.model_dump(mode="json"),
             "corridor": _corridor_summary(s.servo),
+            "grown_regions": None if s.grown is None else s.grown.describe(),
         }
 
     # -------------------------------------------------------------------- step

@@ -325,65 +325,73 @@ def run_grow_comparison(
     roadmap_path: Path | None,
     capacity: int | None = None,
     progress: Any = None,
-    **kw: Any,
+    max_steps: int | None = None,
+    max_time_s: float = MAX_TIME_S,
+    noise_px: float = 0.3,
+    dropout: float = 0.01,
+    plant: str = "realistic",
 ) -> dict[str, Any]:
     """Does a store of grown regions (``planner.grown_regions``) shorten later episodes?
 
-    Each MPC controller's episodes run twice, serially in this process and in episode
-    order: without a store, then with one store per controller that its episodes share
-    (episode i sees the boxes episodes 0 .. i-1 certified; the episodes themselves are the
-    same, ``draw_episodes``). Serial because a store is one process's memory: Dask workers
-    would each grow their own and the result would depend on which worker ran which
-    episode. ``kw`` goes to ``run_campaign`` (plant, max_steps, max_time_s, noise_px,
-    dropout). Per controller and variant: the campaign summary, the steps and wall time of
-    every episode, their medians, and the store's size at the end."""
+    Every MPC controller runs each episode twice, serially in this process, in episode
+    order: without a store, then with its controller's store, which all its episodes share
+    (episode i sees the boxes episodes 0 .. i-1 certified, and its own). The two runs of an
+    episode follow each other, so the machine's load is alike for both. Serial because a
+    store is one process's memory: Dask workers would each grow their own and the result
+    would depend on which worker ran which episode. Per controller and variant: the
+    campaign summary (``summarize``), the steps, wall time and controller time per step of
+    every episode, their medians, and the store at the end."""
     import time
 
-    from planner.dcc import Dcc
     from planner.collision import CollisionWorld
+    from planner.dcc import Dcc
     from planner.grown_regions import DEFAULT_CAPACITY, GrownRegions, scene_certificate
+    from planner.roadmap import Roadmap
 
     mpcs = [c for c in controllers if c != "ibvs"]
-    if not mpcs:
-        raise ValueError("grown regions need an MPC controller (mpc, mpc-roadmap); ibvs uses no regions")
+    unknown = [c for c in mpcs if c not in CONTROLLERS]
+    if unknown or not mpcs:
+        raise ValueError(f"grown regions need MPC controllers (mpc, mpc-roadmap), got {controllers}")
+    if max_steps is None:
+        max_steps = int(math.ceil(max_time_s / cell.mpc.dt - 1e-9))
     world = CollisionWorld.from_cell(cell)
     cert = scene_certificate(Dcc(world))
-
-    def timed(task: Any, jobs: list[tuple[Episode, str]]) -> Any:
-        for job in jobs:
-            t0 = time.perf_counter()
-            row = task(job)
-            row["wall_s"] = time.perf_counter() - t0
-            yield row
-
-    out: dict[str, Any] = {"cell": cell.name, "episodes": episodes, "seed": seed, "capacity": capacity or DEFAULT_CAPACITY,
-                           "scene_certificate": cert[:12], "controllers": {}}
-    variants: dict[str, dict[str, Any]] = {}
-    for variant in ("without", "with"):
-        stores = {c: GrownRegions(cert, world.robot.lower, world.robot.upper, capacity or DEFAULT_CAPACITY) for c in mpcs} if variant == "with" else {}
-        _W["grown"] = stores
-        try:
-            res = run_campaign(cell, episodes, seed, mpcs, None, roadmap_path, executor=timed, progress=progress, **kw)
-        finally:
-            _W.pop("grown", None)
-        variants[variant] = {"result": res, "stores": stores}
+    capacity = capacity or DEFAULT_CAPACITY
+    stores = {c: GrownRegions(cert, world.robot.lower, world.robot.upper, capacity) for c in mpcs}
+    roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+    task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout, plant)
+    rows: dict[str, list[dict[str, Any]]] = {"without": [], "with": []}
+    total = 2 * episodes * len(mpcs)
+    try:
+        for ep in draw_episodes(cell, episodes, seed, world):
+            for c in mpcs:
+                for variant in ("without", "with"):
+                    _W["grown"] = {c: stores[c]} if variant == "with" else {}
+                    t0 = time.perf_counter()
+                    row = task((ep, c))
+                    row["wall_s"] = time.perf_counter() - t0
+                    rows[variant].append(row)
+                    if progress is not None:
+                        progress(len(rows["without"]) + len(rows["with"]), total)
+    finally:
+        _W.pop("grown", None)
+    out: dict[str, Any] = {"cell": cell.name, "episodes": episodes, "seed": seed, "capacity": capacity, "max_steps": max_steps,
+                           "scene_certificate": cert[:12], "plant": rows["with"][0]["plant"] if rows["with"] else {"kind": plant}, "controllers": {}}
     for c in mpcs:
         entry: dict[str, Any] = {}
-        for variant, v in variants.items():
-            rows = [r for r in v["result"]["rows"] if r["controller"] == c]
+        for variant, got in rows.items():
+            mine = [r for r in got if r["controller"] == c]
             entry[variant] = {
-                **v["result"]["summary"]["controllers"][c],
-                "steps": [int(r["steps"]) for r in rows],
-                "wall_s": [round(float(r["wall_s"]), 3) for r in rows],
-                "controller_ms_per_step": [round(float(r["ms_per_step"]["controller"]), 3) for r in rows],
-                "median_steps": float(np.median([r["steps"] for r in rows])),
-                "median_wall_s": float(np.median([r["wall_s"] for r in rows])),
-                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in rows])),
-                "store": v["stores"][c].describe() if c in v["stores"] else None,
+                **summarize(mine, [c])["controllers"][c],
+                "steps": [int(r["steps"]) for r in mine],
+                "wall_s": [round(float(r["wall_s"]), 3) for r in mine],
+                "controller_ms_per_step": [round(float(r["ms_per_step"]["controller"]), 3) for r in mine],
+                "median_steps": float(np.median([r["steps"] for r in mine])),
+                "median_wall_s": float(np.median([r["wall_s"] for r in mine])),
+                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in mine])),
+                "store": stores[c].describe() if variant == "with" else None,
             }
         a, b = np.array(entry["without"]["steps"]), np.array(entry["with"]["steps"])
         entry["episodes_shorter"], entry["episodes_longer"], entry["episodes_same"] = int((b < a).sum()), int((b > a).sum()), int((b == a).sum())
         out["controllers"][c] = entry
-    out["max_steps"] = variants["with"]["result"]["summary"]["max_steps"]
-    out["plant"] = variants["with"]["result"]["summary"]["plant"]
     return out
