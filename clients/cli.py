@@ -378,7 +378,8 @@ def _grow_campaign(c: Any, episodes: int, seed: int, names: list[str], milestone
     with _progress("campaign, without and with grown regions") as bar:
         task = bar.add_task(c.name, total=2 * episodes * len(names))
         res = run_grow_comparison(c, episodes, seed, names, roadmap_path, capacity, progress=lambda k, total: bar.update(task, completed=k),
-                                  plant=plant, max_steps=max_steps, max_time_s=max_time)
+                                  plant=plant, max_steps=max_steps, max_time_s=max_time,
+                                  rows_out=None if json_out is None else json_out.with_suffix(".rows.jsonl"))
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, without / with grown regions (store of {capacity} boxes)")
     for col in ("controller", "success", "median steps", "median steps to converge", "median wall / episode", "controller ms / step", "shorter/longer/same", "store"):
         table.add_column(col)

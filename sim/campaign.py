@@ -330,6 +330,7 @@ def run_grow_comparison(
     noise_px: float = 0.3,
     dropout: float = 0.01,
     plant: str = "realistic",
+    rows_out: Path | None = None,
 ) -> dict[str, Any]:
     """Does a store of grown regions (``planner.grown_regions``) shorten later episodes?
 
@@ -340,8 +341,11 @@ def run_grow_comparison(
     store is one process's memory: Dask workers would each grow their own and the result
     would depend on which worker ran which episode. Per controller and variant: the
     campaign summary (``summarize``), the steps, wall time and controller time per step of
-    every episode, their medians, and the store at the end."""
+    every episode, their medians, and the store at the end. ``rows_out``: a JSON-lines file
+    that receives every run's row (with ``variant``) as it finishes."""
     import time
+
+    from sim.episode import json_safe
 
     from planner.collision import CollisionWorld
     from planner.dcc import Dcc
@@ -362,6 +366,7 @@ def run_grow_comparison(
     task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout, plant)
     rows: dict[str, list[dict[str, Any]]] = {"without": [], "with": []}
     total = 2 * episodes * len(mpcs)
+    partial = open(rows_out, "w") if rows_out is not None else None
     try:
         for ep in draw_episodes(cell, episodes, seed, world):
             for c in mpcs:
@@ -371,10 +376,15 @@ def run_grow_comparison(
                     row = task((ep, c))
                     row["wall_s"] = time.perf_counter() - t0
                     rows[variant].append(row)
+                    if partial is not None:
+                        partial.write(json.dumps(json_safe({**row, "variant": variant})) + "\n")
+                        partial.flush()
                     if progress is not None:
                         progress(len(rows["without"]) + len(rows["with"]), total)
     finally:
         _W.pop("grown", None)
+        if partial is not None:
+            partial.close()
     out: dict[str, Any] = {"cell": cell.name, "episodes": episodes, "seed": seed, "capacity": capacity, "max_steps": max_steps,
                            "scene_certificate": cert[:12], "plant": rows["with"][0]["plant"] if rows["with"] else {"kind": plant}, "controllers": {}}
     for c in mpcs:
