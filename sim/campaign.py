@@ -374,10 +374,10 @@ def run_grow_comparison(
                     _W["grown"] = {c: stores[c]} if variant == "with" else {}
                     t0 = time.perf_counter()
                     row = task((ep, c))
-                    row["wall_s"] = time.perf_counter() - t0
+                    row.update(wall_s=time.perf_counter() - t0, variant=variant)
                     rows[variant].append(row)
                     if partial is not None:
-                        partial.write(json.dumps(json_safe({**row, "variant": variant})) + "\n")
+                        partial.write(json.dumps(json_safe(row)) + "\n")
                         partial.flush()
                     if progress is not None:
                         progress(len(rows["without"]) + len(rows["with"]), total)
@@ -385,21 +385,33 @@ def run_grow_comparison(
         _W.pop("grown", None)
         if partial is not None:
             partial.close()
-    out: dict[str, Any] = {"cell": cell.name, "episodes": episodes, "seed": seed, "capacity": capacity, "max_steps": max_steps,
-                           "scene_certificate": cert[:12], "plant": rows["with"][0]["plant"] if rows["with"] else {"kind": plant}, "controllers": {}}
-    for c in mpcs:
-        entry: dict[str, Any] = {}
-        for variant, got in rows.items():
-            mine = [r for r in got if r["controller"] == c]
+    out = grow_summary(rows["without"] + rows["with"], {c: stores[c].describe() for c in mpcs})
+    out.update(cell=cell.name, episodes=episodes, seed=seed, capacity=capacity, max_steps=max_steps, scene_certificate=cert[:12],
+               plant=rows["with"][0]["plant"] if rows["with"] else {"kind": plant})
+    return out
+
+
+def grow_summary(rows: list[dict[str, Any]], stores: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``run_grow_comparison``'s comparison from its rows (each with ``variant`` "without" or
+    "with", ``wall_s``), e.g. the completed prefix in its ``rows_out`` file: per controller
+    and variant the summary, per-episode steps, wall and controller time and their medians,
+    over the episodes both variants completed."""
+    out: dict[str, Any] = {"controllers": {}}
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        both = {v: {r["episode"]: r for r in rows if r["controller"] == c and r["variant"] == v} for v in ("without", "with")}
+        eps = sorted(set(both["without"]) & set(both["with"]))
+        entry: dict[str, Any] = {"episodes_compared": len(eps)}
+        for variant, got in both.items():
+            mine = [got[e] for e in eps]
             entry[variant] = {
                 **summarize(mine, [c])["controllers"][c],
                 "steps": [int(r["steps"]) for r in mine],
                 "wall_s": [round(float(r["wall_s"]), 3) for r in mine],
                 "controller_ms_per_step": [round(float(r["ms_per_step"]["controller"]), 3) for r in mine],
-                "median_steps": float(np.median([r["steps"] for r in mine])),
-                "median_wall_s": float(np.median([r["wall_s"] for r in mine])),
-                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in mine])),
-                "store": stores[c].describe() if variant == "with" else None,
+                "median_steps": float(np.median([r["steps"] for r in mine])) if mine else None,
+                "median_wall_s": float(np.median([r["wall_s"] for r in mine])) if mine else None,
+                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in mine])) if mine else None,
+                "store": (stores or {}).get(c) if variant == "with" else None,
             }
         a, b = np.array(entry["without"]["steps"]), np.array(entry["with"]["steps"])
         entry["episodes_shorter"], entry["episodes_longer"], entry["episodes_same"] = int((b < a).sum()), int((b > a).sum()), int((b == a).sum())

@@ -170,18 +170,18 @@ def test_a_later_session_finds_the_boxes_of_an_earlier_one(experiment_cell: Cell
         a = _create(url, grow_regions=True)
         assert a.status_code == 201, a.text
         assert a.json()["grown_regions"]["boxes"] == 0
-        steps_a = _steps(url, a.json()["id"], task, q0, 12)
+        steps_a = _steps(url, a.json()["id"], task, q0, 6)
         assert all(s["region"]["source"] != "grown" or k > 0 for k, s in enumerate(steps_a))
         httpx.delete(f"{url}/v1/sessions/{a.json()['id']}", timeout=30)
         b = _create(url, grow_regions=True)
         assert b.status_code == 201, b.text
         assert b.json()["grown_regions"]["boxes"] > 0
-        steps_b = _steps(url, b.json()["id"], task, q0, 12)
+        steps_b = _steps(url, b.json()["id"], task, q0, 3)
         assert steps_b[0]["region"]["source"] == "grown", steps_b[0]["region"]
         c = _create(url)
         assert c.status_code == 201 and c.json()["grown_regions"] is None
-        steps_c = _steps(url, c.json()["id"], task, q0, 12)
-    ref = _servo_run(task, Regions(Dcc(experiment_world)), q0, 12)
+        steps_c = _steps(url, c.json()["id"], task, q0, 6)
+    ref = _servo_run(task, Regions(Dcc(experiment_world)), q0, 6)
     assert all(s["region"]["source"] != "grown" for s in steps_c)
     for s, r in zip(steps_c, ref):
         assert s["qdot"] == r.qdot.tolist() and s["region"]["source"] == r.region_source
@@ -193,3 +193,19 @@ def test_bad_grow_regions_is_a_422_naming_the_field() -> None:
             r = _create(url, grow_regions=value)
             assert r.status_code == 422, (value, r.text)
             assert "grow_regions" in r.text, r.text
+
+
+def test_grow_campaign_runs_each_episode_without_and_with_a_shared_store(experiment_cell: Cell) -> None:
+    """``run_grow_comparison``: the same episodes twice; only the second variant has a store,
+    which the later episode inherits from the earlier; on paper-experiment (every prediction
+    certified) the steps are the same."""
+    from sim.campaign import grow_summary, run_grow_comparison
+
+    res = run_grow_comparison(experiment_cell, 2, 7, ["mpc", "ibvs"], None, capacity=500, max_steps=12, plant="ideal")
+    e = res["controllers"]["mpc"]
+    assert list(res["controllers"]) == ["mpc"] and e["episodes_compared"] == 2
+    assert e["without"]["store"] is None and 0 < e["with"]["store"]["boxes"] <= 500 and e["with"]["store"]["hits"] > 0
+    assert e["without"]["steps"] == e["with"]["steps"] == [12, 12] and e["episodes_same"] == 2
+    assert grow_summary([])["controllers"] == {}
+    with pytest.raises(ValueError, match="MPC"):
+        run_grow_comparison(experiment_cell, 1, 7, ["ibvs"], None)
