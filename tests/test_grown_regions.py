@@ -188,7 +188,11 @@ def test_a_later_session_finds_the_boxes_of_an_earlier_one(experiment_cell: Cell
 
 
 def test_bad_grow_regions_is_a_422_naming_the_field() -> None:
+    """Only JSON true/false: strings, numbers, null, lists and objects are 422 naming the field."""
     with running() as url:
+        on, off = _create(url, grow_regions=True), _create(url, grow_regions=False)
+        assert on.status_code == off.status_code == 201, (on.text, off.text)
+        assert on.json()["grown_regions"]["capacity"] > 0 and off.json()["grown_regions"] is None
         for value in ("yes", 1, None, [True], {"on": True}):
             r = _create(url, grow_regions=value)
             assert r.status_code == 422, (value, r.text)
