@@ -27,7 +27,9 @@ most ``grown_capacity`` boxes each, at most ``grown_stores`` stores, least recen
 store forgotten first). A store is in memory only: it is never written to a roadmap file
 and does not survive a restart. A changed cell has another key, so its sessions never see
 the boxes of the old one. The store locks itself; sessions of one cell stepping in
-parallel threads add and look up boxes through it.
+parallel threads add and look up boxes through it. With ``--workers N`` every worker's
+manager has its own stores (``service.shards``): a session sees what earlier sessions on
+its worker kept.
 
 Validation happens before anything changes, so a rejected request (4xx) leaves the
 session exactly as it was. Most of it happens before the lock is taken; the one check that
