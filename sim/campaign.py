@@ -177,7 +177,7 @@ def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropo
                 goal = goal_configuration(believed, robot=world.robot, world=world, prefer=np.array(ep.q0)).q
             except ValueError:
                 goal = None
-        ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap), goal_q=goal)
+        ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap, grown=_W.get("grown", {}).get(controller)), goal_q=goal)
     plant = make_plant(believed, plant_kind, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
     res = run_episode(ctrl, plant, max_steps=max_steps)
     res.pop("history", None)
@@ -314,3 +314,106 @@ def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: 
     fig.tight_layout()
     fig.savefig(out_dir / "campaign.png", dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------- grown regions
+def run_grow_comparison(
+    cell: Cell,
+    episodes: int,
+    seed: int,
+    controllers: list[str],
+    roadmap_path: Path | None,
+    capacity: int | None = None,
+    progress: Any = None,
+    max_steps: int | None = None,
+    max_time_s: float = MAX_TIME_S,
+    noise_px: float = 0.3,
+    dropout: float = 0.01,
+    plant: str = "realistic",
+    rows_out: Path | None = None,
+) -> dict[str, Any]:
+    """Does a store of grown regions (``planner.grown_regions``) shorten later episodes?
+
+    Every MPC controller runs each episode twice, serially in this process, in episode
+    order: without a store, then with its controller's store, which all its episodes share
+    (episode i sees the boxes episodes 0 .. i-1 certified, and its own). The two runs of an
+    episode follow each other, so the machine's load is alike for both. Serial because a
+    store is one process's memory: Dask workers would each grow their own and the result
+    would depend on which worker ran which episode. Per controller and variant: the
+    campaign summary (``summarize``), the steps, wall time and controller time per step of
+    every episode, their medians, and the store at the end. ``rows_out``: a JSON-lines file
+    that receives every run's row (with ``variant``) as it finishes."""
+    import time
+
+    from sim.episode import json_safe
+
+    from planner.collision import CollisionWorld
+    from planner.dcc import Dcc
+    from planner.grown_regions import DEFAULT_CAPACITY, GrownRegions, scene_certificate
+    from planner.roadmap import Roadmap
+
+    mpcs = [c for c in controllers if c != "ibvs"]
+    unknown = [c for c in mpcs if c not in CONTROLLERS]
+    if unknown or not mpcs:
+        raise ValueError(f"grown regions need MPC controllers (mpc, mpc-roadmap), got {controllers}")
+    if max_steps is None:
+        max_steps = int(math.ceil(max_time_s / cell.mpc.dt - 1e-9))
+    world = CollisionWorld.from_cell(cell)
+    cert = scene_certificate(Dcc(world))
+    capacity = capacity or DEFAULT_CAPACITY
+    stores = {c: GrownRegions(cert, world.robot.lower, world.robot.upper, capacity) for c in mpcs}
+    roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+    task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout, plant)
+    rows: dict[str, list[dict[str, Any]]] = {"without": [], "with": []}
+    total = 2 * episodes * len(mpcs)
+    partial = open(rows_out, "w") if rows_out is not None else None
+    try:
+        for ep in draw_episodes(cell, episodes, seed, world):
+            for c in mpcs:
+                for variant in ("without", "with"):
+                    _W["grown"] = {c: stores[c]} if variant == "with" else {}
+                    t0 = time.perf_counter()
+                    row = task((ep, c))
+                    row.update(wall_s=time.perf_counter() - t0, variant=variant)
+                    rows[variant].append(row)
+                    if partial is not None:
+                        partial.write(json.dumps(json_safe(row)) + "\n")
+                        partial.flush()
+                    if progress is not None:
+                        progress(len(rows["without"]) + len(rows["with"]), total)
+    finally:
+        _W.pop("grown", None)
+        if partial is not None:
+            partial.close()
+    out = grow_summary(rows["without"] + rows["with"], {c: stores[c].describe() for c in mpcs})
+    out.update(cell=cell.name, episodes=episodes, seed=seed, capacity=capacity, max_steps=max_steps, scene_certificate=cert[:12],
+               plant=rows["with"][0]["plant"] if rows["with"] else {"kind": plant})
+    return out
+
+
+def grow_summary(rows: list[dict[str, Any]], stores: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``run_grow_comparison``'s comparison from its rows (each with ``variant`` "without" or
+    "with", ``wall_s``), e.g. the completed prefix in its ``rows_out`` file: per controller
+    and variant the summary, per-episode steps, wall and controller time and their medians,
+    over the episodes both variants completed."""
+    out: dict[str, Any] = {"controllers": {}}
+    for c in dict.fromkeys(r["controller"] for r in rows):
+        both = {v: {r["episode"]: r for r in rows if r["controller"] == c and r["variant"] == v} for v in ("without", "with")}
+        eps = sorted(set(both["without"]) & set(both["with"]))
+        entry: dict[str, Any] = {"episodes_compared": len(eps)}
+        for variant, got in both.items():
+            mine = [got[e] for e in eps]
+            entry[variant] = {
+                **summarize(mine, [c])["controllers"][c],
+                "steps": [int(r["steps"]) for r in mine],
+                "wall_s": [round(float(r["wall_s"]), 3) for r in mine],
+                "controller_ms_per_step": [round(float(r["ms_per_step"]["controller"]), 3) for r in mine],
+                "median_steps": float(np.median([r["steps"] for r in mine])) if mine else None,
+                "median_wall_s": float(np.median([r["wall_s"] for r in mine])) if mine else None,
+                "median_controller_ms_per_step": float(np.median([r["ms_per_step"]["controller"] for r in mine])) if mine else None,
+                "store": (stores or {}).get(c) if variant == "with" else None,
+            }
+        a, b = np.array(entry["without"]["steps"]), np.array(entry["with"]["steps"])
+        entry["episodes_shorter"], entry["episodes_longer"], entry["episodes_same"] = int((b < a).sum()), int((b > a).sum()), int((b == a).sum())
+        out["controllers"][c] = entry
+    return out
