@@ -33,7 +33,13 @@ class Iterate:
     uv: Array  # (H, n, 2) corrected predicted features (model + disturbance)
     duv: Array  # (H, 2n, nu): ∂uv_i/∂u, rows u1, v1, u2, …
     depth: Array  # (H, n)
-    tracked: Array  # (n,) bool
+    tracked: Array  # (n,) bool: in the cost
+    seen: Array | None = None  # (n,) bool: in the field of view (tracked, or untracked with a known model error); None: ``tracked``
+
+    @property
+    def in_view(self) -> Array:
+        """The features the field of view constrains."""
+        return self.tracked if self.seen is None else self.seen
 
 
 class Constraint(Protocol):
@@ -108,11 +114,16 @@ class VelocityLimits:
 
 
 class FieldOfView:
-    """Every tracked feature inside the image bounds, less a margin, at every predicted step
-    (eq. 6-7), linearised: bound − uv_i <= ∂uv_i/∂u · δ.
+    """Every feature the iterate marks ``in_view`` (tracked ones, and untracked ones whose
+    last model error is known: their prediction is the model plus that error) inside the
+    image bounds, less a margin, at every predicted step (eq. 6-7), linearised:
+    bound − uv_i <= ∂uv_i/∂u · δ.
 
-    A feature already outside the margin must not get worse: its bound is relaxed to its
-    current value, so the problem stays feasible and the feature is pushed back in.
+    A feature already outside the margin must not get worse: its bound is relaxed to
+    ``current`` (per feature and coordinate; NaN: no relaxation), so the problem stays
+    feasible. The caller decides what "current" is; ``MpcServo`` passes a ceiling that
+    never moves outward while the feature stays in the margin band, so model errors cannot
+    walk a feature out step by step.
     """
 
     name = "fov"
@@ -140,16 +151,17 @@ class FieldOfView:
         return A, (lo - uv).ravel(), (hi - uv).ravel()
 
     def _limits(self, it: Iterate) -> tuple[Array | None, Array, Array]:
-        """(row mask, lower, upper pixel bounds (H, kept rows)) for the iterate's tracked set
+        """(row mask, lower, upper pixel bounds (H, kept rows)) for the iterate's in-view set
         and horizon; they depend on nothing else, so they are kept for the next iterate."""
         cached = getattr(self, "_cached", None)
-        if cached is not None and cached[0] is it.tracked and cached[1] == it.uv.shape:
+        mask = it.in_view
+        if cached is not None and cached[0] is mask and cached[1] == it.uv.shape:
             return cached[3]
-        key = (it.uv.shape, it.tracked.tobytes())
+        key = (it.uv.shape, mask.tobytes())
         if cached is not None and cached[2] == key:
-            self._cached = (it.tracked, it.uv.shape, key, cached[3])
+            self._cached = (mask, it.uv.shape, key, cached[3])
             return cached[3]
-        keep = np.repeat(it.tracked, 2)
+        keep = np.repeat(mask, 2)
         if not keep.any():
             out: tuple[Array | None, Array, Array] = (None, np.zeros(0), np.zeros(0))
         else:
@@ -162,11 +174,11 @@ class FieldOfView:
                 hi = np.maximum(hi, cur[None])
             H = it.uv.shape[0]
             out = (keep, lo.reshape(H, -1)[:, keep], hi.reshape(H, -1)[:, keep])
-        self._cached = (it.tracked, it.uv.shape, key, out)
+        self._cached = (mask, it.uv.shape, key, out)
         return out
 
     def violation(self, it: Iterate) -> float:
-        """Largest excursion [px] of a tracked predicted feature outside the (relaxed) bounds."""
+        """Largest excursion [px] of a constrained predicted feature outside the (relaxed) bounds."""
         return self.excess(self.rows(it))
 
     @staticmethod

@@ -11,7 +11,10 @@ with q̇_{i−1} = u_{min(i−1, Nc−1)} the velocity that moves the prediction
 step i: each predicted step's velocity is weighted once (the paper writes the velocity
 term with the same index as the error it drives; for Nc = 1 every reading gives H·W).
 
-over the tracked features only (lost ones drop out of cost and constraints). Constraints
+over the tracked features only (lost ones drop out of the cost). The field of view also
+constrains an untracked feature whose model error the caller still knows (``held``: the
+last measured one): its prediction is P(q_i) + that error, so a feature that is
+momentarily not measured (dropout) cannot be driven out of the image. Constraints
 are pieces (``controller.constraints``): joint limits, velocity limits, field of view,
 and the certified region.
 
@@ -79,7 +82,7 @@ class MpcResult:
     active: list[str] = field(default_factory=list)
     fov_excess_px: float = 0.0
     solve_ms: float = 0.0
-    disturbance: Array | None = None  # d = measured − P(q_0), (n, 2), 0 for untracked features
+    disturbance: Array | None = None  # d = measured − P(q_0), (n, 2); untracked: the held error, else 0
 
 
 class Mpc:
@@ -108,11 +111,11 @@ class Mpc:
         self.velocity = VelocityLimits(task.robot.velocity_limit, s.Nc)
 
     # ------------------------------------------------------------------ model
-    def iterate(self, u: Array, q0: Array, d: Array, tracked: Array) -> Iterate:
+    def iterate(self, u: Array, q0: Array, d: Array, tracked: Array, seen: Array | None = None) -> Iterate:
         q = q0 + self.B @ u
         ev = self.task.model.evaluate_batch(q)
         duv = ev.jacobian @ self.B
-        return Iterate(u, q0, q, self.B, ev.uv + d, duv, ev.depths, tracked)
+        return Iterate(u, q0, q, self.B, ev.uv + d, duv, ev.depths, tracked, seen)
 
     def cost(self, it: Iterate, desired: Array) -> float:
         e = it.uv - desired if it.tracked.all() else (it.uv - desired)[:, it.tracked]
@@ -133,8 +136,15 @@ class Mpc:
         desired: Array | None = None,
         warm: Array | None = None,
         extra: list[Constraint] | None = None,
+        held: Array | None = None,
+        fov_current: Array | None = None,
     ) -> MpcResult:
-        """Optimise the inputs from q0 given the measured features (NaN rows: not tracked)."""
+        """Optimise the inputs from q0 given the measured features (NaN rows: not tracked).
+
+        ``held`` (n, 2): for untracked features, their last known model error (NaN rows:
+        unknown); those with one are kept in the field of view like tracked ones.
+        ``fov_current`` (n, 2): where the field of view relaxes to for a feature already
+        inside the margin (``FieldOfView``); default: the measurement (tracked features)."""
         t0 = time.perf_counter()
         task = self.task
         q0 = np.asarray(q0, dtype=float)
@@ -143,24 +153,31 @@ class Mpc:
         tracked = np.all(np.isfinite(measured), axis=1)
         ev0 = task.model.evaluate_batch(q0[None])
         d = np.where(tracked[:, None], measured - ev0.uv[0], 0.0)
+        seen = None
+        if held is not None:
+            known = ~tracked & np.all(np.isfinite(held), axis=1)
+            if known.any():
+                d = np.where(known[:, None], held, d)
+                seen = tracked | known
         first = (ev0.uv[0] + d, ev0.depths[0])  # the corrected prediction at i = 0: the measurement
-        pieces: list[Constraint] = [self.joint, self.velocity, FieldOfView(task.camera.bounds, self.s.fov_margin_px, np.where(tracked[:, None], measured, np.nan))]
+        current = np.where(tracked[:, None], measured, np.nan) if fov_current is None else np.asarray(fov_current, dtype=float)
+        pieces: list[Constraint] = [self.joint, self.velocity, FieldOfView(task.camera.bounds, self.s.fov_margin_px, current)]
         if region is not None:
             pieces.append(RegionLimits(region[0], region[1], self.s.Nc))
         pieces += extra or []
         u = np.zeros(self.nu) if warm is None else np.array(warm, dtype=float)
         if not tracked.any():
-            it = self.iterate(np.zeros(self.nu), q0, d, tracked)
+            it = self.iterate(np.zeros(self.nu), q0, d, tracked, seen)
             return self._result(it, desired, first, d, "no_features", 0, t0)
         lin = self._linear_iterate(q0, tracked)
         found = [p.bounds(lin) for p in pieces]  # the simple bounds depend on q0 only: fixed over the solve
         lb, ub = self._bounds(pieces, lin, found)
         if (lb > ub + 1e-12).any():
-            it = self.iterate(np.zeros(self.nu), q0, d, tracked)
+            it = self.iterate(np.zeros(self.nu), q0, d, tracked, seen)
             return self._result(it, desired, first, d, "infeasible", 0, t0, active=[p.name for p in pieces])
         u = np.clip(u, lb, ub)
         solve = self._solve_slsqp if self.s.solver == "slsqp" else self._solve_sqp
-        it, status, n_iter = solve(u, q0, d, tracked, desired, pieces, lb, ub)
+        it, status, n_iter = solve(u, q0, d, tracked, desired, pieces, lb, ub, seen)
         return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces, found=found)
 
     def _linear_iterate(self, q0: Array, tracked: Array) -> Iterate:
@@ -207,10 +224,10 @@ class Mpc:
         excess = float(np.maximum(lo, 0.0).sum() + np.maximum(-hi, 0.0).sum()) if len(lo) else 0.0
         return self.cost(it, desired) + self.s.merit_weight * excess
 
-    def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
+    def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub, seen=None) -> tuple[Iterate, str, int]:  # noqa: ANN001
         keep = np.repeat(tracked, 2)
         every = bool(keep.all())  # then the row selections below are the whole arrays
-        it = self.iterate(u, q0, d, tracked)
+        it = self.iterate(u, q0, d, tracked, seen)
         merit = self._merit(it, desired, pieces)
         status, n_iter, sense = "max_iter", 0, None
         for n_iter in range(1, self.s.max_iter + 1):
@@ -232,7 +249,7 @@ class Mpc:
                 break
             alpha = 1.0
             while True:
-                trial = self.iterate(np.clip(u + alpha * delta, lb, ub), q0, d, tracked)
+                trial = self.iterate(np.clip(u + alpha * delta, lb, ub), q0, d, tracked, seen)
                 m = self._merit(trial, desired, pieces)
                 if m <= merit + 1e-12 or alpha < 1e-3:
                     break
@@ -245,14 +262,14 @@ class Mpc:
                 break
         return it, status, n_iter
 
-    def _solve_slsqp(self, u, q0, d, tracked, desired, pieces, lb, ub) -> tuple[Iterate, str, int]:  # noqa: ANN001
+    def _solve_slsqp(self, u, q0, d, tracked, desired, pieces, lb, ub, seen=None) -> tuple[Iterate, str, int]:  # noqa: ANN001
         cache: dict[bytes, Iterate] = {}
 
         def at(x: Array) -> Iterate:
             k = x.tobytes()
             if k not in cache:
                 cache.clear()
-                cache[k] = self.iterate(np.array(x), q0, d, tracked)
+                cache[k] = self.iterate(np.array(x), q0, d, tracked, seen)
             return cache[k]
 
         def cons(x: Array) -> Array:
@@ -276,7 +293,7 @@ class Mpc:
             method="SLSQP",
             options={"maxiter": 50, "ftol": 1e-10},
         )
-        it = self.iterate(np.clip(res.x, lb, ub), q0, d, tracked)
+        it = self.iterate(np.clip(res.x, lb, ub), q0, d, tracked, seen)
         status = "ok" if res.success else ("infeasible" if res.status in (4, 5, 6) else "max_iter")
         return it, status, int(res.nit)
 

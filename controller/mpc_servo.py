@@ -27,7 +27,21 @@ q read at t − L_q, image captured at t − L_f, the command effective at t_e =
    arm occupies from now until ``valid_until`` = t_e + dt and while it brakes after it, and
    lies inside the joint limits. If it fails, the command is shortened (λ·q̇, λ = ½, ¼, 0,
    each shaped to the budget) or the step stops with ``not_certified``. The image is
-   checked at q_ref.
+   checked along the executed motion q_e → q_ref → q_ref + brake travel (``_in_view``):
+   every feature, tracked or not, stays inside the MPC's field-of-view bounds (image less
+   ``fov_margin_px``) or no farther out than it is now, within ``VIEW_TOLERANCE_PX``;
+   otherwise shorter commands, else stop ``infeasible``.
+
+Field of view (``_image_state``): each feature's image is estimated as the model's
+prediction plus its model error e_j = measured − model, the last measured one when the
+feature is not tracked now (dropout: 1 % of the frames in the campaigns), so untracked
+features are constrained like tracked ones by the MPC (``Mpc.solve(held=...)``), the
+corridor step and the check above. A feature inside the margin band is held to a ceiling
+that never moves outward while it stays there: "no worse than now" at every step let the
+model's one-step error (its image Jacobian is not the camera's: the target and camera are
+known only roughly) walk features out of the image a pixel or two per step. Under the
+assumption that the model errs by less than about half the margin over one step, a feature
+in view stays in the real image; the campaigns check it against the real camera at 1 kHz.
 
 The cell controller must stop the arm (brake) if no new command has taken effect by
 ``valid_until``; the brake from the commanded velocity is inside the certified boxes.
@@ -39,8 +53,8 @@ every feature in view (``_admissible``) to the goal, unless DCC certifies the st
 segment q → goal (then it servos as without a roadmap). Following it (``_follow``): a
 joint-space step towards the corridor point ``lookahead`` [rad] ahead of q's projection
 on the corridor's path, inside the furthest corridor box that holds q, certified and
-image-checked like every step; if that step cannot be certified or would take a feature
-out of the image, the MPC solves on the image of that point (the features there plus the
+image-checked like every step (stricter: no feature beyond the margin or its ceiling); if
+that step cannot be certified or would take a feature into the margin, the MPC solves on the image of that point (the features there plus the
 present model error) with the corridor box that holds q as its region. Once the point
 ahead is the goal the final image goal takes over. The arm farther than
 ``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
@@ -66,6 +80,7 @@ from planner.corridor import Corridor, plan_corridor
 from planner.regions import Region, Regions
 from planner.transforms import Array
 
+VIEW_TOLERANCE_PX = 1.0  # what the MPC's executed command may exceed its field-of-view bounds by (the SQP's linearisation)
 
 def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
     """Largest t in [0, 1] with q + t·(q_end − q) inside [lo, hi] (q inside)."""
@@ -147,6 +162,8 @@ class MpcServo:
         self._progress_log: deque[float] = deque(maxlen=self.stall_steps)
         self._replans = 0
         self._corridor_box: int | None = None
+        self._model_error: Array | None = None  # (n, 2) last measured features − model, per feature
+        self._ceiling: Array | None = None  # (n, 2) field-of-view ceiling of features inside the margin band
         self.corridor_events: list[str] = []
         self.planned: list[Corridor] = []
         self.nominal.reset()
@@ -163,6 +180,64 @@ class MpcServo:
         uv = self.task.camera.project(P)
         inside = self.task.camera.in_image(uv, self.mpc.s.fov_margin_px + 10.0) & (P[..., 2] > 0.05)
         return np.all(inside, axis=1)
+
+    def _image_state(self, q_e: Array, feats: Array, tracked: Array) -> tuple[Array, Array, Array]:
+        """The image as far as it is known at q_e: (model error e (n, 2), image estimate
+        ŝ(q_e) (n, 2), field-of-view relaxation r (n, 2)), and the state behind them updated.
+
+        e_j = s_j − s_model,j(q_e) for a tracked feature; an untracked one keeps its last
+        measured e_j (a feature never measured takes the mean of the known ones): the
+        image estimate is ŝ_j(q) = s_model,j(q) + e_j, for every feature.
+
+        r is where the field of view relaxes to (``FieldOfView``) for a coordinate of ŝ_j(q_e)
+        inside the margin band (closer than ``fov_margin_px`` to the image bounds): the
+        *ceiling*, the least outward value of ŝ_j(q_e) since it entered the band (it never
+        moves outward while the coordinate stays in the band), elsewhere ŝ_j(q_e). Relaxing
+        to the present value instead lets the model's one-step error (the model's image
+        Jacobian is not the camera's) walk a feature out step by step: each step is "no
+        worse than now" in the model and a few pixels worse in the camera."""
+        model = self.task.model.evaluate_batch(q_e[None]).uv[0]
+        if self._model_error is None or self._model_error.shape != model.shape:
+            self._model_error = np.full_like(model, np.nan)
+            self._ceiling = np.full_like(model, np.nan)
+        self._model_error[tracked] = feats[tracked] - model[tracked]
+        err = self._model_error.copy()
+        known = np.all(np.isfinite(err), axis=1)
+        if known.any() and not known.all():
+            err[~known] = err[known].mean(axis=0)
+        est = np.where(tracked[:, None], feats, model + err)
+        lo, hi = self._fov_bounds()
+        prev = self._ceiling
+        with np.errstate(invalid="ignore"):
+            above, below = est > hi, est < lo
+            ceil = np.where(above, np.minimum(est, np.where(prev > hi, prev, np.inf)), np.nan)
+            ceil = np.where(below, np.maximum(est, np.where(prev < lo, prev, -np.inf)), ceil)
+        self._ceiling = ceil
+        return err, est, np.where(np.isfinite(ceil), ceil, est)
+
+    def _fov_bounds(self) -> tuple[Array, Array]:
+        """(lower, upper) pixel bounds (2,) of the image less ``fov_margin_px``."""
+        umin, umax, vmin, vmax = self.task.camera.bounds
+        m = self.mpc.s.fov_margin_px
+        return np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m])
+
+    def _in_view(self, q_e: Array, cmd: Array, err: Array, allow: Array, tol: float) -> bool:
+        """Every feature's image estimate ŝ_j = s_model,j + e_j (``_image_state``) inside the
+        image less the margin, or no farther out than ``allow``_j, with ``tol`` [px] to spare,
+        and in front of the camera, at 4 points of each segment of the motion q_e → q_ref →
+        q_ref + brake travel (the executed motion this command can cause). ``allow``: the
+        ceilings r (a corridor step) or the present estimate ŝ(q_e) (the MPC's command, whose
+        own bounds are the ceilings; a command that stands still always passes)."""
+        q_ref = q_e + self.dt * cmd
+        q_b = q_ref + self.execution.brake_travel(cmd)
+        t = np.linspace(0.25, 1.0, 4)[:, None]
+        ev = self.task.model.evaluate_batch(np.vstack([q_e + t * (q_ref - q_e), q_ref + t * (q_b - q_ref)]))
+        known = np.all(np.isfinite(err), axis=1)
+        uv = ev.uv[:, known] + err[known]
+        lo, hi = self._fov_bounds()
+        r = allow[known]
+        ok = (uv >= np.minimum(lo, r) - tol) & (uv <= np.maximum(hi, r) + tol)
+        return bool(np.all(ok) and np.all(ev.depths[:, known] > 0.0))
 
     def plan(self, q: Array, why: str = "start") -> Corridor | None:
         """Plan the corridor from q to ``goal_q`` through the roadmap (``plan_corridor``) and
@@ -271,12 +346,15 @@ class MpcServo:
         return StepResult.stop(q, reason, detail, error, **kw)  # type: ignore[arg-type]
 
     def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
-                 lambdas: tuple[float, ...], limits: bool) -> tuple[Array, BoxCover, float, int] | None:
+                 lambdas: tuple[float, ...], limits: bool,
+                 view: tuple[Array, Array, float] | None = None) -> tuple[Array, BoxCover, float, int] | None:
         """The largest shortening λ·q̇ (shaped to the budget) whose execution cover is certified
-        (and inside the joint limits when ``limits``): (q̇, cover, λ, queries)."""
+        (and inside the joint limits when ``limits``, and keeping every feature in view when
+        ``view`` = (model error, relaxation, tolerance), see ``_in_view``): (q̇, cover, λ, queries)."""
         ex = self.execution
         robot = self.task.robot
         queries = 0
+        self._view_blocked = False
         for lam in lambdas:
             cmd, _ = ex.shape(lam * qdot, qp)
             q_ref = q_e + self.dt * cmd
@@ -286,6 +364,9 @@ class MpcServo:
             if not cover.ok:
                 continue
             if limits and (np.any(cover.boxes_lo < robot.lower) or np.any(cover.boxes_hi > robot.upper)):
+                continue
+            if view is not None and not self._in_view(q_e, cmd, *view):
+                self._view_blocked = True
                 continue
             return cmd, cover, lam, queries
         return None
@@ -379,15 +460,17 @@ class MpcServo:
         return self._stop(q, t_e, reason, f"no certified retreat ({kind})", error)
 
     # ----------------------------------------------------------------- corridor
-    def _follow(self, q: Array, pre: list[Array], q_e: Array, qp: Array, t_e: float, feats: Array, tracked: Array,
+    def _follow(self, q: Array, pre: list[Array], q_e: Array, qp: Array, t_e: float, err: Array, relax: Array,
                 error: float, timings: dict[str, float], t0: float, goal_kind: str) -> StepResult | None:
         """One step along the corridor in joint space: towards q_c, the corridor point
         ``lookahead`` ahead of q's progress, at the largest speed the execution budget allows
         (no faster than reaching q_c in one period), kept inside the corridor box that
         contains q_e and keeps most of the step; certified like every step (``_execute``)
-        and the image checked at q_ref. None (the caller solves the MPC on the corridor's
-        image subgoal instead) when no corridor box contains q_e, the motion is not
-        certified or a tracked feature would leave the image.
+        and every feature's image estimate, tracked or not, kept inside the MPC's
+        field-of-view bounds (margin included, ceilings of features in the band: ``_in_view``
+        with no tolerance) along the executed motion. None (the caller solves the MPC on the
+        corridor's image subgoal instead) when no corridor box contains q_e, or no motion
+        that is certified keeps every feature in view.
 
         Why not the image MPC on the subgoal alone: far from the target the image of the
         few target points barely tells a camera translation from a rotation, and the
@@ -419,19 +502,11 @@ class MpcServo:
         if not np.any(v):
             return None
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True)
+        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
         if got is None:
             return None
         cmd, cover, lam, n = got
-        q_ref = q_e + self.dt * cmd
-        ev = self.task.model.evaluate_batch(np.vstack([q_ref, q_e]))
-        uv1 = ev.uv[0] + np.where(tracked[:, None], feats - ev.uv[1], 0.0)
-        umin, umax, vmin, vmax = self.task.camera.bounds
-        m = self.mpc.s.fov_margin_px
-        ok = (uv1[:, 0] >= umin + m) & (uv1[:, 0] <= umax - m) & (uv1[:, 1] >= vmin + m) & (uv1[:, 1] <= vmax - m) & (ev.depths[0] > 0)
-        if not np.all(ok[tracked]):
-            return None
         self._warm = None
         region = Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
@@ -472,9 +547,10 @@ class MpcServo:
             if np.any(q_f != q_e):
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
+        err, est, relax = self._image_state(q_e, feats, tracked)
         desired, goal_kind = self._subgoal(q_e, error, feats)
         if goal_kind.startswith("corridor"):
-            followed = self._follow(q, pre, q_e, qp, t_e, feats, tracked, error, timings, t0, goal_kind)
+            followed = self._follow(q, pre, q_e, qp, t_e, err, relax, error, timings, t0, goal_kind)
             if followed is not None:
                 return followed
         # the prediction stays limit_inset inside the limits; a joint already in that band may not go farther out
@@ -482,7 +558,7 @@ class MpcServo:
         self.mpc.joint = JointLimits(lo_q, hi_q, self.mpc.s.Nc)
         # and the first input is one the arm can still brake from before those bounds (a short horizon cannot see it)
         budget = [_FirstInput(*ex.stoppable(q_e, lo_q, hi_q, *ex.budget(qp), self.mpc.H), self.mpc.s.Nc)]
-        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget)
+        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget, held=err, fov_current=relax)
         timings["solve_free_ms"] = free.solve_ms
         if free.status == "infeasible":
             return self._stop(q, t_e, "infeasible", "no input satisfies joint, velocity and field-of-view limits", error, cost=free.cost)
@@ -495,27 +571,23 @@ class MpcServo:
             queries += n
             if region is None:
                 return self._stop(q, t_e, "no_region", "q has no certified box (no clearance)", error)
-            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget)
+            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget, held=err, fov_current=relax)
             timings["solve_region_ms"] = res.solve_ms
             if res.status == "infeasible":
                 return self._stop(q, t_e, "infeasible", f"no input keeps the prediction inside the {region.source} box", error, cost=res.cost)
         timings["dcc_ms"] = (time.perf_counter() - tc) * 1e3 - timings.get("solve_region_ms", 0.0)
 
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True)
+        got = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True, view=(err, est, VIEW_TOLERANCE_PX))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
+        if got is None and self._view_blocked:
+            return self._stop(q, t_e, "infeasible", "every certified command would take a feature out of the image (margin included)", error)
         if got is None:
             if float(np.min(eta_q)) < float(np.max(self.dcc.motion(2.0 * ex.inflation(qp, res.qdot)))) + self.recovery_tolerance:
                 return self._recover(q, pre, q_e, qp, t_e, error, eta_q, False, timings, t0)  # too near the margin to certify any motion
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
         cmd, cover, lam, n = got
         queries += n
-        q_ref = q_e + self.dt * cmd
-        at_ref = task.model.evaluate_batch(q_ref[None])
-        uv1, z1 = at_ref.uv[0] + res.disturbance, at_ref.depths[0]
-        inside = task.camera.in_image(uv1, 0.0, Z=z1)  # the bounds themselves, not the MPC's margin
-        if not np.all(inside[tracked]):
-            return self._stop(q, t_e, "infeasible", "the command would take a tracked feature out of the image", error)
         self._warm = res.u
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         reason = "shortened_to_certified" if lam < 1.0 else ""

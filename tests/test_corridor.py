@@ -13,7 +13,7 @@ import pytest
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import Cell, load_cell
-from planner.corridor import plan_corridor
+from planner.corridor import Corridor, plan_corridor
 from planner.dcc import Dcc
 from planner.ik import goal_configuration
 from planner.regions import Regions
@@ -149,3 +149,67 @@ def test_view_set_agrees_with_the_image_model() -> None:
     got = view.contains(Q)
     assert 0.05 < truth.mean() < 0.95
     np.testing.assert_array_equal(got, truth)
+
+
+def _edge_state(cell_name: str) -> tuple[ServoTask, MpcServo, np.ndarray, int, np.ndarray, float]:
+    """A servo following a one-box corridor that swings joint 1 from the start, and a model
+    error that puts feature j, the one this swing moves fastest towards the image's right
+    edge, 1 px inside the field-of-view margin: (task, servo, q, j, model error, u bound)."""
+    task = _task(load_cell(cell_name))
+    q = task.cell.q0
+    dq = np.zeros(6)
+    du = task.model.features(q + 1e-3 * np.eye(6)[0])[:, 0] - task.model.features(q)[:, 0]
+    dq[0] = 0.3 * np.sign(du[np.argmax(np.abs(du))])
+    j = int(np.argmax(du * np.sign(dq[0])))
+    lo, hi = Dcc(task.world).box_at(q)
+    servo = MpcServo(task, Regions(Dcc(task.world), None))
+    servo._corridor = Corridor(lo[None], hi[None], np.zeros(1, dtype=np.int64), np.array([q, q + dq]))
+    servo._subgoal = lambda q, error, feats: (task.desired, "corridor:0")  # type: ignore[method-assign]
+    umax = task.camera.bounds[1] - servo.mpc.s.fov_margin_px
+    err = np.zeros_like(task.model.features(q))
+    err[j, 0] = umax - 1.0 - task.model.features(q)[j, 0]
+    return task, servo, q, j, err, umax
+
+
+def test_a_corridor_step_keeps_an_untracked_feature_in_view() -> None:
+    """A feature measured next to the margin at one step and dropped out (not measured) at
+    the next: the corridor step may not drive it out. Its last model error still holds, so
+    its image estimate (model + that error) must stay inside the margin along the executed
+    step. The old ``_follow`` constrained tracked features only and took it 2-3 px past the
+    margin; so did the MPC's field of view."""
+    task, servo, q, j, err, umax = _edge_state("a465-bin")
+    first = servo.step(q, task.model.features(q) + err, 0.0)
+    assert first.status == "moving"
+    q1 = first.q_ref
+    s1 = task.model.features(q1) + err
+    s1[j] = np.nan  # dropout
+    r = servo.step(q1, s1, servo.dt)
+    assert r.status == "moving", r.extra
+    brake = servo.execution.brake_travel(r.qdot)
+    for x in (r.q_ref, r.q_ref + brake):
+        u = task.model.features(x)[j, 0] + err[j, 0]
+        assert u <= umax + 1e-9, f"feature {j} at u = {u:.2f} px, beyond the margin bound {umax:.1f} (answer {r.extra.get('goal')})"
+
+
+def test_a_feature_in_the_margin_band_cannot_creep_out() -> None:
+    """The model's one-step error walks a feature outward while the model says it holds: a
+    feature in the margin band, measured 1 px farther out at every step than the model
+    predicts. Relaxing the field of view to the present value let it walk out of the image
+    (the campaign's a465-bin episode 14); with the ceiling it stays within
+    ``VIEW_TOLERANCE_PX`` + the one-step error of where it entered the band."""
+    from controller.mpc_servo import VIEW_TOLERANCE_PX
+
+    task, servo, q, j, err, umax = _edge_state("a465-bin")
+    err[j, 0] += 3.0  # 2 px into the band
+    entered = task.model.features(q)[j, 0] + err[j, 0]
+    umax_img = task.camera.bounds[1]
+    worst = -np.inf
+    for k in range(25):
+        s = task.model.features(q) + err
+        worst = max(worst, s[j, 0])
+        assert s[j, 0] <= umax_img, f"step {k}: feature {j} at u = {s[j, 0]:.2f} px left the image"
+        r = servo.step(q, s, k * servo.dt)
+        if r.status == "moving":
+            q = r.q_ref
+        err[j, 0] += 1.0  # what the camera sees drifts 1 px outward per step beyond the model
+    assert worst <= entered + VIEW_TOLERANCE_PX + 1.0 + 1e-9, (worst, entered)
