@@ -157,7 +157,7 @@ class MpcServo:
         self._warm: Array | None = None
         self._errors: deque[float] = deque(maxlen=self.stall_steps)
         self._corridor: Corridor | None = None
-        self._plan_pending = self.regions.roadmap is not None and self.goal_q is not None
+        self._plan_pending = self.regions.roadmap is not None
         self._progress = 0.0
         self._progress_log: deque[float] = deque(maxlen=self.stall_steps)
         self._replans = 0
@@ -239,18 +239,44 @@ class MpcServo:
         ok = (uv >= np.minimum(lo, r) - tol) & (uv <= np.maximum(hi, r) + tol)
         return bool(np.all(ok) and np.all(ev.depths[:, known] > 0.0))
 
+    def _image_goals(self, k: int = 3) -> Array:
+        """(≤ k, dof) the roadmap's admissible milestones whose model image is nearest the
+        desired image (mean pixel distance), nearest first; computed once per roadmap."""
+        rm = self.regions.roadmap
+        cached = getattr(self, "_image_goal_cache", None)
+        if cached is not None and cached[0] is rm:
+            return cached[1]
+        M = rm.milestones
+        uv = self.task.camera.project(self.task.model.points_in_camera_batch(M))
+        err = np.where(self._admissible(M), np.mean(np.linalg.norm(uv - self.task.desired, axis=2), axis=1), np.inf)
+        order = np.argsort(err, kind="stable")[:k]
+        self._image_goal_cache = (rm, M[order[np.isfinite(err[order])]])
+        return self._image_goal_cache[1]
+
     def plan(self, q: Array, why: str = "start") -> Corridor | None:
-        """Plan the corridor from q to ``goal_q`` through the roadmap (``plan_corridor``) and
-        follow it. A direct (certified straight) corridor is followed only when planned
-        after a stall (``why`` other than "start"): at the start the final image goal leads
-        there as without a roadmap."""
+        """Plan the corridor from q through the roadmap (``plan_corridor``) and follow it: to
+        ``goal_q``, or, when there is none (no IK solution: the desired camera pose for the
+        *estimated* target is in collision or past a joint limit) or no corridor reaches it
+        (an IK branch far from the roadmap's), to the first of the ``_image_goals`` one
+        reaches (the final image goal takes over at its last box, as at ``goal_q``'s). A
+        direct (certified straight) corridor is followed only when planned after a stall
+        (``why`` other than "start"): at the start the final image goal leads there as
+        without a roadmap."""
         self._plan_pending = False
-        if self.goal_q is None:
-            return None
-        c = plan_corridor(q, self.goal_q, self.dcc, self.regions.roadmap, admissible=self._admissible)
+        rm = self.regions.roadmap
+        goals = [] if self.goal_q is None else [self.goal_q]
+        if rm is not None and len(rm.milestones):
+            goals += list(self._image_goals())
+        c = None
+        for i, g in enumerate(goals):
+            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible)
+            if c is not None:
+                break
         if c is not None:
             self.planned.append(c)
-        self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms"))
+        fallback = c is not None and (self.goal_q is None or i > 0)
+        self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms")
+                                    + (" (to the milestone nearest the desired image)" if fallback else ""))
         # a straight corridor is followed only after the image descent stalled (at the start the MPC leads there as without a roadmap)
         self._corridor = c if c is not None and (c.milestones or why != "start") else None
         self._progress = 0.0
@@ -291,7 +317,7 @@ class MpcServo:
                 self._errors.clear()
         self._errors.append(error)
         stalled = len(self._errors) == self._errors.maxlen and self._errors[0] - self._errors[-1] < 0.02 * max(self._errors[0], 1.0)
-        if stalled and self.goal_q is not None and self.regions.roadmap is not None and self._replans < self.max_replans:
+        if stalled and self.regions.roadmap is not None and self._replans < self.max_replans:
             self._replans += 1
             if self.plan(q, "stalled") is not None:
                 return self._subgoal(q, error, features)

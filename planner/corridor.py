@@ -3,7 +3,9 @@ through the roadmap, and the joint path (waypoints) they cover.
 
 Planning (``plan_corridor``):
 
-1. direct: if DCC certifies the segment q0 → goal, the corridor is that segment's boxes;
+1. direct: if DCC certifies the segment q0 → goal and ``admissible`` holds along it
+   (sampled every ``direct_step`` rad; the end points are where the arm is and where it
+   must go), the corridor is that segment's boxes;
 2. connect: q0 and the goal to their nearest *admissible* milestones (``admissible(Q)``, e.g.
    "every feature in view"; default: all) by DCC-certified segments, at most
    ``connections`` each, nearest first;
@@ -152,6 +154,7 @@ def plan_corridor(
     connections: int = 4,
     edge_samples: int = 3,
     max_repairs: int = 20,
+    direct_step: float = 0.05,
 ) -> Corridor | None:
     """The corridor from q0 to goal (module docstring), or None when DCC certifies no
     connection of q0 or the goal, or no admissible milestone path joins them.
@@ -167,7 +170,13 @@ def plan_corridor(
         if v.shape != (dof,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be {dof} finite joint values, got {v.tolist()}")
     direct = dcc.check(q0, goal)
-    if direct.free:
+    straight = direct.free
+    if straight and admissible is not None:
+        n = int(np.ceil(np.linalg.norm(goal - q0) / direct_step))
+        if n > 1:
+            t = np.arange(1, n)[:, None] / n
+            straight = bool(np.all(admissible(q0 + t * (goal - q0))))
+    if straight:
         W = np.array([q0, goal])
         return Corridor(direct.boxes_lo, direct.boxes_hi, np.zeros(len(direct.boxes_lo), dtype=np.int64), W, [],
                         float(np.linalg.norm(goal - q0)), (time.perf_counter() - t0) * 1e3)
