@@ -166,6 +166,7 @@ class MpcServo:
         self._ceiling: Array | None = None  # (n, 2) field-of-view ceiling of features inside the margin band
         self.corridor_events: list[str] = []
         self.planned: list[Corridor] = []
+        self._reported = (0, 0)  # (corridors, events) already handed out in answers
         self.nominal.reset()
 
     # ----------------------------------------------------------------- helpers
@@ -541,6 +542,20 @@ class MpcServo:
 
     # -------------------------------------------------------------------- step
     def step(self, q: Array, features: Array, t: float = 0.0) -> StepResult:
+        """One servo step (module docstring). For the session's record, the answer's
+        ``extra`` also carries ``corridor_new`` (the waypoints (W, dof) of the corridor being
+        followed when it was planned since the last answer, at creation or in this step) and
+        ``corridor_events`` (the planning events since the last answer)."""
+        r = self._step(q, features, t)
+        n_planned, n_events = self._reported
+        if len(self.planned) > n_planned and self._corridor is not None and self._corridor is self.planned[-1]:
+            r.extra["corridor_new"] = self._corridor.waypoints
+        if len(self.corridor_events) > n_events:
+            r.extra["corridor_events"] = list(self.corridor_events[n_events:])
+        self._reported = (len(self.planned), len(self.corridor_events))
+        return r
+
+    def _step(self, q: Array, features: Array, t: float) -> StepResult:
         t0 = time.perf_counter()
         task = self.task
         robot = task.robot
@@ -618,4 +633,6 @@ class MpcServo:
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         reason = "shortened_to_certified" if lam < 1.0 else ""
         extra = {"goal": goal_kind, "active": res.active, "dcc_queries": queries, "mpc_status": res.status}
+        if region.source == "corridor" and self._corridor is not None:
+            extra.update(corridor_box=region.box, corridor_progress_rad=self._progress, corridor_length_rad=self._corridor.length)
         return self._answer("moving", reason, q_e, cmd, cover, t_e, error, lam, region, res, timings, extra)

@@ -165,6 +165,9 @@ class SessionRecorder:
         rec.log("series/joints/box_hi", rr.SeriesLines(names=[f"box hi {n}" for n in joints], widths=0.5), static=True)
         rec.log("series/joints/limits", rr.SeriesPoints(names=[f"lower {n}" for n in joints] + [f"upper {n}" for n in joints], marker_sizes=1.0), static=True)
         rec.log("series/velocity/limits", rr.SeriesPoints(names=[f"-max {n}" for n in joints] + [f"+max {n}" for n in joints], marker_sizes=1.0), static=True)
+        rec.log("series/corridor/box", rr.SeriesPoints(names=["corridor box in use"], marker_sizes=2.0), static=True)
+        rec.log("series/corridor/progress_rad", rr.SeriesLines(names=["progress along the corridor [rad]"]), static=True)
+        rec.log("series/corridor/length_rad", rr.SeriesLines(names=["corridor length [rad]"], widths=0.5), static=True)
         cam = task.camera
         rec.log("world/camera/image", rr.Pinhole(image_from_camera=cam.matrix, width=cam.width, height=cam.height, image_plane_distance=0.05), static=True)
         rec.log("log", rr.TextLog(f"session {self.session_id}: cell {cell.name}, {task.robot.dof} joints, {task.n_points} points", level="INFO"), static=False)
@@ -280,6 +283,30 @@ class SessionRecorder:
         }
         for name, values in series.items():
             send(f"series/servo/{name}", every, rr.Scalars.columns(scalars=values))
+
+        # the corridor (roadmap sessions): the box in use and the progress at each step following
+        # it; a newly planned one's waypoints as tool positions in 3-D and joint values in the log
+        on = ["corridor_box" in (r.extra or {}) for r in results]
+        if any(on):
+            mine = [r.extra for r in results if "corridor_box" in (r.extra or {})]
+            for key, name in (("corridor_box", "box"), ("corridor_progress_rad", "progress_rad"), ("corridor_length_rad", "length_rad")):
+                send(f"series/corridor/{name}", at(on), rr.Scalars.columns(scalars=[float(e[key]) for e in mine]))
+        planned = [r.extra is not None and "corridor_new" in r.extra for r in results]
+        for k in np.flatnonzero(planned):
+            W = np.asarray(results[k].extra["corridor_new"], dtype=float)
+            tool = robot.fk(W)[:, :3, 3]
+            rec.set_time("step", sequence=int(idx[k]))
+            rec.set_time("t", duration=float(ts[k]))
+            rec.log("world/corridor/path", rr.LineStrips3D([tool], colors=[[230, 150, 30]], radii=0.003))
+            rec.log("world/corridor/waypoints", rr.Points3D(tool, colors=[[230, 150, 30]], radii=0.008, labels=[f"w{j}" for j in range(len(W))]))
+            rows = "; ".join(f"w{j} " + " ".join(f"{x:.4f}" for x in w) for j, w in enumerate(W))
+            rec.log("log", rr.TextLog(f"step {int(idx[k])}: corridor of {len(W)} waypoints (joint space, rad): {rows}", level="INFO"))
+        event_rows = [(i, e) for i, r in zip(idx, results) for e in (r.extra or {}).get("corridor_events", [])]
+        if event_rows:
+            ev = [int(i) for i, _ in event_rows]
+            evt = [ts[int(np.flatnonzero(idx == i)[0])] for i in ev]
+            send("log", [rr.TimeColumn("step", sequence=ev), rr.TimeColumn("t", duration=np.round(np.array(evt) * 1e9).astype("timedelta64[ns]"))],
+                 rr.TextLog.columns(text=[f"step {i}: corridor {e}" for i, e in event_rows], level=["INFO"] * len(event_rows)))
 
         changed, texts, levels = [], [], []
         for i, r in zip(idx, results):

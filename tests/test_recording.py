@@ -287,3 +287,62 @@ def test_the_writer_batches_and_a_failed_row_still_finishes_the_file(task: Servo
     assert worker.failed is not None and "AttributeError" in worker.failed
     verify(path)
     assert recorded_steps(path) == list(range(6))
+
+
+def test_a_roadmap_session_records_its_corridor(tmp_path: Path) -> None:
+    """A corridor planned at creation (as the service does) is in the recording: its
+    waypoints as tool positions (``world/corridor/waypoints``, equal to the forward
+    kinematics of the joint waypoints), the joint waypoints in the log, and the box in use
+    at every step that names one (``series/corridor/box``), read back with rerun."""
+    import warnings
+
+    import pyarrow as pa
+    from rerun.chunk import RrdReader
+
+    from controller.step import MOVING
+    from planner.dcc import Dcc
+    from planner.ik import goal_configuration
+    from planner.regions import Regions
+    from planner.roadmap import Roadmap
+    from sim.plant import controller_cell, make_plant
+
+    cell = controller_cell(load_cell("a465-post"), "ideal")
+    task = ServoTask.from_cell(cell)
+    rm = Roadmap.load(Path(__file__).parent / "data" / "roadmaps" / "a465-post-corridor.npz", cell)
+    servo = MpcServo(task, Regions(Dcc(task.world), rm), goal_q=goal_configuration(cell, robot=task.robot, world=task.world).q)
+    corridor = servo.plan(cell.q0)
+    assert corridor is not None and corridor.milestones
+    path = tmp_path / "corridor.rrd"
+    rec = SessionRecorder(path, task, "corridor")
+    plant = make_plant(cell, "ideal", world=task.world)
+    boxes = []
+    for k in range(12):
+        q, f, t = plant.measure()
+        r = servo.step(q, f, t)
+        rec.log_step(k, t, q, f, r)
+        if "corridor_box" in r.extra:
+            boxes.append((k, r.extra["corridor_box"]))
+        plant.apply(r.qdot, plant.dt, q_ref=r.q_ref if r.status in MOVING else None)
+    rec.close()
+    verify(path)
+    assert boxes, "the first steps follow the corridor"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chunks = RrdReader(path).stream().to_chunks()
+    got: dict[str, list] = defaultdict(list)
+    for chunk in chunks:
+        if chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        for field in batch.schema:
+            if not pa.types.is_timestamp(field.type):
+                got[f"{chunk.entity_path}:{field.name}"] += batch.column(field.name).to_pylist()
+    key = next(k for k in got if k.startswith("/world/corridor/waypoints:") and k.endswith("positions"))
+    tool = np.array(got[key][0])
+    np.testing.assert_allclose(tool, task.robot.fk(corridor.waypoints)[:, :3, 3], atol=1e-6)
+    key = next(k for k in got if k.startswith("/series/corridor/box:") and "scalars" in k.lower())
+    steps = got["/series/corridor/box:step"]
+    recorded = sorted(zip(steps, [float(np.ravel(v)[0]) for v in got[key]]))
+    assert recorded == [(k, float(b)) for k, b in boxes]
+    texts = [str(x) for k, v in got.items() if k.startswith("/log:") and "text" in k.lower() for x in v]
+    assert any(f"corridor of {len(corridor.waypoints)} waypoints" in x for x in texts), texts[:5]
