@@ -12,11 +12,15 @@ Entities:
 - ``image/*``: the camera image plane with its bounds, the desired features, the tracked
   features, the lost ones (at their last known place), the MPC's predicted paths;
 - ``world/*``: obstacles, the robot's collision shapes posed, the camera frustum, the
-  target (estimate), the predicted tool path;
+  target (estimate), the predicted tool path; a roadmap session's corridor
+  (``world/corridor/path``, ``world/corridor/waypoints``: its waypoints as tool positions,
+  logged at the step that first follows it: joint-space boxes have no picture in 3-D);
 - ``series/*``: joints (``series/joints/q``, one line per joint) and velocities against
   their limits, the current box as per-joint intervals (``box_lo``, ``box_hi``), pixel
-  error, MPC cost, solve time, clearance, iterations;
-- ``log``: status changes and stop reasons.
+  error, MPC cost, solve time, clearance, iterations; the corridor box in use, the progress
+  along the corridor and its length (``series/corridor/*``, at the steps following one);
+- ``log``: status changes and stop reasons; the corridor's planning events and each new
+  corridor's joint-space waypoints.
 
 A blueprint lays these out so the replay opens ready to read.
 """
@@ -184,8 +188,9 @@ class SessionRecorder:
 
         Every step gets the same rows on timelines ``step`` and ``t`` as with one ``rr.log``
         per entity and step: features, lost features (at their last known place),
-        predictions, robot, camera, joints, velocities, box, servo series, status changes;
-        joint and velocity limits every 25th step. The stream's time is left at the last step
+        predictions, robot, camera, joints, velocities, box, servo series, status changes,
+        the corridor (box in use, progress, new corridors, planning events); joint and
+        velocity limits every 25th step. The stream's time is left at the last step
         (``log_event`` after a batch is stamped with it)."""
         if self.closed or not steps:
             return
