@@ -12,11 +12,15 @@ Entities:
 - ``image/*``: the camera image plane with its bounds, the desired features, the tracked
   features, the lost ones (at their last known place), the MPC's predicted paths;
 - ``world/*``: obstacles, the robot's collision shapes posed, the camera frustum, the
-  target (estimate), the predicted tool path;
+  target (estimate), the predicted tool path; a roadmap session's corridor
+  (``world/corridor/path``, ``world/corridor/waypoints``: its waypoints as tool positions,
+  logged at the step that first follows it: joint-space boxes have no picture in 3-D);
 - ``series/*``: joints (``series/joints/q``, one line per joint) and velocities against
   their limits, the current box as per-joint intervals (``box_lo``, ``box_hi``), pixel
-  error, MPC cost, solve time, clearance, iterations;
-- ``log``: status changes and stop reasons.
+  error, MPC cost, solve time, clearance, iterations; the corridor box in use, the progress
+  along the corridor and its length (``series/corridor/*``, at the steps following one);
+- ``log``: status changes and stop reasons; the corridor's planning events and each new
+  corridor's joint-space waypoints.
 
 A blueprint lays these out so the replay opens ready to read.
 """
@@ -165,6 +169,9 @@ class SessionRecorder:
         rec.log("series/joints/box_hi", rr.SeriesLines(names=[f"box hi {n}" for n in joints], widths=0.5), static=True)
         rec.log("series/joints/limits", rr.SeriesPoints(names=[f"lower {n}" for n in joints] + [f"upper {n}" for n in joints], marker_sizes=1.0), static=True)
         rec.log("series/velocity/limits", rr.SeriesPoints(names=[f"-max {n}" for n in joints] + [f"+max {n}" for n in joints], marker_sizes=1.0), static=True)
+        rec.log("series/corridor/box", rr.SeriesPoints(names=["corridor box in use"], marker_sizes=2.0), static=True)
+        rec.log("series/corridor/progress_rad", rr.SeriesLines(names=["progress along the corridor [rad]"]), static=True)
+        rec.log("series/corridor/length_rad", rr.SeriesLines(names=["corridor length [rad]"], widths=0.5), static=True)
         cam = task.camera
         rec.log("world/camera/image", rr.Pinhole(image_from_camera=cam.matrix, width=cam.width, height=cam.height, image_plane_distance=0.05), static=True)
         rec.log("log", rr.TextLog(f"session {self.session_id}: cell {cell.name}, {task.robot.dof} joints, {task.n_points} points", level="INFO"), static=False)
@@ -181,8 +188,9 @@ class SessionRecorder:
 
         Every step gets the same rows on timelines ``step`` and ``t`` as with one ``rr.log``
         per entity and step: features, lost features (at their last known place),
-        predictions, robot, camera, joints, velocities, box, servo series, status changes;
-        joint and velocity limits every 25th step. The stream's time is left at the last step
+        predictions, robot, camera, joints, velocities, box, servo series, status changes,
+        the corridor (box in use, progress, new corridors, planning events); joint and
+        velocity limits every 25th step. The stream's time is left at the last step
         (``log_event`` after a batch is stamped with it)."""
         if self.closed or not steps:
             return
@@ -280,6 +288,30 @@ class SessionRecorder:
         }
         for name, values in series.items():
             send(f"series/servo/{name}", every, rr.Scalars.columns(scalars=values))
+
+        # the corridor (roadmap sessions): the box in use and the progress at each step following
+        # it; a newly planned one's waypoints as tool positions in 3-D and joint values in the log
+        on = ["corridor_box" in (r.extra or {}) for r in results]
+        if any(on):
+            mine = [r.extra for r in results if "corridor_box" in (r.extra or {})]
+            for key, name in (("corridor_box", "box"), ("corridor_progress_rad", "progress_rad"), ("corridor_length_rad", "length_rad")):
+                send(f"series/corridor/{name}", at(on), rr.Scalars.columns(scalars=[float(e[key]) for e in mine]))
+        planned = [r.extra is not None and "corridor_new" in r.extra for r in results]
+        for k in np.flatnonzero(planned):
+            W = np.asarray(results[k].extra["corridor_new"], dtype=float)
+            tool = robot.fk(W)[:, :3, 3]
+            rec.set_time("step", sequence=int(idx[k]))
+            rec.set_time("t", duration=float(ts[k]))
+            rec.log("world/corridor/path", rr.LineStrips3D([tool], colors=[[230, 150, 30]], radii=0.003))
+            rec.log("world/corridor/waypoints", rr.Points3D(tool, colors=[[230, 150, 30]], radii=0.008, labels=[f"w{j}" for j in range(len(W))]))
+            rows = "; ".join(f"w{j} " + " ".join(f"{x:.4f}" for x in w) for j, w in enumerate(W))
+            rec.log("log", rr.TextLog(f"step {int(idx[k])}: corridor of {len(W)} waypoints (joint space, rad): {rows}", level="INFO"))
+        event_rows = [(i, e) for i, r in zip(idx, results) for e in (r.extra or {}).get("corridor_events", [])]
+        if event_rows:
+            ev = [int(i) for i, _ in event_rows]
+            evt = [ts[int(np.flatnonzero(idx == i)[0])] for i in ev]
+            send("log", [rr.TimeColumn("step", sequence=ev), rr.TimeColumn("t", duration=np.round(np.array(evt) * 1e9).astype("timedelta64[ns]"))],
+                 rr.TextLog.columns(text=[f"step {i}: corridor {e}" for i, e in event_rows], level=["INFO"] * len(event_rows)))
 
         changed, texts, levels = [], [], []
         for i, r in zip(idx, results):
