@@ -198,12 +198,15 @@ def sim(
     token: Annotated[Optional[str], typer.Option(help="bearer token for --url (default: $SERVOPLAN_TOKEN)")] = None,
     roadmap: Annotated[Optional[str], typer.Option(help="with --url: roadmap id on the service; default: one loaded for this cell, if any; 'none' for none")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="write the paper's Figures 3-6 (PNG) for this episode to this directory")] = None,
+    tuning: Annotated[str, typer.Option(help="the MPC's weights and horizon: default (the cell's [mpc]) or a name from the cell's [mpc.tunings]")] = "default",
 ) -> None:
     """A simulated cell controller: the actual camera and target, ground truth, a summary; exit 0 only when converged with zero violations."""
     import os
 
     if controller not in ("mpc", "ibvs"):
         _fail(f"--controller must be mpc or ibvs, got {controller!r}")
+    if tuning != "default" and controller != "mpc":
+        _fail("--tuning chooses the MPC's weights; it does not apply to --controller ibvs")
     if url is None and (token is not None or roadmap is not None):
         _fail("--token and --roadmap only make sense with --url")
     if url is not None and controller != "mpc":
@@ -235,6 +238,7 @@ def sim(
             token=token,
             roadmap=roadmap,
             plot_dir=plot,
+            tuning=tuning,
         )
     )
 
@@ -375,14 +379,25 @@ def campaign(
     plant: Annotated[str, typer.Option(help="realistic (the cell's [execution]: latency, encoder error, 30 fps, quintic-PID at 1 kHz) or ideal (q += dt·q̇)")] = "realistic",
     max_time: Annotated[float, typer.Option(min=0.1, max=3600.0, help="simulated seconds per episode before it counts as max_steps (ceil(max_time / mpc.dt) commands)")] = 200.0,
     max_steps: Annotated[Optional[int], typer.Option(min=1, max=100_000, help="commands per episode before it ends unconverged; overrides --max-time")] = None,
+    tuning: Annotated[str, typer.Option(help="the MPC's weights and horizon: default (the cell's [mpc]) or a name from the cell's [mpc.tunings]")] = "default",
+    paths_figure: Annotated[Optional[Path], typer.Option(help="after the campaign, run one episode again per controller and draw their camera paths among the obstacles (top and side views) into this PNG")] = None,
+    episode: Annotated[Optional[int], typer.Option(min=0, help="with --paths-figure: the episode to draw (default: the first whose controllers end differently, converged / stalled / collided; else 0)")] = None,
 ) -> None:
     """Randomized episodes, MPC and IBVS side by side: success, clearance, violations; the episodes run on Dask."""
-    from sim.campaign import CONTROLLERS, run_campaign
+    from sim.campaign import CONTROLLERS, first_differing, paths_figure as draw_paths, run_campaign, trace_episode
     from sim.episode import json_safe
 
     c = _load_cell(cell)
     if plant not in ("realistic", "ideal"):
         _fail(f"--plant must be realistic or ideal, got {plant!r}")
+    try:
+        c.with_tuning(tuning)
+    except ValueError as exc:
+        _fail(f"--tuning: {exc}")
+    if episode is not None and paths_figure is None:
+        _fail("--episode only makes sense with --paths-figure")
+    if episode is not None and episode >= episodes:
+        _fail(f"--episode {episode}: the campaign runs episodes 0 to {episodes - 1}")
     names = [x.strip() for x in controllers.split(",") if x.strip()]
     bad = [x for x in names if x not in CONTROLLERS]
     if bad or not names:
@@ -396,10 +411,16 @@ def campaign(
             err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
         with _progress("campaign") as bar:
             task = bar.add_task(c.name, total=episodes * len(names))
-            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done), plant=plant, max_steps=max_steps, max_time_s=max_time)
-    summary = result["summary"]
-    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant, at most {summary['max_steps']} steps ({summary['max_time_s']:g} s)")
-    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "median final error"):
+            result = run_campaign(c, episodes, seed, names, out, roadmap_path, executor=executor, progress=lambda done, total: bar.update(task, completed=done), plant=plant, max_steps=max_steps, max_time_s=max_time, tuning=tuning)
+        summary = result["summary"]
+        figure = None
+        if paths_figure is not None:
+            k = episode if episode is not None else first_differing(result["rows"], names)
+            k = 0 if k is None else k
+            runs = trace_episode(c, k, seed, names, roadmap_path, summary["max_steps"], plant=plant, executor=executor, tuning=tuning)
+            figure = draw_paths(c, runs, paths_figure, k, seed)
+    table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant, MPC tuning {tuning}, at most {summary['max_steps']} steps ({summary['max_time_s']:g} s)")
+    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "converged", "median steps (converged)", "median final error"):
         table.add_column(col)
     for name, s in summary["controllers"].items():
         v = s["violations"]
@@ -409,11 +430,15 @@ def campaign(
             "–" if s.get("max_velocity_ratio") is None else f"{s['max_velocity_ratio']:.3f}",
             "–" if s["median_steps_to_converge"] is None else f"{s['median_steps_to_converge']:.0f}",
             "–" if s["median_time_to_converge_s"] is None else f"{s['median_time_to_converge_s']:.1f} s",
+            f"{s['converged']}/{s['episodes']}",
+            "–" if s["median_steps_converged"] is None else f"{s['median_steps_converged']:.0f} ({s['median_time_converged_s']:.1f} s)",
             "–" if s["median_final_error_px"] is None else f"{s['median_final_error_px']:.2f} px",
         )
     console.print(table)
     if out is not None:
         console.print(f"wrote {out}/episodes.csv, summary.json, campaign.png")
+    if figure is not None:
+        console.print(f"wrote {figure} (episode {k})")
     if json_out is not None:
         json_out.parent.mkdir(parents=True, exist_ok=True)
         json_out.write_text(json.dumps(json_safe(summary), indent=2) + "\n")

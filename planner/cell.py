@@ -207,10 +207,34 @@ class StartSpec(StrictModel):
     q_deg: Joints = Field(description="start configuration [deg; mm for prismatic joints]")
 
 
+TUNING_FIELDS = ("Np", "Nc", "Q", "W", "fov_margin_px", "max_iter")  # what a named tuning may change: the solver's cost and horizon, never dt or the convergence test
+
+
+class MpcTuning(StrictModel):
+    """A named alternative to the cell's ``[mpc]`` weights and horizon (``[mpc.tunings.NAME]``):
+    each field given replaces the cell's, within the same bounds; ``dt`` and ``converged_px``
+    are not tunable, so the simulated time and the convergence test stay the cell's and two
+    tunings' times to converge compare."""
+
+    description: str = Field("", max_length=2000, description="why this tuning exists (shown nowhere, for the reader of the cell)")
+    Np: MpcNp | None = Field(None, description="prediction horizon (steps), 2 to 30")
+    Nc: MpcNc | None = Field(None, description="control horizon (steps), 1 to 5, <= Np")
+    Q: MpcQ | None = Field(None, description="image error weight, 1e-6 to 1e9")
+    W: MpcW | None = Field(None, description="joint velocity weight, 1e-6 to 1e12")
+    fov_margin_px: MpcFovMargin | None = Field(None, description="keep features this far inside the image [px], 0 to 200")
+    max_iter: MpcMaxIter | None = Field(None, description="solver iterations per solve, 1 to 50")
+
+    def overrides(self) -> dict[str, Any]:
+        """The fields this tuning sets (``TUNING_FIELDS`` given), as per-session MPC overrides."""
+        return {k: getattr(self, k) for k in TUNING_FIELDS if getattr(self, k) is not None}
+
+
 class MpcSpec(StrictModel):
     """MPC parameters. These bounds are the only ones: per-session overrides reuse them
     (``MpcNp`` ... ``MpcMaxIter``), so no way in can make one step cost more than
-    Np = 30, Nc = 5, max_iter = 50 allow."""
+    Np = 30, Nc = 5, max_iter = 50 allow. ``tunings`` names alternatives to the weights and
+    horizon (``MpcTuning``); the fields above are the default, what runs unless a tuning
+    is asked for (``tuned``)."""
 
     Np: MpcNp = Field(10, description="prediction horizon (steps), 2 to 30")
     Nc: MpcNc = Field(1, description="control horizon (steps), 1 to 5, <= Np")
@@ -221,12 +245,29 @@ class MpcSpec(StrictModel):
     converged_px: float = Field(2.0, gt=0.0, le=100.0, description="mean pixel error that counts as converged [px], up to 100")
     solver: MpcSolver = Field("sqp", description="sqp (Gauss-Newton SQP with DAQP), the only served solver")
     max_iter: MpcMaxIter = Field(12, description="solver iterations per solve, 1 to 50")
+    tunings: dict[Name, MpcTuning] = Field(default_factory=dict, max_length=16, description="named alternatives to the weights and horizon ([mpc.tunings.NAME])")
 
     @model_validator(mode="after")
     def _horizons(self) -> MpcSpec:
         if self.Nc > self.Np:
             raise ValueError(f"control horizon Nc={self.Nc} must not exceed prediction horizon Np={self.Np}")
+        if "default" in self.tunings:
+            raise ValueError("tunings.default: the name 'default' means the [mpc] values themselves; name the tuning otherwise")
+        for name, t in self.tunings.items():
+            np_, nc = t.Np if t.Np is not None else self.Np, t.Nc if t.Nc is not None else self.Nc
+            if nc > np_:
+                raise ValueError(f"tunings.{name}: control horizon Nc={nc} must not exceed prediction horizon Np={np_}")
         return self
+
+    def tuned(self, name: str | None) -> MpcSpec:
+        """These parameters with tuning ``name``'s fields in place (``None`` or ``"default"``:
+        unchanged). Raises ``ValueError`` naming the cell's tunings for an unknown name."""
+        if name is None or name == "default":
+            return self
+        if name not in self.tunings:
+            known = ", ".join(["default", *self.tunings])
+            raise ValueError(f"unknown MPC tuning {name!r}; this cell has: {known}")
+        return self.model_copy(update=self.tunings[name].overrides())
 
 
 class CollisionSpec(StrictModel):
@@ -418,6 +459,11 @@ class Cell(StrictModel):
             except OSError:
                 pass
         return h.hexdigest()
+
+    def with_tuning(self, name: str | None) -> Cell:
+        """This cell with its ``[mpc]`` replaced by ``mpc.tuned(name)`` (``ValueError`` for an unknown name)."""
+        mpc = self.mpc.tuned(name)
+        return self if mpc is self.mpc else self.model_copy(update={"mpc": mpc})
 
     @property
     def q0(self) -> Array:

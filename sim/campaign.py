@@ -134,24 +134,29 @@ class EpisodeTask:
     so a run repeats exactly in any process, in any order, and again after a lost worker.
     The collision world is built once per process and cell."""
 
-    def __init__(self, cell: Cell, roadmap: Any, max_steps: int, noise_px: float, dropout: float, plant: str = "realistic") -> None:
+    def __init__(self, cell: Cell, roadmap: Any, max_steps: int, noise_px: float, dropout: float, plant: str = "realistic", history: bool = False) -> None:
+        import hashlib
+
         from planner.roadmap import ARRAYS, _checksum
 
         self.cell = cell
         self.roadmap = roadmap
         self.max_steps, self.noise_px, self.dropout = int(max_steps), float(noise_px), float(dropout)
         self.plant = plant
+        self.history = bool(history)
         rm_sum = _checksum({n: getattr(roadmap, n) for n in ARRAYS}) if roadmap is not None else ""
-        self.key = (cell.content_hash(), cell.robot_hash(), rm_sum)
+        # the whole cell, [mpc] and its tuning included: two campaigns in one process that differ only there must not share a worker's cell
+        dump = hashlib.sha256(cell.model_dump_json().encode()).hexdigest()
+        self.key = (cell.content_hash(), cell.robot_hash(), dump, rm_sum)
 
     def __call__(self, job: tuple[Episode, str]) -> dict[str, Any]:
         if _W.get("key") != self.key:
             _init(self.cell, self.roadmap, self.key)
         ep, controller = job
-        return run_one(ep, controller, self.max_steps, self.noise_px, self.dropout, self.plant)
+        return run_one(ep, controller, self.max_steps, self.noise_px, self.dropout, self.plant, keep_history=self.history)
 
 
-def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float, plant_kind: str = "realistic") -> dict[str, Any]:
+def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropout: float, plant_kind: str = "realistic", keep_history: bool = False) -> dict[str, Any]:
     from controller.ibvs import IbvsController
     from controller.mpc_servo import MpcServo
     from controller.task import ServoTask
@@ -180,7 +185,8 @@ def run_one(ep: Episode, controller: str, max_steps: int, noise_px: float, dropo
         ctrl = MpcServo(task, regions=Regions(Dcc(world), roadmap), goal_q=goal)
     plant = make_plant(believed, plant_kind, world=world, q0=np.array(ep.q0), noise_px=noise_px, dropout=dropout, seed=ep.seed)
     res = run_episode(ctrl, plant, max_steps=max_steps)
-    res.pop("history", None)
+    if not keep_history:
+        res.pop("history", None)
     v = res["violations"]
     res.update(episode=ep.index, controller=controller, success=bool(res["converged"] and not any(v.values())))
     return res
@@ -201,6 +207,7 @@ def run_campaign(
     progress: Any = None,
     plant: str = "realistic",
     max_time_s: float = MAX_TIME_S,
+    tuning: str | None = None,
 ) -> dict[str, Any]:
     """Every controller on the same ``episodes`` episodes; ``executor`` maps the runs
     (``planner.roadmap.Mapper``: serial ``map`` by default, or ``clients.cluster``'s Dask one).
@@ -208,7 +215,9 @@ def run_campaign(
     (episode-major), so an interrupted campaign leaves its completed prefix there
     (``summarize(rows, controllers)`` of its first k episodes is that prefix's summary).
     Each episode runs for at most ``max_steps`` commands, by default
-    ``ceil(max_time_s / cell.mpc.dt)``."""
+    ``ceil(max_time_s / cell.mpc.dt)``. ``tuning`` names one of the cell's
+    ``[mpc.tunings]`` for the MPC controllers (``None``: the cell's ``[mpc]``); the summary
+    records it (``tuning``) and the MPC parameters that ran (``mpc``)."""
     from planner.collision import CollisionWorld
     from planner.roadmap import Roadmap
     from sim.episode import json_safe
@@ -225,6 +234,7 @@ def run_campaign(
         max_steps = int(math.ceil(max_time_s / cell.mpc.dt - 1e-9))
     elif max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    cell = cell.with_tuning(tuning)
     world = CollisionWorld.from_cell(cell)
     eps = draw_episodes(cell, episodes, seed, world)
     roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
@@ -248,17 +258,25 @@ def run_campaign(
             partial.close()
     rows.sort(key=lambda r: (r["episode"], controllers.index(r["controller"])))
     summary = summarize(rows, controllers)
-    summary.update(cell=cell.name, episodes=episodes, seed=seed, max_steps=max_steps, max_time_s=max_steps * cell.mpc.dt, plant=rows[0]["plant"] if rows else {"kind": plant})
+    summary.update(cell=cell.name, episodes=episodes, seed=seed, max_steps=max_steps, max_time_s=max_steps * cell.mpc.dt, plant=rows[0]["plant"] if rows else {"kind": plant},
+                   tuning=tuning or "default", mpc={k: getattr(cell.mpc, k) for k in ("Np", "Nc", "dt", "Q", "W", "fov_margin_px", "converged_px", "max_iter")})
     if out_dir is not None:
         write_outputs(rows, summary, out_dir)
     return {"summary": summary, "rows": rows}
 
 
 def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, Any]:
+    """Per controller: ``successes`` (converged with no violation of any kind) and
+    ``median_steps_to_converge`` / ``median_time_to_converge_s`` over those successes;
+    ``converged`` (the true error within tolerance at the end, violations or not) and
+    ``median_steps_converged`` / ``median_time_converged_s`` over every converged episode,
+    so a controller that converges with violations (IBVS on the PID loop) still has a
+    time to converge to compare with; the violation counts, clearance and endings."""
     out: dict[str, Any] = {"controllers": {}}
     for c in controllers:
         mine = [r for r in rows if r["controller"] == c]
         ok = [r for r in mine if r["success"]]
+        conv = [r for r in mine if r["converged"]]
         viol = {k: int(sum(r["violations"][k] for r in mine)) for k in ("joint", "velocity", "fov", "collision")}
         clear = [r["min_clearance_m"] for r in mine if r["min_clearance_m"] is not None and math.isfinite(r["min_clearance_m"])]
         out["controllers"][c] = {
@@ -271,6 +289,9 @@ def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, A
             "max_velocity_ratio": max((r["max_velocity_ratio"] for r in mine), default=None),
             "median_steps_to_converge": float(np.median([r["steps"] for r in ok])) if ok else None,
             "median_time_to_converge_s": float(np.median([r["time_s"] for r in ok])) if ok else None,
+            "converged": len(conv),
+            "median_steps_converged": float(np.median([r["steps"] for r in conv])) if conv else None,
+            "median_time_converged_s": float(np.median([r["time_s"] for r in conv])) if conv else None,
             "median_final_error_px": float(np.median([r["final_error_px"] for r in mine])) if mine else None,
             "reasons": {k: sum(1 for r in mine if r["reason"] == k) for k in sorted({r["reason"] for r in mine})},
         }
@@ -314,3 +335,65 @@ def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: 
     fig.tight_layout()
     fig.savefig(out_dir / "campaign.png", dpi=110)
     plt.close(fig)
+
+
+# ------------------------------------------------------------------ tool paths
+def first_differing(rows: list[dict[str, Any]], controllers: list[str]) -> int | None:
+    """The first episode whose controllers' ``sim.plots.outcome`` (converged / stalled /
+    collided) is not the same for all of ``controllers``; None if there is none."""
+    from sim.plots import outcome
+
+    by_ep: dict[int, dict[str, str]] = {}
+    for r in rows:
+        if r["controller"] in controllers:
+            by_ep.setdefault(r["episode"], {})[r["controller"]] = outcome(r)
+    for k in sorted(by_ep):
+        if len(by_ep[k]) == len(controllers) and len(set(by_ep[k].values())) > 1:
+            return k
+    return None
+
+
+def trace_episode(
+    cell: Cell,
+    episode: int,
+    seed: int,
+    controllers: list[str],
+    roadmap_path: Path | None,
+    max_steps: int,
+    noise_px: float = 0.3,
+    dropout: float = 0.01,
+    plant: str = "realistic",
+    executor: Mapper | None = None,
+    tuning: str | None = None,
+) -> dict[str, dict[str, Any]]:
+    """Episode ``episode`` of campaign ``seed`` run again for each controller with its
+    history kept (``run_episode``'s, ``camera_xyz`` included): the same run as the
+    campaign's row (same episode draw, same episode seed), {controller: result}."""
+    from planner.collision import CollisionWorld
+    from planner.roadmap import Roadmap
+
+    if episode < 0:
+        raise ValueError(f"episode must be >= 0, got {episode}")
+    if "mpc-roadmap" in controllers and roadmap_path is None:
+        raise ValueError("mpc-roadmap needs the cell's roadmap (roadmap_path)")
+    cell = cell.with_tuning(tuning)
+    ep = draw_episodes(cell, episode + 1, seed, CollisionWorld.from_cell(cell))[episode]
+    roadmap = Roadmap.load(roadmap_path, cell) if roadmap_path else None
+    task = EpisodeTask(cell, roadmap, max_steps, noise_px, dropout, plant, history=True)
+    return {r["controller"]: r for r in (executor or map)(task, [(ep, c) for c in controllers])}
+
+
+def goal_camera_xyz(cell: Cell) -> Any:
+    """The desired camera position in the base frame (actual target · desired oTc), None
+    when the cell gives desired features instead of a camera pose."""
+    if cell.desired.camera_pose is None:
+        return None
+    bTo = (cell.target.actual or cell.target.estimate).matrix()
+    return (bTo @ cell.desired.camera_pose.matrix())[:3, 3]
+
+
+def paths_figure(cell: Cell, runs: dict[str, dict[str, Any]], path: Path, episode: int, seed: int) -> Path:
+    """``sim.plots.plot_tool_paths`` of ``trace_episode``'s runs, titled with the cell, episode and seed."""
+    from sim.plots import plot_tool_paths
+
+    return plot_tool_paths(cell, runs, path, goal_camera_xyz(cell), f"{cell.name}, episode {episode} of seed {seed}")

@@ -75,12 +75,13 @@ def run_episode(
     (controller and plant wall time) and ``history``: per controller step ``t`` (k,),
     ``q`` (k, dof), ``qdot`` (k, dof), ``features`` (k, n, 2) as measured,
     ``true_features`` (k, n, 2), ``error_px`` (controller's), ``true_error_px``,
-    ``status`` and ``reason`` (lists of str)."""
+    ``true_q`` (k, dof: the plant's configuration when measured) and ``camera_xyz`` (k, 3:
+    the real camera's position in the base frame there), ``status`` and ``reason`` (lists of str)."""
     if reset:
         controller.reset()
     if max_steps is None:
         max_steps = int(math.ceil(DEFAULT_MAX_TIME_S / plant.dt))
-    hist: dict[str, list] = {k: [] for k in ("t", "q", "qdot", "features", "true_features", "error_px", "true_error_px", "status", "reason")}
+    hist: dict[str, list] = {k: [] for k in ("t", "q", "qdot", "features", "true_features", "error_px", "true_error_px", "true_q", "camera_xyz", "status", "reason")}
     converged = False
     reason = "max_steps"
     stopped_run = 0
@@ -101,6 +102,8 @@ def run_episode(
         hist["true_features"].append(plant.true_features())
         hist["error_px"].append(last_error)
         hist["true_error_px"].append(true_err)
+        hist["true_q"].append(plant.q.copy())
+        hist["camera_xyz"].append(plant.model.camera_pose_batch(plant.q[None])[0, :3, 3])
         hist["status"].append(result.status)
         hist["reason"].append(result.reason)
         if on_step is not None:
@@ -175,6 +178,7 @@ def sim_command(
     token: str | None = None,
     roadmap: str | None = None,
     plot_dir: Path | None = None,
+    tuning: str | None = None,
 ) -> int:
     """``servoplan sim CELL``: 0 when converged with zero violations, 1 otherwise, 2 for a
     usage problem (bad cell, unavailable controller, unreachable service).
@@ -182,7 +186,9 @@ def sim_command(
     In-process by default; with ``url`` the controller is a session of the service there
     (``clients.client.RemoteServo``), created from the cell (by name when it is a bundled
     one, else inline) and ``roadmap`` (default: a loaded roadmap whose cell hash matches,
-    if any; ``"none"``: no roadmap), deleted at the end; the summary adds ``session_id``."""
+    if any; ``"none"``: no roadmap), deleted at the end; the summary adds ``session_id``.
+    ``tuning`` names one of the cell's ``[mpc.tunings]`` (in-process: the cell's ``[mpc]``
+    with it in place; over REST: its fields as the session's MPC overrides)."""
     from rich.table import Table
 
     from controller.task import ServoTask
@@ -191,6 +197,8 @@ def sim_command(
 
     try:
         cell = controller_cell(load_cell(cell_name), plant)
+        overrides = cell.mpc.tunings[tuning].overrides() if tuning not in (None, "default") and tuning in cell.mpc.tunings else None
+        cell = cell.with_tuning(tuning)
     except (CellError, ValueError) as exc:
         console.print(f"[bold red]error:[/] {exc}")
         return 2
@@ -200,7 +208,7 @@ def sim_command(
         from clients.client import ServiceError
 
         try:
-            ctrl = remote = remote_controller(cell, cell_name, url, token, roadmap, execution=None if plant_kind == "realistic" else cell.execution.model_dump(mode="json"))
+            ctrl = remote = remote_controller(cell, cell_name, url, token, roadmap, execution=None if plant_kind == "realistic" else cell.execution.model_dump(mode="json"), mpc=overrides)
         except ServiceError as exc:
             console.print(f"[bold red]error:[/] {exc}")
             return 2
@@ -240,6 +248,7 @@ def sim_command(
     wall = time.perf_counter() - t0
     summary = {k: v for k, v in res.items() if k != "history"}
     summary["cell"] = cell.name
+    summary["tuning"] = tuning or "default"
     summary["wall_s"] = wall
     if remote is not None:
         summary["session_id"] = remote.session_id
@@ -278,8 +287,9 @@ def sim_command(
     return 0 if ok else 1
 
 
-def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, roadmap: str | None = None, execution: dict[str, Any] | None = None) -> Any:
-    """A ``RemoteServo`` on the service at ``url`` for ``cell``; its session is created by
+def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, roadmap: str | None = None, execution: dict[str, Any] | None = None,
+                      mpc: dict[str, Any] | None = None) -> Any:
+    """A ``RemoteServo`` on the service at ``url`` for ``cell`` (``mpc``: the session's MPC overrides); its session is created by
     ``run_episode``'s ``reset()``. Raises ``ServiceError`` when the service is unreachable
     or refuses."""
     from clients.client import RemoteServo, ServoClient
@@ -297,4 +307,4 @@ def remote_controller(cell: Any, cell_name: str, url: str, token: str | None, ro
         client.close()
         raise
     payload = cell_name if cell_name in BUNDLED_CELLS else cell
-    return RemoteServo(client, payload, roadmap=roadmap, q0=cell.q0, name="mpc", execution=execution)
+    return RemoteServo(client, payload, roadmap=roadmap, q0=cell.q0, mpc=mpc, name="mpc", execution=execution)
