@@ -397,3 +397,28 @@ def paths_figure(cell: Cell, runs: dict[str, dict[str, Any]], path: Path, episod
     from sim.plots import plot_tool_paths
 
     return plot_tool_paths(cell, runs, path, goal_camera_xyz(cell), f"{cell.name}, episode {episode} of seed {seed}")
+
+
+# ------------------------------------------------------------------ convergence table
+def _convergence_cell(s: dict[str, Any] | None) -> str:
+    if s is None:
+        return "–"
+    if s.get("median_steps_converged") is None:
+        steps = "never converged" if s.get("converged") == 0 else "– (summary without the key)"
+    else:
+        steps = f"{s['median_steps_converged']:.0f} ({s['median_time_converged_s']:.1f} s)"
+    return f"{steps}; {s.get('converged', '?')}/{s['episodes']} converged, {sum(s['violations'].values())} violations"
+
+
+def convergence_table(rows: list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]) -> str:
+    """The README's convergence table (Markdown) from campaign summaries: one line per
+    (cell, controller label, summary of the paper's weights, summary of the ``fast``
+    tuning or None): median steps (time) to converge over the converged episodes
+    (``median_steps_converged``, violations or not), how many converged, the violations;
+    IBVS from the default summary (a tuning changes only the MPC)."""
+    lines = ["| cell | episodes | controller | MPC, the cell's weights | MPC, tuning `fast` | IBVS |", "| --- | --- | --- | --- | --- | --- |"]
+    for cell, label, base, fast in rows:
+        ctrl = base["controllers"]
+        lines.append(f"| {cell} | {base['episodes']} (seed {base['seed']}) | {label} | {_convergence_cell(ctrl.get(label))} | "
+                     f"{_convergence_cell(None if fast is None else fast['controllers'].get(label))} | {_convergence_cell(ctrl.get('ibvs'))} |")
+    return "\n".join(lines)

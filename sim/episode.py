@@ -249,6 +249,10 @@ def sim_command(
     summary = {k: v for k, v in res.items() if k != "history"}
     summary["cell"] = cell.name
     summary["tuning"] = tuning or "default"
+    if remote is not None and remote.created is not None:
+        summary["mpc"] = remote.created.get("mpc")  # what the service's session runs
+    elif controller == "mpc":
+        summary["mpc"] = {k: getattr(ctrl.mpc.s, k) for k in ("Np", "Nc", "dt", "Q", "W", "fov_margin_px", "max_iter")}
     summary["wall_s"] = wall
     if remote is not None:
         summary["session_id"] = remote.session_id

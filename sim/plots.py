@@ -158,8 +158,9 @@ def plot_tool_paths(cell: Any, runs: dict[str, dict[str, Any]], path: Path, goal
             if not start_done:
                 ax.plot(xyz[0, view[0]], xyz[0, view[1]], "o", color="k", mfc="white", ms=9, label="start")
                 start_done = True
+            v = run["violations"]
             label = f"{ctrl}: {kind} ({run['reason']}, {run['steps']} steps"
-            label += f", {run['violations']['collision']} in contact)" if kind == "collided" else ")"
+            label += f"; steps violating joint/velocity/fov/collision limits {v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']})" if any(v.values()) else ", no violation)"
             ax.plot(xyz[:, view[0]], xyz[:, view[1]], "-", color=col, lw=1.6, label=label)
             ax.plot(xyz[-1, view[0]], xyz[-1, view[1]], OUTCOME_MARKERS[kind], color=col, mec="k", ms=10)
         ax.set_xlabel("x [m]")

@@ -145,3 +145,28 @@ def test_cli_refuses_a_bad_tuning_and_a_lone_episode() -> None:
     assert r.returncode != 0 and "--paths-figure" in r.stderr + r.stdout
     r = subprocess.run([str(exe), "sim", "paper-experiment", "--controller", "ibvs", "--tuning", "fast"], capture_output=True, text=True, timeout=120)
     assert r.returncode != 0 and "--tuning" in r.stderr + r.stdout
+
+
+def test_sim_tuning_reaches_the_session_over_rest(tmp_path: Path) -> None:
+    """``servoplan sim [--url ...] --tuning fast``: the service's session runs the tuning's W
+    (the summary's ``mpc`` is the session's, from its 201 body), the in-process run the
+    same; the default stays the paper's; an unknown tuning is a usage error (2)."""
+    import json
+
+    from rich.console import Console
+
+    from serving import running
+    from sim.episode import sim_command
+
+    quiet = Console(file=open(os.devnull, "w"))
+    got = {}
+    with running() as url:
+        for where, kw in (("rest", {"url": url}), ("local", {})):
+            for tuning in ("fast", "default"):
+                out = tmp_path / f"{where}-{tuning}.json"
+                assert sim_command(quiet, "paper-experiment", max_steps=2, tuning=tuning, json_out=out, **kw) in (0, 1)
+                got[where, tuning] = json.loads(out.read_text())
+    for where in ("rest", "local"):
+        assert got[where, "fast"]["tuning"] == "fast" and got[where, "fast"]["mpc"]["W"] == 1000.0
+        assert got[where, "default"]["tuning"] == "default" and got[where, "default"]["mpc"]["W"] == 10000.0
+    assert sim_command(quiet, "paper-experiment", tuning="quick", max_steps=1) == 2
