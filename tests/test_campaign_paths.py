@@ -170,3 +170,37 @@ def test_sim_tuning_reaches_the_session_over_rest(tmp_path: Path) -> None:
         assert got[where, "fast"]["tuning"] == "fast" and got[where, "fast"]["mpc"]["W"] == 1000.0
         assert got[where, "default"]["tuning"] == "default" and got[where, "default"]["mpc"]["W"] == 10000.0
     assert sim_command(quiet, "paper-experiment", tuning="quick", max_steps=1) == 2
+
+
+ROOT = Path(__file__).resolve().parents[1]
+CONVERGENCE_ROWS = [  # (cell, MPC controller, summary with the cell's weights, summary with tuning "fast" or None), as in the README
+    ("paper-experiment", "mpc", "paper-experiment.json", "paper-experiment-fast.json"),
+    ("paper-simulation", "mpc", "paper-simulation-30ep-convergence.json", None),
+    ("a465-post", "mpc", "a465-post-20ep-seed7-convergence.json", "a465-post-20ep-seed7-fast.json"),
+    ("a465-post", "mpc-roadmap", "a465-post-20ep-seed7-convergence.json", "a465-post-20ep-seed7-fast.json"),
+    ("a465-bin", "mpc", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
+    ("a465-bin", "mpc-roadmap", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
+]
+
+
+def test_readme_convergence_table_is_the_committed_summaries() -> None:
+    """The README's convergence block is ``convergence_table`` of the committed summaries
+    (no number typed by hand); the fast summaries ran the tuning they are named after."""
+    import json
+
+    from sim.campaign import convergence_table
+
+    def load(name: str | None) -> dict[str, Any] | None:
+        if name is None or not (ROOT / "docs" / "campaigns" / name).is_file():
+            return None
+        return json.loads((ROOT / "docs" / "campaigns" / name).read_text())
+
+    rows = []
+    for cell, ctrl, base, fast in CONVERGENCE_ROWS:
+        b, f = load(base), load(fast)
+        assert b is not None, base
+        assert b["cell"] == cell and (f is None or (f["cell"] == cell and f["tuning"] == "fast" and f["mpc"]["W"] == load_cell(cell).with_tuning("fast").mpc.W))
+        rows.append((cell, ctrl, b, f))
+    text = (ROOT / "README.md").read_text()
+    block = text.split("<!-- convergence:begin -->\n", 1)[1].split("\n<!-- convergence:end -->", 1)[0]
+    assert block == convergence_table(rows)
