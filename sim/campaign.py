@@ -401,13 +401,25 @@ def paths_figure(cell: Cell, runs: dict[str, dict[str, Any]], path: Path, episod
 
 # ------------------------------------------------------------------ convergence table
 def _convergence_cell(s: dict[str, Any] | None) -> str:
+    """One controller's entry. A summary written before ``median_steps_converged`` existed
+    still gives it exactly when every converged episode was a success (then the two medians
+    are over the same episodes); otherwise the entry says it is not in that summary."""
     if s is None:
         return "–"
-    if s.get("median_steps_converged") is None:
-        steps = "never converged" if s.get("converged") == 0 else "– (summary without the key)"
+    conv = s.get("converged", s.get("reasons", {}).get("converged", 0))
+    if "median_steps_converged" in s:
+        med, sec = s["median_steps_converged"], s["median_time_converged_s"]
+    elif conv == s["successes"]:
+        med, sec = s["median_steps_to_converge"], s["median_time_to_converge_s"]
     else:
-        steps = f"{s['median_steps_converged']:.0f} ({s['median_time_converged_s']:.1f} s)"
-    return f"{steps}; {s.get('converged', '?')}/{s['episodes']} converged, {sum(s['violations'].values())} violations"
+        med = sec = "absent"
+    if med == "absent":
+        steps = "not in this summary"
+    elif med is None:
+        steps = "never converged"
+    else:
+        steps = f"{med:.0f} ({sec:.1f} s)"
+    return f"{steps}; {conv}/{s['episodes']} converged, {sum(s['violations'].values())} violations"
 
 
 def convergence_table(rows: list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]) -> str:

@@ -176,8 +176,8 @@ ROOT = Path(__file__).resolve().parents[1]
 CONVERGENCE_ROWS = [  # (cell, MPC controller, summary with the cell's weights, summary with tuning "fast" or None), as in the README
     ("paper-experiment", "mpc", "paper-experiment.json", "paper-experiment-fast.json"),
     ("paper-simulation", "mpc", "paper-simulation-30ep-convergence.json", None),
-    ("a465-post", "mpc", "a465-post-20ep-seed7-convergence.json", "a465-post-20ep-seed7-fast.json"),
-    ("a465-post", "mpc-roadmap", "a465-post-20ep-seed7-convergence.json", "a465-post-20ep-seed7-fast.json"),
+    ("a465-post", "mpc", "a465-post-20ep-seed7.json", None),
+    ("a465-post", "mpc-roadmap", "a465-post-20ep-seed7.json", "a465-post-20ep-seed7-fast.json"),
     ("a465-bin", "mpc", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
     ("a465-bin", "mpc-roadmap", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
 ]
