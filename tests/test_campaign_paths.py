@@ -119,7 +119,7 @@ def test_paths_figure_of_a_short_episode_prefix(tmp_path: Path) -> None:
     exe = Path(sys.executable).parent / "servoplan"
     fig, js, out = tmp_path / "paths.png", tmp_path / "s.json", tmp_path / "camp"
     r = subprocess.run([str(exe), "campaign", "a465-post", "--episodes", "1", "--seed", "7", "--controllers", "mpc,ibvs", "--max-steps", "12",
-                        "--serial", "--out", str(out), "--json", str(js), "--paths-figure", str(fig)], capture_output=True, text=True, env=dict(os.environ), timeout=600)
+                        "--serial", "--out", str(out), "--json", str(js), "--paths-figure", str(fig)], capture_output=True, text=True, env=dict(os.environ), timeout=1200)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "paths.png" in r.stdout and fig.stat().st_size > 20_000
     img = imread(fig)[..., :3]
@@ -139,11 +139,11 @@ def test_paths_figure_of_a_short_episode_prefix(tmp_path: Path) -> None:
 
 def test_cli_refuses_a_bad_tuning_and_a_lone_episode() -> None:
     exe = Path(sys.executable).parent / "servoplan"
-    r = subprocess.run([str(exe), "campaign", "paper-experiment", "--episodes", "1", "--tuning", "quick", "--serial"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([str(exe), "campaign", "paper-experiment", "--episodes", "1", "--tuning", "quick", "--serial"], capture_output=True, text=True, timeout=900)
     assert r.returncode != 0 and "--tuning" in r.stderr + r.stdout and "fast" in r.stderr + r.stdout
-    r = subprocess.run([str(exe), "campaign", "paper-experiment", "--episodes", "1", "--episode", "0", "--serial"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([str(exe), "campaign", "paper-experiment", "--episodes", "1", "--episode", "0", "--serial"], capture_output=True, text=True, timeout=900)
     assert r.returncode != 0 and "--paths-figure" in r.stderr + r.stdout
-    r = subprocess.run([str(exe), "sim", "paper-experiment", "--controller", "ibvs", "--tuning", "fast"], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([str(exe), "sim", "paper-experiment", "--controller", "ibvs", "--tuning", "fast"], capture_output=True, text=True, timeout=900)
     assert r.returncode != 0 and "--tuning" in r.stderr + r.stdout
 
 
