@@ -172,7 +172,7 @@ def plot_tool_paths(cell: Any, runs: dict[str, dict[str, Any]], path: Path, goal
     h, lab = axes[0].get_legend_handles_labels()
     fig.legend(h, lab, loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.suptitle(f"camera paths {title}\nend markers: o converged, ■ stalled, X collided")
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout(rect=(0, 0.15, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
