@@ -5,63 +5,110 @@ own cell-controller process over the WebSocket stream.
 sessions live in the HTTP process): 24 sessions (the budget), then a sweep of session
 counts, with and without recording, for the largest count that holds. ``load-workers``
 is the deployment for loads beyond one core: ``--workers 2`` and every session recorded.
+
+The cell controllers are the simulator here, so their CPU is spent on the same two
+cores as the service's. Each is as cheap as a real one: per period it reads the joints
+(the commanded motion integrated: q += q̇/rate), "grabs a frame" (the target points
+projected through the cell's actual camera, 0.3 px noise, the points out of view null),
+sends the step over ``clients.client.StepStream`` and holds the answer's q̇; no ground
+truth (clearance sampling, violation checks: what ``sim.plant.Plant.apply`` adds for the
+campaigns). Each measures its own CPU over the stepping window, and the section reports
+it per step beside the service's, so the capacity arithmetic is explicit:
+(service CPU + controller CPU) per step × steps per second ≤ the machine's cores.
 """
 
 from __future__ import annotations
 
+import importlib
+import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from bench.section import BenchContext, Figure, pct, section
-from bench.serving import start_local_service
+from bench.serving import start_local_service, tree_cpu_s
+
+RATE = 30.0
+DEADLINE_MS = 1e3 / RATE
+NOISE_PX = 0.3
 
 
-def _cell_controller(url: str, cell_name: str, seed: int, start_at: float, duration: float, rate: float, stream: bool = True) -> tuple[list[float], int]:
-    """One simulated cell controller in its own process: step a session at ``rate`` Hz
-    from ``start_at`` (wall clock) for ``duration`` s; client-side latencies in ms."""
-    from clients.client import RemoteServo, ServoClient
+def _warm() -> None:
+    """Pool initializer: the controller's imports, once per process (not in the timed runs)."""
+    for name in ("clients.client", "planner.cell", "sim.plant"):
+        importlib.import_module(name)
+
+
+class _Controllers:
+    """The controller processes: one spawn pool, replaced by a larger one when a run needs more."""
+
+    def __init__(self) -> None:
+        self.pool: Any = None
+        self.size = 0
+
+    def get(self, n: int) -> Any:
+        if n > self.size:
+            import multiprocessing as mp
+
+            self.close()
+            self.pool, self.size = mp.get_context("spawn").Pool(n, initializer=_warm), n
+        return self.pool
+
+    def close(self) -> None:
+        if self.pool is not None:
+            self.pool.close()
+            self.pool.join()
+            self.pool, self.size = None, 0
+
+
+def _cell_controller(url: str, cell_name: str, seed: int, start_at: float, duration: float, rate: float) -> dict[str, Any]:
+    """One simulated cell controller in its own process (module docstring): step a session at
+    ``rate`` Hz from ``start_at`` (wall clock) for ``duration`` s. Client-side latencies [ms],
+    errors, and this process's CPU seconds over the stepping window."""
+    from clients.client import ServoClient
     from planner.cell import load_cell
     from sim.plant import Plant
 
     cell = load_cell(cell_name)
-    plant = Plant.from_cell(cell, seed=seed, noise_px=0.3)
+    cam = Plant.from_cell(cell, seed=seed)  # the actual camera and target, as the campaigns' plant sees them
+    model, camera, rng = cam.model, cam.camera, np.random.default_rng(seed)
+    q = np.asarray(cell.q0, dtype=float).copy()
+    period = 1.0 / rate
     lat: list[float] = []
     errors = 0
     with ServoClient(url) as client:
-        remote = RemoteServo(client, cell_name, stream=stream)
-        remote.reset()
+        sid = client.create_session(cell_name, q0=q)
+        stream = client.stream(sid)
         time.sleep(max(0.0, start_at - time.time()))
+        cpu0 = time.process_time()
         start = time.perf_counter()
-        period = 1.0 / rate
         k = 0
         while time.perf_counter() - start < duration:
-            q, f, t = plant.measure()
+            pc = model.points_in_camera(q)
+            uv = camera.project(pc) + rng.normal(0.0, NOISE_PX, (len(pc), 2))
+            uv[~camera.in_image(uv, 0.0, Z=pc[:, 2])] = np.nan
             t0 = time.perf_counter()
             try:
-                r = remote.step(q, f, t)
+                answer = stream.step(q, uv, k * period)
                 lat.append((time.perf_counter() - t0) * 1e3)
-                plant.apply(r.qdot, plant.dt)
+                q = q + period * np.asarray(answer["qdot"], dtype=float)
             except Exception:  # noqa: BLE001
                 errors += 1
             k += 1
             sleep = start + k * period - time.perf_counter()
             if sleep > 0:
                 time.sleep(sleep)
-        remote.close()
-    return lat, errors
+        cpu = time.process_time() - cpu0
+        stream.close()
+        client.delete(sid)
+    return {"lat": lat, "errors": errors, "cpu_s": cpu}
 
 
-RATE = 30.0
-DEADLINE_MS = 1e3 / RATE
-
-
-def _run_load(tmp: Path, cell_name: str, n_sessions: int, duration: float, record: bool, workers: int, status) -> dict:  # noqa: ANN001
-    """``n_sessions`` controller processes against one fresh service; every latency."""
-    import multiprocessing as mp
-
+def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: int, duration: float, record: bool, workers: int, status) -> dict:  # noqa: ANN001
+    """``n_sessions`` controllers (a process of ``controllers`` each) against one fresh service."""
     from clients.local_service import stop_service
 
     what = f"{workers} session process{'es' if workers > 1 else ''}, recording {'on' if record else 'off'}"
@@ -69,21 +116,32 @@ def _run_load(tmp: Path, cell_name: str, n_sessions: int, duration: float, recor
     proc, url = start_local_service(tmp, record, workers, env={"SERVOPLAN_MAX_SESSIONS": str(max(16, n_sessions + 4))})
     try:
         status(f"{n_sessions} cell controllers at {RATE:.0f} Hz for {duration:.0f} s ({what})")
-        start_at = time.time() + 4.0 + 0.6 * n_sessions  # every controller process up and its session created
-        with mp.get_context("spawn").Pool(n_sessions) as pool:
-            jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at, duration, RATE, True)) for i in range(n_sessions)]
-            got = [j.get(timeout=duration + 180) for j in jobs]
-            pool.close()
-            pool.join()
+        start_at = time.time() + 3.0 + 0.25 * n_sessions  # every session created first (the pool's processes are warm)
+        pool = controllers.get(n_sessions)
+        jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at, duration, RATE)) for i in range(n_sessions)]
+        time.sleep(max(0.0, start_at - time.time()))
+        cpu0 = tree_cpu_s(proc.pid)
+        got = [j.get(timeout=duration + 120) for j in jobs]
+        service_cpu = tree_cpu_s(proc.pid) - cpu0  # the window plus the controllers' last answers and deletes: a slight overcount
     finally:
         stop_service(proc)
-    lat = np.concatenate([np.asarray(x, dtype=float) for x, _ in got]) if got else np.zeros(0)
-    return {"lat": lat, "errors": sum(e for _, e in got), "asked": n_sessions * RATE * duration, "n": n_sessions, "duration": duration, "what": what}
+    lat = np.concatenate([np.asarray(g["lat"], dtype=float) for g in got]) if got else np.zeros(0)
+    steps = max(1, len(lat))
+    return {"lat": lat, "errors": sum(g["errors"] for g in got), "asked": n_sessions * RATE * duration, "n": n_sessions, "duration": duration,
+            "what": what, "service_ms": service_cpu * 1e3 / steps, "client_ms": sum(g["cpu_s"] for g in got) * 1e3 / steps}
 
 
 def _holds(run: dict) -> bool:
     lat = run["lat"]
     return bool(len(lat) and run["errors"] == 0 and np.sum(lat > DEADLINE_MS) == 0 and len(lat) >= 0.97 * run["asked"])
+
+
+def _cpu_detail(run: dict) -> str:
+    rate = run["n"] * RATE
+    need = (run["service_ms"] + run["client_ms"]) * rate / 1e3
+    return (f"per step: service {run['service_ms']:.2f} ms + cell controller {run['client_ms']:.2f} ms of CPU; at {run['n']} × {RATE:.0f} Hz = "
+            f"{rate:.0f} steps/s that is {run['service_ms'] * rate / 1e3:.2f} + {run['client_ms'] * rate / 1e3:.2f} = {need:.2f} cores "
+            f"of this machine's {os.cpu_count()} (measured at the rate achieved, {len(run['lat']) / run['duration']:.0f} steps/s)")
 
 
 def _figures(run: dict) -> list[Figure]:
@@ -97,46 +155,99 @@ def _figures(run: dict) -> list[Figure]:
         Figure("deadlines missed (> 33 ms)", float(np.sum(lat > DEADLINE_MS)), "steps", 0.0, detail=f"of {len(lat)}"),
         Figure("errors", float(run["errors"]), "requests", 0.0),
         Figure("throughput", achieved, "steps/s", asked * 0.97, compare=">="),
+        Figure("service CPU per step", run["service_ms"], "ms", detail="the service's processes (all threads, /proc schedstat) over the run, per answered step"),
+        Figure("cell-controller CPU per step", run["client_ms"], "ms", detail="the controller processes' own CPU over their stepping windows, per step: the simulator's share of the machine"),
+        Figure(f"CPU needed for {n} × 30 Hz", (run["service_ms"] + run["client_ms"]) * asked / 1e3, "cores", detail=_cpu_detail(run)),
     ]
+
+
+def _largest(probe, cap: int) -> tuple[int, list[int]]:  # noqa: ANN001
+    """The largest n in 1..cap with probe(n) true, by doubling from 1 and then bisecting (a
+    count that holds is taken to mean every smaller one does); also the counts tried, in order."""
+    tried: list[int] = []
+
+    def ok(n: int) -> bool:
+        tried.append(n)
+        return bool(probe(n))
+
+    lo, n = 0, 1
+    while n <= cap and ok(n):
+        lo, n = n, n * 2
+    if n <= cap:
+        hi = n
+    elif lo == cap or ok(cap):
+        return cap, tried
+    else:
+        hi = cap
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ok(mid):
+            lo = mid
+        else:
+            hi = mid
+    return lo, tried
 
 
 @section("load", "24 sessions at 30 Hz against the default service (one process), and the largest count that holds")
 def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
     """Cell controllers, each its own process with its own connection (the WebSocket
-    stream) and simulated plant (as real cell controllers are), step their sessions at
-    30 Hz for a fixed time against ``servoplan serve`` as it starts by default;
-    client-side latency per step, deadlines missed (> 33 ms), errors. Then a sweep of
-    session counts with and without recording: the largest count that holds (0 late,
-    0 errors, >= 97 % of the asked steps). Bounded in count and time, 127.0.0.1 only. On
-    this machine the controllers share the two cores with the service."""
+    stream) and simulated camera (module docstring), step their sessions at 30 Hz for a
+    fixed time against ``servoplan serve`` as it starts by default; client-side latency per
+    step, deadlines missed (> 33 ms), errors, and the CPU per step of the service and of the
+    controllers. Then, with and without recording, the largest session count that holds (0
+    late, 0 errors, >= 97 % of the asked steps): doubling from 1, then bisecting. Bounded in
+    count and time, 127.0.0.1 only. On this machine the controllers share the two cores with
+    the service."""
     cell = ctx.cell()
     duration = 4.0 if quick else 10.0
+    sweep_s = 3.0 if quick else 6.0
     n_main = 8 if quick else 24
-    sweep = (4, 8) if quick else (8, 16, 24, 32)
-    with tempfile.TemporaryDirectory() as tmpd:
-        tmp = Path(tmpd)
-        (tmp / "roadmaps").mkdir()
-        main = _run_load(tmp, cell.name, n_main, duration, False, 1, ctx.status)
-        largest: dict[bool, int] = {}
-        for record in (False, True):
-            largest[record] = 0
-            for n in sweep:
-                run = main if (n == n_main and not record) else _run_load(tmp, cell.name, n, duration, record, 1, ctx.status)
-                if not _holds(run):
-                    break
-                largest[record] = n
-    return _figures(main) + [
-        Figure("largest 30 Hz session count that holds", largest[False], "sessions", detail=f"swept {', '.join(map(str, sweep))}; holds = 0 late, 0 errors, >= 97 % of the asked steps; {duration:.0f} s each"),
-        Figure("same, recording on", largest[True], "sessions", detail="every session recorded to .rrd"),
-    ]
+    cap = 8 if quick else 48
+    results: dict[tuple[int, bool], dict] = {}
+    controllers = _Controllers()
+    try:
+        with tempfile.TemporaryDirectory() as tmpd:
+            tmp = Path(tmpd)
+            (tmp / "roadmaps").mkdir()
+            main = _run_load(controllers, tmp, cell.name, n_main, duration, False, 1, ctx.status)
+            largest: dict[bool, int] = {}
+            tried: dict[bool, list[int]] = {}
+            for record in (False, True):
+                def probe(n: int, record: bool = record) -> bool:
+                    if (n, record) not in results:
+                        results[(n, record)] = _run_load(controllers, tmp, cell.name, n, sweep_s, record, 1, ctx.status)
+                    return _holds(results[(n, record)])
+
+                largest[record], tried[record] = _largest(probe, cap)
+    finally:
+        controllers.close()
+    figures = _figures(main)
+    for record in (False, True):
+        n = largest[record]
+        at = results.get((n, record))
+        fails = [m for m in tried[record] if not _holds(results[(m, record)])]
+        first_fail = results.get((min(fails), record)) if fails else None
+        parts = [f"tried {', '.join(map(str, tried[record]))} ({sweep_s:.0f} s each); holds = 0 late, 0 errors, >= 97 % of the asked steps"]
+        if at is not None:
+            parts.append(f"at {n}: p99 {pct(at['lat'], 99):.1f} ms; {_cpu_detail(at)}")
+        if first_fail is not None:
+            parts.append(f"at {first_fail['n']} (fails): p99 {pct(first_fail['lat'], 99):.1f} ms, {int(np.sum(first_fail['lat'] > DEADLINE_MS))} late; {_cpu_detail(first_fail)}")
+        name = "largest 30 Hz session count that holds" + (", recording on" if record else "")
+        figures.append(Figure(name, n, "sessions", detail="; ".join(parts) + ("; every session recorded to .rrd" if record else "")))
+    return figures
 
 
 @section("load-workers", "24 sessions at 30 Hz against --workers 2, recording on")
 def bench_load_workers(ctx: BenchContext, quick: bool) -> list[Figure]:
     """The same cell controllers against ``servoplan serve --workers 2``, every session recorded."""
     cell = ctx.cell()
-    with tempfile.TemporaryDirectory() as tmpd:
-        tmp = Path(tmpd)
-        (tmp / "roadmaps").mkdir()
-        run = _run_load(tmp, cell.name, 8 if quick else 24, 4.0 if quick else 10.0, True, 2, ctx.status)
+    n = 8 if quick else 24
+    controllers = _Controllers()
+    try:
+        with tempfile.TemporaryDirectory() as tmpd:
+            tmp = Path(tmpd)
+            (tmp / "roadmaps").mkdir()
+            run = _run_load(controllers, tmp, cell.name, n, 4.0 if quick else 10.0, True, 2, ctx.status)
+    finally:
+        controllers.close()
     return _figures(run)

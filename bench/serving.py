@@ -19,3 +19,23 @@ def start_local_service(tmp: Path, record: bool = False, workers: int = 1, env: 
     if not wait_healthy(url, proc):
         raise RuntimeError(f"service did not start: {log.read_text()[-2000:]}")
     return proc, url
+
+
+def tree_cpu_s(pid: int) -> float:
+    """CPU seconds of process ``pid`` and its live descendants (``--workers N``: the worker
+    processes), each by ``bench.section.process_cpu_s``; children from ``/proc/<pid>/task/*/children``."""
+    from bench.section import process_cpu_s
+
+    total, todo, seen = 0.0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        total += process_cpu_s(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                todo += [int(c) for c in task.read_text().split()]
+            except (OSError, ValueError):
+                continue
+    return total

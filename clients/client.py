@@ -27,8 +27,10 @@ no HTTP answer at all.
 
 from __future__ import annotations
 
+import collections
 import json
 import math
+import socket
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
@@ -221,42 +223,134 @@ class StepStream:
     the answer (the REST step body); an error frame raises ``ServiceError(status, ...)``
     and leaves the stream open; a close by the service raises ``ServiceError`` with
     ``status`` = the close code (1008 token, 1007 bad frame, 4404 unknown session, 4408
-    watchdog, 4410 session ended) and its reason."""
+    watchdog, 4410 session ended) and its reason.
+
+    Lean by design, for controllers stepping at 30-100 Hz: the WebSocket protocol of
+    ``websockets`` (sans I/O: framing, masking, the closing handshake) over one blocking
+    socket, driven in the caller's thread. ``websockets.sync`` reads in a thread of its own
+    and hands each message over (two thread wake-ups per step) and offers permessage-deflate
+    (zlib on every 6 kB answer, both ends); this client has neither. The service's keepalive
+    pings are answered when the stream is next read, i.e. at the next step."""
 
     def __init__(self, base_url: str, session_id: str, token: str | None = None, timeout: float = 10.0) -> None:
-        from websockets.sync.client import connect
+        from websockets.client import ClientProtocol
+        from websockets.exceptions import InvalidHandshake
+        from websockets.http11 import Response
+        from websockets.uri import parse_uri
 
         url = base_url.replace("https://", "wss://", 1).replace("http://", "ws://", 1) + f"/v1/sessions/{session_id}/stream"
-        headers = {"Authorization": f"Bearer {token}"} if token else None
-        try:
-            self._ws = connect(url, additional_headers=headers, open_timeout=timeout, close_timeout=timeout, max_size=2**24)
-        except OSError as exc:
-            raise ServiceError(0, f"cannot open the step stream at {url}: {exc}") from None
         self.session_id = session_id
         self.timeout = timeout
+        self._events: collections.deque[Any] = collections.deque()
+        uri = parse_uri(url)
+        self._proto = ClientProtocol(uri, max_size=2**24)
+        try:
+            sock = socket.create_connection((uri.host, uri.port), timeout=timeout)
+        except OSError as exc:
+            raise ServiceError(0, f"cannot open the step stream at {url}: {exc}") from None
+        if uri.secure:
+            import ssl
+
+            sock = ssl.create_default_context().wrap_socket(sock, server_hostname=uri.host)
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = sock
+        request = self._proto.connect()
+        if token:
+            request.headers["Authorization"] = f"Bearer {token}"
+        self._proto.send_request(request)
+        try:
+            self._flush()
+            while True:
+                event = self._next_event()
+                if isinstance(event, Response):
+                    break
+        except (OSError, EOFError) as exc:
+            self._sock.close()
+            raise ServiceError(0, f"cannot open the step stream at {url}: {exc}") from None
+        if self._proto.handshake_exc is not None:
+            self._sock.close()
+            exc = self._proto.handshake_exc
+            status = getattr(getattr(exc, "response", None), "status_code", 0)
+            raise ServiceError(int(status), f"the service refused the step stream at {url}: {exc}", "stream_refused") from (
+                None if isinstance(exc, InvalidHandshake) else exc)
+
+    def _flush(self) -> None:
+        for data in self._proto.data_to_send():
+            if data:
+                self._sock.sendall(data)
+
+    def _next_event(self) -> Any:
+        """The next protocol event, reading the socket as needed; EOFError at the end of the stream."""
+        while not self._events:
+            data = self._sock.recv(262144)
+            if data:
+                self._proto.receive_data(data)
+            else:
+                self._proto.receive_eof()
+            self._events.extend(self._proto.events_received())
+            self._flush()  # pongs, the close reply
+            if not data and not self._events:
+                raise EOFError("the service closed the connection")
+        return self._events.popleft()
+
+    def _closed(self) -> ServiceError:
+        rcvd = self._proto.close_rcvd
+        code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (1006, "connection lost")
+        return ServiceError(int(code), f"the service closed the step stream ({code}): {reason}", "stream_closed")
 
     def step(self, q: Any, features: Any, t: float) -> dict[str, Any]:
-        return self.send_raw(_step_body(q, features, t).decode())
+        return self._exchange(_step_body(q, features, t), text=True)
 
     def send_raw(self, frame: str | bytes) -> dict[str, Any]:
-        """Send one frame as is and return the answer (for tests and tools)."""
-        from websockets.exceptions import ConnectionClosed
+        """Send one frame as is (``str``: a text frame, ``bytes``: a binary one) and return the answer (for tests and tools)."""
+        return self._exchange(frame.encode() if isinstance(frame, str) else frame, text=isinstance(frame, str))
 
+    def _exchange(self, data: bytes, text: bool) -> dict[str, Any]:
+        from websockets.exceptions import InvalidState
+        from websockets.frames import Opcode
+
+        proto = self._proto
         try:
-            self._ws.send(frame)
-            answer = orjson.loads(self._ws.recv(timeout=self.timeout))
-        except ConnectionClosed as exc:
-            rcvd = exc.rcvd
-            code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (1006, "connection lost")
-            raise ServiceError(int(code), f"the service closed the step stream ({code}): {reason}", "stream_closed") from None
+            if text:
+                proto.send_text(data)
+            else:
+                proto.send_binary(data)
+            self._flush()
+            parts: list[bytes] = []
+            while True:
+                event = self._next_event()
+                if event.opcode in (Opcode.TEXT, Opcode.BINARY, Opcode.CONT):
+                    parts.append(event.data)
+                    if event.fin:
+                        break
+                elif event.opcode == Opcode.CLOSE:
+                    raise self._closed()
+        except InvalidState:
+            raise self._closed() from None
         except TimeoutError:
             raise ServiceError(0, f"no answer on the step stream within {self.timeout:g} s") from None
+        except (EOFError, OSError):
+            raise self._closed() from None
+        answer = orjson.loads(parts[0] if len(parts) == 1 else b"".join(parts))
         if "error" in answer:
             raise ServiceError(int(answer.get("status", 0)), str(answer.get("message", "")), answer.get("error"), answer)
-        return answer
+        return answer  # type: ignore[no-any-return]
 
     def close(self) -> None:
-        self._ws.close()
+        """The closing handshake (bounded by the timeout), then the socket."""
+        from websockets.protocol import State
+
+        proto = self._proto
+        try:
+            if proto.state is State.OPEN:
+                proto.send_close(1000)
+                self._flush()
+                while proto.state is not State.CLOSED:
+                    self._next_event()
+        except (OSError, EOFError):
+            pass
+        finally:
+            self._sock.close()
 
     def __enter__(self) -> StepStream:
         return self

@@ -43,6 +43,7 @@ from service.routes import sessions as sessions_routes
 from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
+from service.step_lane import StepLane
 from service.stream import router as stream_router
 
 
@@ -166,6 +167,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     app.state.cells = cells
     app.state.sessions = manager
     app.state.admission = StepAdmission()
+    # innermost: the plainly valid REST steps, answered without FastAPI's per-request work (service.step_lane)
+    app.add_middleware(StepLane, state=app.state, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     app.add_middleware(BodyLimit, limit=settings.body_limit, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     # added last, so outermost: an unauthenticated /v1 request is refused before its body is read
     app.add_middleware(TokenGate, token=settings.token, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())

@@ -66,6 +66,11 @@ log = logging.getLogger("servoplan.service")
 
 RecorderFactory = Callable[[Path, ServoTask, str], Any]
 
+#: a step runs on the caller's thread (``try_step``: the event loop, no thread hop) only when
+#: the session's last one took at most this much CPU [ms] (CPU, not wall time: on a busy
+#: machine wall time says how loaded it is); the loop serves no other request meanwhile
+INLINE_MAX_MS = 5.0
+
 
 def default_recorder_factory() -> RecorderFactory | None:
     """``service.recording.SessionRecorder``, or None when that module is not there."""
@@ -115,6 +120,7 @@ class Session:
     unrecorded: collections.deque[tuple[Any, ...]] = field(default_factory=collections.deque)  # answered steps not yet handed to the recorder
     record_lock: threading.Lock = field(default_factory=threading.Lock)
     recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
+    step_cpu_ms: float = math.inf  # CPU time of the last answered step (``SessionManager.try_step``)
 
     @property
     def dof(self) -> int:
@@ -308,8 +314,24 @@ class SessionManager:
         """Validate, step the session's controller, answer. The step's recording is queued at
         once (``service.record_worker``: O(1), the writer is not woken); ``defer`` (a list for
         work to run after the answer is sent) is kept for the callers' interface and stays empty."""
-        t_in = time.perf_counter()
+        out = self._step(sid, req, wait=True)
+        assert out is not None
+        return out
+
+    def try_step(self, sid: str, req: StepRequest) -> dict[str, Any] | None:
+        """``step`` when it is short and cannot wait, for a caller that must not block (the
+        event loop); None, with nothing changed, when it should run in a thread instead: the
+        session follows a roadmap (a step may plan a corridor), its last step took more than
+        ``INLINE_MAX_MS`` of CPU (or it has not stepped yet), its lock is held (a delete, the
+        watchdog's sweep), or the watchdog is due to halt it (closing a recording takes long).
+        Errors are raised as by ``step``."""
+        return self._step(sid, req, wait=False)
+
+    def _step(self, sid: str, req: StepRequest, wait: bool) -> dict[str, Any] | None:
+        t_in, cpu_in = time.perf_counter(), time.thread_time()
         s = self._lookup(sid)
+        if not wait and (s.roadmap_id is not None or not s.step_cpu_ms <= INLINE_MAX_MS):
+            return None
         task = s.task
         q = self._check_q(task, req.q, "q")
         n = task.n_points
@@ -321,7 +343,9 @@ class SessionManager:
                 feats[i] = f
         t = float(req.t)
         t_lock = time.perf_counter()
-        if not s.lock.acquire(timeout=self.settings.lock_timeout_s):
+        if not s.lock.acquire(timeout=self.settings.lock_timeout_s if wait else 0.0):
+            if not wait:
+                return None
             raise SessionBusy(f"session {sid!r} is still busy with an earlier step after {self.settings.lock_timeout_s:g} s; send one step at a time")
         try:
             lock_wait = (time.perf_counter() - t_lock) * 1e3
@@ -330,6 +354,8 @@ class SessionManager:
             if s.state == "active":
                 idle = time.monotonic() - s.last_activity
                 if idle > self.settings.watchdog_s:
+                    if not wait:
+                        return None
                     self._halt(s, idle)
             if s.state == "halted":
                 result = StepResult.stop(q, "halted", s.halted_detail or "the session was halted", task.image_error(feats))
@@ -362,6 +388,7 @@ class SessionManager:
         finally:
             s.lock.release()
         service_ms = (time.perf_counter() - t_in) * 1e3
+        s.step_cpu_ms = (time.thread_time() - cpu_in) * 1e3
         self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
         return self.step_body(result, index, service_ms, lock_wait)
 

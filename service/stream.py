@@ -27,8 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-from collections.abc import Callable
-from functools import partial
 from typing import Any
 
 import anyio
@@ -40,6 +38,7 @@ from service.auth import check_token
 from service.errors import DomainError
 from service.http_errors import answer
 from service.schemas import StepRequest
+from service.step_wire import plain_step
 
 router = APIRouter()
 
@@ -63,16 +62,11 @@ def _validation_frame(err: ValidationError) -> dict[str, Any]:
     return {"error": "validation", "status": 422, "message": message, "detail": detail}
 
 
-def _step_text(manager: Any, sid: str, req: StepRequest, later: list[Callable[[], None]]) -> str:
-    """The step and its answer frame, serialised in the step's thread (not on the event loop):
+def _step_text(manager: Any, sid: str, req: StepRequest) -> str:
+    """The step and its answer frame in a thread of the step pool (not on the event loop):
     ``pydantic_core.to_json`` of the answer dict, as the REST route (``StepJSONResponse``);
     non-finite floats cannot occur (``step_body`` maps them to null)."""
-    return pydantic_core.to_json(manager.step(sid, req, defer=later)).decode()
-
-
-def _run_all(calls: list[Callable[[], None]]) -> None:
-    for call in calls:
-        call()
+    return pydantic_core.to_json(manager.step(sid, req)).decode()
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")
@@ -97,11 +91,15 @@ async def stream(ws: WebSocket, session_id: str) -> None:
     admission = app.state.admission
     pools = app.state.pools
     limit = settings.body_limit
+    watchdog_s = settings.watchdog_s
+    try_step = getattr(manager, "try_step", None)  # None: --workers N, every step is a call to a worker process
+    receive = ws.receive
     while True:
         try:
-            msg = await asyncio.wait_for(ws.receive(), timeout=settings.watchdog_s)
+            async with asyncio.timeout(watchdog_s):
+                msg = await receive()
         except TimeoutError:
-            await ws.close(CLOSE_IDLE, _reason(f"no step for {settings.watchdog_s:g} s (the service's watchdog): the session is halted"))
+            await ws.close(CLOSE_IDLE, _reason(f"no step for {watchdog_s:g} s (the service's watchdog): the session is halted"))
             return
         if msg["type"] == "websocket.disconnect":
             return
@@ -112,35 +110,38 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         if len(text) > limit:
             await ws.close(CLOSE_TOO_BIG, _reason(f"frame larger than the service's limit of {limit} bytes"))
             return
-        try:
-            data = json.loads(text)
-        except ValueError as exc:
-            await ws.close(CLOSE_INVALID, _reason(f"frame is not JSON ({exc})"))
-            return
-        if not isinstance(data, dict):
-            await ws.close(CLOSE_INVALID, _reason(f"a step frame is a JSON object with q, features and t, not a {type(data).__name__}"))
-            return
-        try:
-            req = StepRequest.model_validate(data)
-        except ValidationError as err:
-            app.state.metrics.rejected.labels("422").inc()
-            await ws.send_text(json.dumps(_validation_frame(err)))
-            continue
-        later: list[Callable[[], None]] = []
+        req = plain_step(text)
+        if req is None:  # not plainly valid: the ordinary validation, for its exact message
+            try:
+                data = json.loads(text)
+            except ValueError as exc:
+                await ws.close(CLOSE_INVALID, _reason(f"frame is not JSON ({exc})"))
+                return
+            if not isinstance(data, dict):
+                await ws.close(CLOSE_INVALID, _reason(f"a step frame is a JSON object with q, features and t, not a {type(data).__name__}"))
+                return
+            try:
+                req = StepRequest.model_validate(data)
+            except ValidationError as err:
+                app.state.metrics.rejected.labels("422").inc()
+                await ws.send_text(json.dumps(_validation_frame(err)))
+                continue
         try:
             with admission.one_at_a_time(session_id):
-                out = await anyio.to_thread.run_sync(partial(_step_text, manager, session_id, req, later), limiter=pools.steps)
+                body = try_step(session_id, req) if try_step is not None else None  # short: on the loop, no thread hop
+                if body is not None:
+                    out = pydantic_core.to_json(body).decode()
+                else:
+                    out = await anyio.to_thread.run_sync(_step_text, manager, session_id, req, limiter=pools.steps)
         except DomainError as exc:
-            status, body, _ = answer(exc)
+            status, err_body, _ = answer(exc)
             app.state.metrics.rejected.labels(str(status)).inc()
             if status in (404, 410):
                 await ws.close(CLOSE_ENDED, _reason(exc.message))
                 return
-            await ws.send_text(json.dumps({**body, "status": status}))
+            await ws.send_text(json.dumps({**err_body, "status": status}))
             continue
         try:
             await ws.send_text(out)
         except WebSocketDisconnect:
             return
-        if later:
-            await anyio.to_thread.run_sync(_run_all, later)

@@ -54,13 +54,8 @@ class StepJSONResponse(JSONResponse):
         return content if isinstance(content, bytes) else super().render(content)
 
 
-def _step_json(sessions: deps.Sessions, sid: str, body: StepRequest, later: list[Any]) -> bytes:
-    return pydantic_core.to_json(sessions.step(sid, body, defer=later))
-
-
-def _run_all(calls: list[Any]) -> None:
-    for call in calls:
-        call()
+def _step_json(sessions: deps.Sessions, sid: str, body: StepRequest) -> bytes:
+    return pydantic_core.to_json(sessions.step(sid, body))
 
 
 @router.post("", status_code=201, response_model=SessionCreated, responses=_errors(409, 413, 422, 429, 503))
@@ -80,10 +75,13 @@ async def step(session_id: str, body: StepRequest, request: Request) -> StepJSON
     sessions: deps.Sessions = state.sessions
     pools: Pools = state.pools
     admission: StepAdmission = state.admission
-    later: list[Any] = []
+    try_step = getattr(sessions, "try_step", None)  # short steps on the loop (service.sessions.SessionManager.try_step)
     with admission.one_at_a_time(session_id):
-        out = await anyio.to_thread.run_sync(functools.partial(_step_json, sessions, session_id, body, later), limiter=pools.steps)
-    return StepJSONResponse(out, background=BackgroundTask(_run_all, later) if later else None)
+        out = try_step(session_id, body) if try_step is not None else None
+        if out is not None:
+            return StepJSONResponse(pydantic_core.to_json(out))
+        content = await anyio.to_thread.run_sync(functools.partial(_step_json, sessions, session_id, body), limiter=pools.steps)
+    return StepJSONResponse(content)
 
 
 @router.get("/{session_id}", response_model=SessionState, responses=_errors(404, 410, 503))
