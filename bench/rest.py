@@ -54,6 +54,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 overhead[self.key].append(ms - float(inner_ms))
             return r
 
+    health: list[float] = []
     task = ServoTask.from_cell(cell, ctx.world())
     ctx.status("rest: in-process episode")
     run_episode(Timed(MpcServo(task), "local"), Plant.from_cell(cell, world=task.world), max_steps=steps)
@@ -69,9 +70,12 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                     ctx.status(f"rest: episode over {'the WebSocket stream' if stream else 'HTTP'}")
                     remote = RemoteServo(client, cell.name, stream=stream)
                     remote.reset()  # the session is created outside the CPU window
+                    probe = _HealthProbe(url) if key == "stream" else None
                     c0, n0 = process_cpu_s(proc.pid), len(times[key])
                     run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps, reset=False)
                     cpu_ms[key] = (process_cpu_s(proc.pid) - c0) * 1e3 / max(1, len(times[key]) - n0)
+                    if probe is not None:
+                        health = probe.stop()
                     remote.close()
                 client.close()
             finally:
@@ -100,8 +104,46 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("in-process step CPU, mean", mean_local_cpu, "ms", detail="CPU time of this thread per MpcServo.step"),
         Figure("REST: service CPU per step over the in-process step", cpu_ms.get("rest", nan) - mean_local_cpu, "ms", detail=cpu_note),
         Figure("stream: service CPU per step over the in-process step", cpu_ms.get("stream", nan) - mean_local_cpu, "ms", detail=cpu_note),
+        Figure("/healthz p99 while a session streams", pct(health, 99), "ms",
+               detail=f"{len(health)} GET /healthz every 20 ms from another thread during the stream episode: short steps run on the event loop "
+               "(service.sessions.SessionManager.try_step), and other requests wait at most for one of them"),
         Figure("recording: service CPU per step it adds", cpu_ms.get("rest-rec", nan) - cpu_ms.get("rest", nan), "ms",
                detail="service CPU per REST step with recording minus without: the recorder thread's batches included"),
     ]
 
 
+
+
+_PROBE = """
+import http.client, json, sys, time
+host, port = sys.argv[1], int(sys.argv[2])
+conn, lat = http.client.HTTPConnection(host, port, timeout=10), []
+while sys.stdin.readable():
+    t0 = time.perf_counter()
+    conn.request("GET", "/healthz")
+    conn.getresponse().read()
+    lat.append((time.perf_counter() - t0) * 1e3)
+    import select
+    if select.select([sys.stdin], [], [], 0.02)[0]:
+        break
+print(json.dumps(lat))
+"""
+
+
+class _HealthProbe:
+    """``GET /healthz`` every 20 ms from a process of its own (no GIL shared with the timed
+    client) until ``stop()``, which returns the latencies [ms]."""
+
+    def __init__(self, url: str) -> None:
+        import subprocess
+        import sys
+        from urllib.parse import urlsplit
+
+        u = urlsplit(url)
+        self._proc = subprocess.Popen([sys.executable, "-c", _PROBE, str(u.hostname), str(u.port)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+
+    def stop(self) -> list[float]:
+        import json
+
+        out, _ = self._proc.communicate("stop\n", timeout=30)
+        return [float(x) for x in json.loads(out or "[]")]

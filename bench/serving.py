@@ -5,18 +5,21 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
+STARTUP_S = 240.0  # imports and the bundled cells: seconds on a quiet machine, minutes on a saturated one
+
 
 def start_local_service(tmp: Path, record: bool = False, workers: int = 1, env: dict[str, str] | None = None) -> tuple[subprocess.Popen, str]:
     """``servoplan serve`` on a free loopback port with ``tmp/roadmaps``, ``workers``
     session processes (1: sessions in the HTTP process, the service's default), recording
     to ``tmp/recordings`` when ``record``; returns the process and its URL once healthy."""
-    from clients.local_service import free_port, start_service, wait_healthy
+    from clients.local_service import free_port, start_service, stop_service, wait_healthy
 
     port = free_port()
     log = tmp / f"service-{port}.log"
     proc = start_service(port, tmp / "roadmaps", tmp / "recordings" if record else None, log, workers=workers, env=env)
     url = f"http://127.0.0.1:{port}"
-    if not wait_healthy(url, proc):
+    if not wait_healthy(url, proc, timeout=STARTUP_S):
+        stop_service(proc)  # not left behind (the section's isolation check)
         raise RuntimeError(f"service did not start: {log.read_text()[-2000:]}")
     return proc, url
 

@@ -151,6 +151,9 @@ def config(app: Any, settings: Settings, log_level: str = "warning", **kw: Any) 
         timeout_keep_alive=KEEP_ALIVE_S,
         limit_concurrency=MAX_CONNECTIONS,
         timeout_graceful_shutdown=10,
+        # a step stream's frames are small JSON (0.5 kB in, 6 kB out) at 30-100 Hz: zlib on every
+        # frame at both ends cost more CPU than the bytes it saves (clients.client.StepStream)
+        ws_per_message_deflate=False,
         lifespan="on",
         **kw,
     )

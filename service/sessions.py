@@ -69,7 +69,7 @@ RecorderFactory = Callable[[Path, ServoTask, str], Any]
 #: a step runs on the caller's thread (``try_step``: the event loop, no thread hop) only when
 #: the session's last one took at most this much CPU [ms] (CPU, not wall time: on a busy
 #: machine wall time says how loaded it is); the loop serves no other request meanwhile
-INLINE_MAX_MS = 5.0
+INLINE_MAX_MS = 10.0
 
 
 def default_recorder_factory() -> RecorderFactory | None:

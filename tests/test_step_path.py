@@ -1,0 +1,226 @@
+"""The step's fast path: ``service.step_wire.plain_step`` against pydantic's validation (the
+independent truth), ``SessionManager.try_step`` (a step on the event loop only when it is
+short and cannot wait), ``service.step_lane.StepLane`` (plainly valid REST steps answered
+without FastAPI, everything else handed on), and the watchdog and other requests while a
+session streams back to back (real uvicorn on 127.0.0.1)."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from pydantic import ValidationError
+
+from clients.client import ServoClient, _step_body
+from controller.task import ServoTask
+from planner.cell import load_cell
+from service.admission import Pools
+from service.app import create_app
+from service.schemas import StepRequest
+from service.sessions import INLINE_MAX_MS
+from service.settings import Settings
+from service.step_lane import StepLane
+from service.step_wire import plain_step
+from serving import running
+
+CELL = load_cell("paper-experiment")
+TASK = ServoTask.from_cell(CELL)
+
+
+def _truth(raw: bytes) -> StepRequest | None:
+    """What the ordinary path makes of ``raw``: ``json.loads`` then pydantic (None: refused)."""
+    try:
+        data = json.loads(raw)
+        return StepRequest.model_validate(data) if isinstance(data, dict) else None
+    except (ValueError, ValidationError):
+        return None
+
+
+def _same(fast: StepRequest, truth: StepRequest) -> None:
+    assert fast.model_dump() == truth.model_dump()
+    assert all(type(x) is float for x in fast.q) and type(fast.t) is float
+    assert all(f is None or all(type(x) is float for x in f) for f in fast.features)
+
+
+def _measurement(q: np.ndarray) -> np.ndarray:
+    return TASK.model.features(q)
+
+
+_numbers = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(min_value=-(2**70), max_value=2**70), st.booleans(),
+    st.sampled_from([0, -0.0, 9e9, -9e9, 9.000000001e9, 1e18, -1e18, 2**63, 2**64 - 1, 1e308]), st.text(max_size=3), st.none(),
+)
+_pixel = st.one_of(st.none(), st.lists(_numbers, min_size=0, max_size=3), _numbers)
+_step_like = st.fixed_dictionaries(
+    {},
+    optional={
+        "q": st.one_of(st.lists(_numbers, min_size=0, max_size=9), _numbers),
+        "features": st.one_of(st.lists(_pixel, min_size=0, max_size=12), _numbers),
+        "t": _numbers,
+        "extra": _numbers,
+    },
+)
+
+
+@settings(max_examples=300, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
+@given(_step_like)
+def test_plain_step_accepts_nothing_pydantic_refuses(doc: dict[str, Any]) -> None:
+    """Random near-step documents (NaN and Infinity literals, integers beyond 64 bits, bools,
+    strings, wrong sizes, extra keys): whatever ``plain_step`` accepts, pydantic accepts
+    with the same values; the rest goes the ordinary way."""
+    raw = json.dumps(doc, allow_nan=True).encode()
+    fast = plain_step(raw)
+    if fast is not None:
+        truth = _truth(raw)
+        assert truth is not None, raw
+        _same(fast, truth)
+
+
+@pytest.mark.parametrize("raw", [
+    b'{"q": [1, 2, 3, 4, 5, 6], "features": [[1, 2], null], "t": 0}',
+    b'{"q": [12345678901234567890123, 0], "features": [[1, 2]], "t": 0}',  # json.loads keeps the int, orjson makes it a float
+    b'{"q": [18446744073709551615], "features": [[1, 2]], "t": 0}',
+    b'{"q": [1e400], "features": [[1, 2]], "t": 0}',
+    b'{"q": [NaN], "features": [[1, 2]], "t": 0}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 9e9}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 9.0000001e9}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "t": 2}',
+    b'{"q": [true], "features": [[1, 2]], "t": 0}',
+    b'{"q": [0.5], "features": [[1, 2, 3]], "t": 0}',
+    b'{"q": [0.5], "features": [], "t": 0}',
+    b'{"q": [0.5], "features": [[1, 2]]}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 0, "x": null}',
+    b'\xef\xbb\xbf{"q": [0.5], "features": [[1, 2]], "t": 0}',
+    b'[{"q": [0.5], "features": [[1, 2]], "t": 0}]',
+])
+def test_plain_step_on_the_edges(raw: bytes) -> None:
+    fast, truth = plain_step(raw), _truth(raw)
+    if fast is not None:
+        assert truth is not None
+        _same(fast, truth)
+
+
+def test_plain_step_takes_every_frame_the_client_sends() -> None:
+    """The fast path is the common path: the client's own step frames, with lost points, are all plain."""
+    rng = np.random.default_rng(0)
+    for k in range(50):
+        q = CELL.q0 + rng.normal(0, 0.05, CELL.q0.shape)
+        f = _measurement(q)
+        f[rng.random(len(f)) < 0.2] = np.nan
+        raw = _step_body(q, f, 0.1 * k)
+        fast = plain_step(raw)
+        assert fast is not None, raw
+        _same(fast, _truth(raw))  # type: ignore[arg-type]
+
+
+def _without_timings(a: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in a.items() if k != "timings_ms"}
+
+
+def test_try_step_runs_short_steps_and_declines_the_rest() -> None:
+    """``try_step`` answers exactly as ``step`` (a twin session stepped the ordinary way) once
+    the session has a short step behind it; it declines (None, the session unchanged) the
+    first step, a step while the session's lock is held, and one that would halt the session."""
+    app = create_app(Settings(watchdog_s=30.0), recorder_factory=None)
+    manager = app.state.sessions
+    from service.schemas import SessionCreate
+
+    a, b = (manager.create(SessionCreate(cell="paper-experiment")) for _ in range(2))
+    q = CELL.q0.copy()
+
+    def req(t: float) -> StepRequest:
+        return StepRequest(q=q.tolist(), features=[list(p) for p in _measurement(q)], t=t)
+
+    assert manager.try_step(a.id, req(0.0)) is None and a.steps == 0  # never stepped: no cost known yet
+    for k in range(2):  # in a thread: the first steps of a session cost more (its caches), then steps are short
+        first = [manager.step(s.id, req(0.1 * k)) for s in (a, b)]
+        assert _without_timings(first[0]) == _without_timings(first[1])
+    inline = 0
+    for k in range(2, 12):
+        got = manager.try_step(a.id, req(0.1 * k))
+        if got is None:  # declined only for the cost of the step before
+            assert a.step_cpu_ms > INLINE_MAX_MS, f"step {k} declined after a step of {a.step_cpu_ms:.2f} ms CPU"
+            got = manager.step(a.id, req(0.1 * k))
+        else:
+            inline += 1
+        assert _without_timings(got) == _without_timings(manager.step(b.id, req(0.1 * k)))
+    assert inline >= 5, f"{inline} of 10 steps on the caller's thread"
+    with a.lock:  # a delete or the watchdog's sweep holds it
+        assert manager.try_step(a.id, req(2.0)) is None
+    assert a.steps == 12 and a.last_t == pytest.approx(1.1)
+    a.last_activity -= 31.0  # as if 31 s had passed: the watchdog is due, and halting closes the recording (too long for the loop)
+    assert manager.try_step(a.id, req(2.0)) is None and a.state == "active"
+    assert manager.step(a.id, req(2.0))["reason"] == "halted"
+    manager.close_all()
+
+
+def test_step_lane_answers_plain_steps_and_hands_on_the_rest() -> None:
+    """The lane answers a plain step itself (the app below it never sees it) with the
+    session's answer; a step with another Content-Type, or one that is not plainly valid,
+    reaches the app with its body intact."""
+    app = create_app(Settings(), recorder_factory=None)
+    manager = app.state.sessions
+    from service.schemas import SessionCreate
+
+    sid = manager.create(SessionCreate(cell="paper-experiment")).id
+    q = CELL.q0.copy()
+    body = _step_body(q, _measurement(q), 0.0)
+    seen: list[bytes] = []
+    rejected: list[int] = []
+
+    async def below(scope: Any, receive: Any, send: Any) -> None:
+        msg = await receive()
+        seen.append(msg["body"])
+        await send({"type": "http.response.start", "status": 299, "headers": []})
+        await send({"type": "http.response.body", "body": b"app"})
+
+    async def post(raw: bytes, content_type: bytes = b"application/json", path: str = f"/v1/sessions/{sid}/step") -> tuple[int, bytes]:
+        app.state.pools = Pools(4)
+        lane = StepLane(below, app.state, rejected.append)
+        scope = {"type": "http", "method": "POST", "path": path, "root_path": "", "headers": [(b"content-type", content_type)]}
+        sent: list[dict[str, Any]] = []
+
+        async def receive() -> dict[str, Any]:
+            return {"type": "http.request", "body": raw, "more_body": False}
+
+        async def send(msg: dict[str, Any]) -> None:
+            sent.append(msg)
+
+        await lane(scope, receive, send)
+        return sent[0]["status"], b"".join(m.get("body", b"") for m in sent[1:])
+
+    status, out = asyncio.run(post(body))
+    assert status == 200 and not seen and json.loads(out)["step"] == 0
+    assert asyncio.run(post(body, b"application/json; charset=utf-8")) == (299, b"app") and seen == [body]
+    bad = body.replace(b'"t":0.0', b'"t":NaN')
+    assert asyncio.run(post(bad)) == (299, b"app") and seen[-1] == bad
+    status, out = asyncio.run(post(body, path="/v1/sessions/nope/step"))  # a domain error: the service's answer, counted
+    assert status == 404 and json.loads(out)["error"] == "not_found" and rejected == [404]
+    manager.close_all()
+
+
+def test_watchdog_and_other_requests_while_a_session_streams() -> None:
+    """One session stepped back to back over the stream (its steps on the event loop): an idle
+    session is still halted by the watchdog, and state and health requests are answered."""
+    with running(watchdog_s=3.0, sweep_interval_s=0.2) as url, ServoClient(url) as c:
+        busy, idle = c.create_session("paper-experiment"), c.create_session("paper-experiment")
+        q = CELL.q0.copy()
+        f = _measurement(q)
+        halted = False
+        with c.stream(busy) as s:
+            deadline = time.monotonic() + 30.0
+            k = 0
+            while time.monotonic() < deadline and not halted:
+                for _ in range(20):
+                    s.step(q, f, 0.01 * k)
+                    k += 1
+                assert c.health()["status"] == "ok"
+                halted = c.state(idle)["state"] == "halted"
+        assert halted, "the idle session was not halted while another streamed"
+        assert c.state(busy)["state"] == "active" and c.state(busy)["steps"] == k
