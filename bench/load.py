@@ -232,7 +232,7 @@ def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
             parts.append(f"at {n}: p99 {pct(at['lat'], 99):.1f} ms; {_cpu_detail(at)}")
         if first_fail is not None:
             parts.append(f"at {first_fail['n']} (fails): p99 {pct(first_fail['lat'], 99):.1f} ms, {int(np.sum(first_fail['lat'] > DEADLINE_MS))} late; {_cpu_detail(first_fail)}")
-        name = "largest 30 Hz session count that holds" + (", recording on" if record else "")
+        name = "same, recording on" if record else "largest 30 Hz session count that holds"  # the names bench.record looks up
         figures.append(Figure(name, n, "sessions", detail="; ".join(parts) + ("; every session recorded to .rrd" if record else "")))
     return figures
 

@@ -105,7 +105,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("REST: service CPU per step over the in-process step", cpu_ms.get("rest", nan) - mean_local_cpu, "ms", detail=cpu_note),
         Figure("stream: service CPU per step over the in-process step", cpu_ms.get("stream", nan) - mean_local_cpu, "ms", detail=cpu_note),
         Figure("/healthz p99 while a session streams", pct(health, 99), "ms",
-               detail=f"{len(health)} GET /healthz every 20 ms from another thread during the stream episode: short steps run on the event loop "
+               detail=f"{len(health)} GET /healthz every 20 ms from another process during the stream episode: short steps run on the event loop "
                "(service.sessions.SessionManager.try_step), and other requests wait at most for one of them"),
         Figure("recording: service CPU per step it adds", cpu_ms.get("rest-rec", nan) - cpu_ms.get("rest", nan), "ms",
                detail="service CPU per REST step with recording minus without: the recorder thread's batches included"),

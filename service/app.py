@@ -10,8 +10,10 @@ admission, the thread pools), the middlewares and the lifespan. Every error is J
 ``{"error": kind, "message": text[, "detail": [...]]}`` (``service.http_errors``).
 
 The step and create endpoints run their CPU-bound work in threads (``service.admission``:
-one step per session in flight, separate pools for steps and creates), so a solve never
-blocks the event loop or other sessions' requests.
+one step per session in flight, separate pools for steps and creates), except a step that
+is known to be short (``SessionManager.try_step``: about a millisecond, no roadmap), which
+runs on the event loop without the thread hop; the plainly valid REST steps are answered
+by ``service.step_lane.StepLane`` before FastAPI's routing.
 """
 
 from __future__ import annotations

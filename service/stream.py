@@ -21,6 +21,11 @@ Protocol
 - The session ended (deleted, forgotten after a halt, or lost with its worker): close **4410**.
 - Watchdog: no frame for ``watchdog_s`` closes the stream with **4408**; the session is
   halted by the service's watchdog as for REST (later steps answer ``halted``).
+
+Per frame: a plainly valid frame is decoded by ``service.step_wire.plain_step`` (orjson,
+checks by hand), any other by ``json.loads`` and pydantic for the exact message; the step
+runs on the event loop when ``SessionManager.try_step`` takes it (short, no roadmap, the
+lock free), else in the step pool; no permessage-deflate (``service.server``).
 """
 
 from __future__ import annotations
