@@ -67,7 +67,15 @@ class _Controllers:
 def _cell_controller(url: str, cell_name: str, seed: int, start_at: float, duration: float, rate: float) -> dict[str, Any]:
     """One simulated cell controller in its own process (module docstring): step a session at
     ``rate`` Hz from ``start_at`` (wall clock) for ``duration`` s. Client-side latencies [ms],
-    errors, and this process's CPU seconds over the stepping window."""
+    errors, and this process's CPU seconds over the stepping window; a controller that could
+    not start its session counts one error and says why (``failed``)."""
+    try:
+        return _control(url, cell_name, seed, start_at, duration, rate)
+    except Exception as exc:  # noqa: BLE001 - reported, not raised through the pool
+        return {"lat": [], "errors": 1, "cpu_s": 0.0, "failed": f"{type(exc).__name__}: {exc}"}
+
+
+def _control(url: str, cell_name: str, seed: int, start_at: float, duration: float, rate: float) -> dict[str, Any]:
     from clients.client import ServoClient
     from planner.cell import load_cell
     from sim.plant import Plant

@@ -53,6 +53,9 @@ class ServiceError(RuntimeError):
         self.code = code
         self.body = body
 
+    def __reduce__(self) -> tuple[Any, ...]:
+        return (ServiceError, (self.status, self.message, self.code, self.body))  # picklable: crosses process pools
+
 
 def _pixels(features: Any) -> list[list[float] | None]:
     """(n, 2) with NaN rows → [[u, v] | None]."""

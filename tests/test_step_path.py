@@ -224,3 +224,14 @@ def test_watchdog_and_other_requests_while_a_session_streams() -> None:
                 halted = c.state(idle)["state"] == "halted"
         assert halted, "the idle session was not halted while another streamed"
         assert c.state(busy)["state"] == "active" and c.state(busy)["steps"] == k
+
+
+def test_service_error_pickles() -> None:
+    """A controller process's ``ServiceError`` crosses a multiprocessing pool (the load bench);
+    before, unpickling it raised TypeError in the pool's result thread and the run hung."""
+    import pickle
+
+    from clients.client import ServiceError
+
+    e = pickle.loads(pickle.dumps(ServiceError(429, "too many sessions", "too_many_sessions", {"error": "too_many_sessions"})))
+    assert (e.status, e.message, e.code, e.body, str(e)) == (429, "too many sessions", "too_many_sessions", {"error": "too_many_sessions"}, "429: too many sessions")
