@@ -10,8 +10,10 @@ admission, the thread pools), the middlewares and the lifespan. Every error is J
 ``{"error": kind, "message": text[, "detail": [...]]}`` (``service.http_errors``).
 
 The step and create endpoints run their CPU-bound work in threads (``service.admission``:
-one step per session in flight, separate pools for steps and creates), so a solve never
-blocks the event loop or other sessions' requests.
+one step per session in flight, separate pools for steps and creates), except a step that
+is known to be short (``SessionManager.try_step``: about a millisecond, no roadmap), which
+runs on the event loop without the thread hop; the plainly valid REST steps are answered
+by ``service.step_lane.StepLane`` before FastAPI's routing.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from service.routes import sessions as sessions_routes
 from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
+from service.step_lane import StepLane
 from service.stream import router as stream_router
 
 
@@ -166,6 +169,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     app.state.cells = cells
     app.state.sessions = manager
     app.state.admission = StepAdmission()
+    # innermost: the plainly valid REST steps, answered without FastAPI's per-request work (service.step_lane)
+    app.add_middleware(StepLane, state=app.state, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     app.add_middleware(BodyLimit, limit=settings.body_limit, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
     # added last, so outermost: an unauthenticated /v1 request is refused before its body is read
     app.add_middleware(TokenGate, token=settings.token, on_reject=lambda status: metrics.rejected.labels(str(status)).inc())
