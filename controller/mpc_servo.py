@@ -356,7 +356,7 @@ class MpcServo:
         w = ex.inflation(qp, want)
         tau = self.dcc.motion(2.0 * w) + self.recovery_tolerance
         inside = inside | (eta_q < tau)  # bodies so near the margin that no certificate can keep it
-        floor = np.where(inside, np.maximum(eta_q - tau, -(self.dcc.margin - 1e-3)), 0.0)
+        floor = np.where(inside, np.maximum(eta_q - tau, -(self.dcc.min_margin - 1e-3)), 0.0)
         floor = np.minimum(floor, 0.0)
         queries = 0
         for lam in (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125):

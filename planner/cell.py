@@ -230,11 +230,29 @@ class MpcSpec(StrictModel):
 
 
 class CollisionSpec(StrictModel):
+    """The safety margins and which pairs are checked.
+
+    ``margin`` (δ) covers what the cell does not know exactly: obstacle poses, the robot's
+    calibration in the cell. ``self_margin`` (δ_s, default δ) is the margin of the robot's
+    own pairs (self-collision), whose geometry comes from its URDF alone: every self pair is
+    kept farther apart than δ_s, every robot-obstacle and robot-base pair farther than δ
+    (the base column is part of the robot: its pairs use δ_s too).
+    """
+
     margin: float = Field(0.01, ge=0.0, le=0.2, description="safety margin delta [m], 0 to 0.2")
+    self_margin: float | None = Field(
+        None, ge=0.0, le=0.2, allow_inf_nan=False,
+        description="safety margin of the robot's own pairs (self-collision) [m], 0 to 0.2; default: margin",
+    )
     self_collision: bool = False
     ignore_pairs: list[Annotated[list[Name], Field(min_length=2, max_length=2)]] = Field(
         default_factory=list, max_length=1000, description="link pairs never checked against each other (self-collision)"
     )
+
+    @property
+    def self_delta(self) -> float:
+        """δ_s: ``self_margin``, or ``margin`` when it is not given."""
+        return self.margin if self.self_margin is None else float(self.self_margin)
 
 
 class RoadmapSpec(StrictModel):
@@ -390,12 +408,20 @@ class Cell(StrictModel):
         return self._hash({
             "robot": self._robot_dump(),
             "obstacles": [o.model_dump(mode="json") for o in self.obstacles],
-            "collision": self.collision.model_dump(mode="json"),
+            "collision": self._collision_dump(),
         })
 
     def robot_hash(self) -> str:
         """SHA-256 of the robot alone: its URDF file and the cell's robot settings (limits, velocity scale)."""
         return self._hash(self._robot_dump())
+
+    def _collision_dump(self) -> dict[str, Any]:
+        """collision settings for hashing; ``self_margin`` only when set, so the hashes of
+        cells without it (and their roadmaps) stay what they were."""
+        d = self.collision.model_dump(mode="json")
+        if d["self_margin"] is None:
+            del d["self_margin"]
+        return d
 
     def _robot_dump(self) -> dict[str, Any]:
         """robot settings for hashing; the fields added for other arms only when set, so the

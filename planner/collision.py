@@ -19,11 +19,18 @@ distance counts for the body farther down the chain only: body b's pose relative
 a < b depends on joints a+1..b alone, and a point of body b moves relative to body a by at
 most Σ_{j>a} R[j, b]·|Δq_j| <= ℓ_b, so DCC's per-body test ℓ_b < η_b(qa) + η_b(qb)
 certifies that pair too (``planner.bounds``). The fixed base is body −1, like an obstacle.
+
+Margins: ``margin`` (δ) for robot-obstacle pairs, ``self_margin`` (δ_s, default δ) for
+self pairs, the base's included (``planner.cell.CollisionSpec``). Distances stay raw
+(``distance``, ``collides``: contact is contact); ``clearance_channels`` subtracts each
+pair's own margin, which is what DCC certifies against.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+
+import math
 
 import numba
 import numpy as np
@@ -108,9 +115,14 @@ class CollisionWorld:
         self_collision: bool = False,
         ignore_pairs: Sequence[Sequence[str]] = (),
         distance_tolerance: float = DISTANCE_TOLERANCE,
+        self_margin: float | None = None,
     ) -> None:
         self.robot = robot
         self.margin = float(margin)
+        self.self_margin = self.margin if self_margin is None else float(self_margin)
+        for what, v in (("margin", self.margin), ("self_margin", self.self_margin)):
+            if not (math.isfinite(v) and v >= 0.0):
+                raise ObstacleError(f"collision.{what}: must be a finite distance >= 0 m, got {v!r}")
         self.distance_tolerance = float(distance_tolerance)
         self.obstacles = list(obstacles)
         for i, ob in enumerate(self.obstacles):
@@ -178,7 +190,7 @@ class CollisionWorld:
         ignore = [list(p) for p in c.ignore_pairs]
         if c.self_collision:
             ignore += robot_ignore_pairs(cell.urdf_path())
-        world = cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, ignore)
+        world = cls(robot, _obstacle_shapes(cell), c.margin, c.self_collision, ignore, self_margin=c.self_delta)
         got = [o.name for o in world.obstacles]
         want = [o.name for o in cell.obstacles]
         if got != want or len(world._kind) != len(want):
@@ -255,6 +267,22 @@ class CollisionWorld:
         c = self._channel_consts()
         per_body, pairs = _channels(P0, P1, self._rad, self._shape_body, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad, *c)
         return per_body, pairs
+
+    def clearance_channels(self, q: Array, margin: float | None = None, self_margin: float | None = None) -> Array:
+        """Per DCC channel (bodies, then ``body_pairs``), the smallest distance beyond each
+        pair's own margin:
+
+            per body k:   min( min_o d(k, o) − δ,  min_{base pairs of k} d − δ_s )
+            per pair:     min_{shape pairs of the two bodies} d − δ_s
+
+        (δ, δ_s: the world's ``margin`` and ``self_margin`` unless given). With δ_s = δ it is
+        ``distance_channels`` minus δ, bit for bit (rounding is monotone)."""
+        q = np.asarray(q, dtype=float)
+        P0, P1 = self.segments(q)
+        dm = self.margin if margin is None else float(margin)
+        ds = self.self_margin if self_margin is None else float(self_margin)
+        return _clearance_channels(P0, P1, self._rad, self._shape_body, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
+                                   *self._channel_consts(), dm, ds)
 
     def _channel_consts(self) -> tuple[Array, ...]:
         """The self pairs ``distance_channels`` splits: with the base (per body), between moving bodies (per body pair)."""
@@ -353,6 +381,38 @@ def _channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind
                 best = d
         pairs[g] = best
     return per_body, pairs
+
+
+@numba.njit(cache=True, nogil=True)
+def _clearance_channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind: Array, oR: Array, ot: Array, opar: Array,
+                        orad: Array, ba: Array, bb: Array, bbody: Array, ma: Array, mb: Array, group_start: Array,
+                        margin: float, self_margin: float) -> Array:
+    """``CollisionWorld.clearance_channels`` from the posed segments: the obstacle minima less
+    δ, the base pairs and the moving body pair groups less δ_s, in one compiled call."""
+    none = np.zeros(0, dtype=np.int64)
+    per_body = kernels.body_minima(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, none, none, none, True) - margin
+    for i in range(ba.shape[0]):
+        a, c = ba[i], bb[i]
+        d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c] - self_margin
+        if d < per_body[bbody[i]]:
+            per_body[bbody[i]] = d
+    G = group_start.shape[0]
+    out = np.empty(n_bodies + G)
+    out[:n_bodies] = per_body
+    n = ma.shape[0]
+    for g in range(G):
+        lo = group_start[g]
+        hi = group_start[g + 1] if g + 1 < G else n
+        if hi <= lo:
+            hi = lo + 1
+        best = np.inf
+        for i in range(lo, hi):
+            a, c = ma[i], mb[i]
+            d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c]
+            if i == lo or d < best or d != d:
+                best = d
+        out[n_bodies + g] = best - self_margin
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

@@ -4,7 +4,8 @@ A joint segment q(t) = qa + t·(qb − qa) is free for body k when
 
     ℓ_k = Σ_j R[j, k]·|Δq_j|  <  η_k(qa) + η_k(qb),    η_k = d_k − δ           (eq. 13, 19)
 
-with d_k the body's distance to the obstacles and δ the safety margin. Then every point of
+with d_k the body's distance to the obstacles and δ the safety margin (per channel: δ for
+obstacles, δ_s = ``self_margin`` for the robot's own pairs, see below). Then every point of
 the body stays farther than δ from every obstacle along the segment, and moreover every q
 in the axis-aligned box with corners qa and qb is free (eq. 20): for such q,
 Σ R|q − qa| + Σ R|q − qb| = ℓ_k, so one of the two straight moves to q is certified.
@@ -29,6 +30,10 @@ body a depends on joints a+1..b only, and a point of b moves relative to a by at
 (the joints that move both bodies rigidly cannot bring them closer). Pairs with the fixed
 base are obstacles of the moving body. ``eta`` and ``R`` stay per body for callers: there a
 pair counts for its later body, which is sound too (Σ_{j<=b} R[j, b]·|Δq_j| is larger).
+Each channel's η subtracts its own margin: δ from obstacle distances, δ_s from self pairs
+(the base's included), so a body's channel is min(d_obs − δ, d_base − δ_s) − ε and a pair's
+d − δ_s − ε (``CollisionWorld.clearance_channels``); the argument above holds channel by
+channel, whatever the margin.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from __future__ import annotations
 import hashlib
 import heapq
 import json
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,10 +80,21 @@ class DccResult:
 class Dcc:
     """Certifies joint segments against a collision world; counts its distance queries."""
 
-    def __init__(self, world: CollisionWorld, margin: float | None = None, min_motion: float = 1e-4, inflate: bool = True) -> None:
+    def __init__(
+        self, world: CollisionWorld, margin: float | None = None, min_motion: float = 1e-4, inflate: bool = True,
+        self_margin: float | None = None,
+    ) -> None:
+        """``margin`` (δ) and ``self_margin`` (δ_s) default to the world's; a ``margin`` given
+        without ``self_margin`` sets both."""
         self.world = world
         self.robot = world.robot
         self.margin = world.margin if margin is None else float(margin)
+        if self_margin is not None:
+            self.self_margin = float(self_margin)
+        else:
+            self.self_margin = getattr(world, "self_margin", self.margin) if margin is None else self.margin
+        if not all(math.isfinite(v) and v >= 0.0 for v in (self.margin, self.self_margin)):
+            raise ValueError(f"Dcc: margin and self_margin must be finite and >= 0 m, got {self.margin!r}, {self.self_margin!r}")
         self.min_motion = float(min_motion)
         self.inflate = inflate
         self.R = motion_bounds(self.robot, world.shapes)
@@ -98,9 +115,10 @@ class Dcc:
 
     def certificate_version(self) -> str:
         """SHA-256 of everything a certificate rests on: the motion bounds R, the distance
-        tolerance ε, the margin δ, the robot's collision shapes (moving and base, as the
-        world models them), the self pairs checked, and ``DCC_VERSION``. Roadmaps store it;
-        a stored box is only as good as the bounds and distances it was certified with."""
+        tolerance ε, the margin δ (and δ_s when it differs: a certificate with δ_s = δ means
+        what it always meant), the robot's collision shapes (moving and base, as the world
+        models them), the self pairs checked, and ``DCC_VERSION``. Roadmaps store it; a
+        stored box is only as good as the bounds and distances it was certified with."""
         w = self.world
         shapes = [
             [bs.body, bs.link, bs.shape.kind, [float(x) for x in bs.shape.size], np.round(bs.shape.origin, 12).tolist()]
@@ -114,7 +132,14 @@ class Dcc:
             "shapes": shapes,
             "self_pairs": sorted(sorted(p) for p in w.self_pairs),
         }
+        if self.self_margin != self.margin:
+            payload["self_delta"] = self.self_margin
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+    @property
+    def min_margin(self) -> float:
+        """The smallest margin any channel is certified against: min(δ, δ_s) with self pairs."""
+        return min(self.margin, self.self_margin) if getattr(self.world, "self_collision", False) else self.margin
 
     # --------------------------------------------------------------- distances
     def eta(self, q: Array) -> Array:
@@ -145,12 +170,15 @@ class Dcc:
         return e
 
     def eta_channels(self, q: Array) -> Array:
-        """η per channel (bodies, then body pairs; columns of ``Rx``), cached."""
+        """η per channel (bodies, then body pairs; columns of ``Rx``), each less its own
+        margin (δ or δ_s) and ε, cached."""
         key = b"x" + np.ascontiguousarray(q, dtype=float).tobytes()
         e = self._cache.get(key)
         if e is None:
-            per_body, pairs = self.world.distance_channels(q) if hasattr(self.world, "distance_channels") else (self.world.body_distances(q), np.zeros(0))
-            e = np.concatenate([per_body, pairs]) - self.margin - self.world.distance_tolerance
+            if hasattr(self.world, "clearance_channels"):
+                e = self.world.clearance_channels(q, self.margin, self.self_margin) - self.world.distance_tolerance
+            else:
+                e = self.world.body_distances(q) - self.margin - self.world.distance_tolerance
             self.queries += 1
             if len(self._cache) >= self.cache_limit:
                 self._cache.clear()
@@ -158,7 +186,9 @@ class Dcc:
         return e
 
     def remember(self, q: Array, body_distances: Array) -> None:
-        """Seed the cache with distances computed elsewhere (a roadmap's milestones)."""
+        """Seed the cache with per-body distances computed elsewhere (a roadmap's milestones,
+        stored as η + δ + ε: for a body whose nearest pair is a self pair that is
+        d + δ − δ_s, so the round trip gives back η)."""
         self._cache[np.ascontiguousarray(q, dtype=float).tobytes()] = np.asarray(body_distances) - self.margin - self.world.distance_tolerance
 
     def seed_eta(self, q: Array, eta: Array) -> None:

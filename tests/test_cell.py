@@ -111,6 +111,11 @@ def _mutate(tmp_path: Path, old: str, new: str) -> Path:
         ("skew_deg = 90\numin", "skew_deg = 1e-9\numin", "camera.skew_deg", "greater than or equal to 45"),
         ("width = 1024", "width = 1e9", "camera.width", "valid integer"),
         ("margin = 0.01", 'margin = "0.01"', "collision.margin", "valid number"),
+        ("margin = 0.01", "margin = 0.01\nself_margin = -0.001", "collision.self_margin", "greater than or equal to 0"),
+        ("margin = 0.01", "margin = 0.01\nself_margin = nan", "collision.self_margin", "finite number"),
+        ("margin = 0.01", "margin = 0.01\nself_margin = inf", "collision.self_margin", "finite number"),
+        ("margin = 0.01", "margin = 0.01\nself_margin = 0.5", "collision.self_margin", "less than or equal to 0.2"),
+        ("margin = 0.01", 'margin = 0.01\nself_margin = "0.005"', "collision.self_margin", "valid number"),
     ],
 )
 def test_malformed_cell_names_file_and_field(tmp_path: Path, old: str, new: str, field: str, needle: str) -> None:
@@ -171,3 +176,18 @@ def test_content_hash_tracks_geometry_only() -> None:
     assert parse_cell(data, "b").content_hash() == h0
     data["obstacles"][0]["size"][0] = 0.3
     assert parse_cell(data, "c").content_hash() != h0
+
+
+def test_self_margin_defaults_to_the_margin_and_is_hashed_only_when_set() -> None:
+    """``collision.self_margin`` (δ_s) is the margin when not given, and a cell without it
+    keeps the hash it had before the field existed (its roadmaps stay valid); setting it,
+    even to 0 (MoveIt's unpadded self-collision), is a different scene."""
+    data = tomllib.loads(_bundled_text("paper-experiment"))
+    cell = parse_cell(data, "a")
+    assert cell.collision.self_margin is None and cell.collision.self_delta == cell.collision.margin == 0.01
+    h0 = cell.content_hash()
+    for value in (0.0, 0.005):
+        data["collision"]["self_margin"] = value
+        other = parse_cell(data, "b")
+        assert other.collision.self_delta == value and other.content_hash() != h0
+    assert parse_cell(tomllib.loads(_bundled_text("paper-simulation")), "s").collision.self_delta == 0.005

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from planner.cell import load_cell
-from planner.collision import CollisionWorld
+from planner.cell import cell_files, load_cell
+from planner.collision import CollisionWorld, ObstacleError
+from planner.dcc import Dcc
 from planner.robot import Robot
 from planner.shapes import Shape
 from planner.transforms import make_transform, rot_z
@@ -148,25 +150,143 @@ def _obstacles(cell) -> list[Shape]:
     return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
 
 
-@pytest.mark.parametrize("cell_name", ["paper-experiment", "paper-simulation"])
-def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
-    """With self-collision on (paper-experiment ships with it on; paper-simulation, like the
-    paper's Section III, off), the start is clear of it by more than the margin, and 400
-    random configurations are not all colliding (with every non-adjacent pair checked, all
-    400 were)."""
-    from planner.cell import load_cell
+BUNDLED = [load_cell(p).name for p in cell_files(Path(str(resources.files("planner.cells"))))]
+# share of uniform random configurations within the joint limits that self-collide with the
+# allowed-collision file applied: the A465 about 2 %; the UR5 (joints over ±180-270°, one
+# capsule per link around its mesh: the wrist's capsules meet the forearm's whenever the wrist
+# folds back) about 46 %
+SELF_HIT_SHARE = {"ur5-shelf": 0.6}
 
+
+@pytest.mark.parametrize("cell_name", BUNDLED)
+def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
+    """Every bundled cell checks self-collision; its start is clear of every self pair by
+    more than the self margin; random configurations are not all colliding (with every
+    non-adjacent pair checked, all of them are: the allowed-collision file is what makes
+    self-collision usable)."""
     cell = load_cell(cell_name)
-    if not cell.collision.self_collision:
-        cell = cell.model_copy(update={"collision": cell.collision.model_copy(update={"self_collision": True})})
+    assert cell.collision.self_collision, f"{cell_name} does not check self-collision"
     world = CollisionWorld.from_cell(cell)
-    assert world.self_collision and world.self_pairs
-    assert world.self_pair_distances(cell.q0).min() > cell.collision.margin
+    assert world.self_collision and world.self_pairs and world.self_margin == cell.collision.self_delta
+    assert world.self_pair_distances(cell.q0).min() > world.self_margin
     Q = rng.uniform(world.robot.lower, world.robot.upper, size=(400, world.robot.dof))
-    hits = world.collides(Q)
-    assert 0 < hits.sum() < 0.2 * len(Q)
-    everything = CollisionWorld(world.robot, world.obstacles, self_collision=True)
+    hits = CollisionWorld(world.robot, [], self_collision=True, ignore_pairs=world_ignored(cell)).collides(Q)
+    assert 0 < hits.sum() < SELF_HIT_SHARE.get(cell_name, 0.2) * len(Q)
+    everything = CollisionWorld(world.robot, [], self_collision=True)
     assert everything.collides(Q).all()
+
+
+def world_ignored(cell) -> list[list[str]]:
+    from planner.acm import robot_ignore_pairs
+
+    return [list(p) for p in cell.collision.ignore_pairs] + robot_ignore_pairs(cell.urdf_path())
+
+
+def _fcl_self_contacts(world: CollisionWorld, q: np.ndarray) -> list[tuple[str, str, float]]:
+    """Independent truth: FCL's collide on the URDF's own shapes (boxes, cylinders, capsules,
+    not the world's bounding capsules), for every link pair the world checks: (link, link,
+    penetration depth) of each pair in contact."""
+    import fcl
+
+    robot = world.robot
+    Tb = robot.body_transforms(q)
+    geom = {"box": lambda s: fcl.Box(*s.size), "cylinder": lambda s: fcl.Cylinder(*s.size), "capsule": lambda s: fcl.Capsule(*s.size),
+            "sphere": lambda s: fcl.Sphere(s.size[0])}
+    objs: dict[str, list] = {}
+    for bs in robot.shapes:
+        T = (Tb[bs.body] if bs.body >= 0 else np.eye(4)) @ bs.shape.origin
+        objs.setdefault(bs.link, []).append(fcl.CollisionObject(geom[bs.shape.kind](bs.shape), fcl.Transform(T[:3, :3], T[:3, 3])))
+    hits = []
+    for a, b in sorted({tuple(sorted(p)) for p in world.self_pairs}):
+        for oa in objs[a]:
+            for ob in objs[b]:
+                res = fcl.CollisionResult()
+                if fcl.collide(oa, ob, fcl.CollisionRequest(num_max_contacts=1, enable_contact=True), res):
+                    hits.append((a, b, max(c.penetration_depth for c in res.contacts)))
+    return hits
+
+
+@pytest.mark.parametrize("cell_name", BUNDLED)
+def test_a_truly_self_colliding_configuration_is_rejected(cell_name: str) -> None:
+    """A configuration where FCL finds two of the URDF's own shapes interpenetrating by more
+    than 2 mm (a pair the world checks) is never certified: DCC gives no box around it,
+    refuses every segment from it and every box containing it. (paper-simulation and
+    ur5-shelf checked no self-collision before: DCC certified such configurations there.)"""
+    cell = load_cell(cell_name)
+    world = CollisionWorld.from_cell(cell)
+    dcc = Dcc(world)
+    robot = world.robot
+    rng = np.random.default_rng(3)
+    for _ in range(2000):
+        q = rng.uniform(robot.lower, robot.upper)
+        if world.obstacles and world.pair_distances(q).min() <= world.margin:
+            continue  # an obstacle would reject it anyway: only self-collision may decide here
+        contacts = [c for c in _fcl_self_contacts(world, q) if c[2] > 2e-3]
+        if contacts:
+            break
+    else:
+        raise AssertionError(f"{cell_name}: no truly self-colliding configuration among 2000 random ones")
+    assert world.collides(q), contacts
+    assert dcc.box_at(q) is None
+    assert not dcc.check(q, q + 1e-3).free
+    assert not dcc.certify_box(q - 1e-4, q + 1e-4)[0]
+
+
+def _capsule_distance_by_sampling(world: CollisionWorld, q: np.ndarray, i: int, n: int = 4001) -> float:
+    """Independent distance of self pair i (two capsules: their axes' distance less the
+    radii), by brute force over n points along each axis (within |p1 − p0| / (n − 1) of the
+    exact value)."""
+    P0, P1 = world.segments(q)
+    a, b = world._pa[i], world._pb[i]
+    t = np.linspace(0.0, 1.0, n)[:, None]
+    A = P0[a] + t * (P1[a] - P0[a])
+    B = P0[b] + t * (P1[b] - P0[b])
+    d = np.sqrt(((A[:, None, :] - B[None, :, :]) ** 2).sum(axis=2)).min()
+    return float(d - world._rad[a] - world._rad[b])
+
+
+def test_a_self_pair_between_the_self_margin_and_the_margin_is_accepted(simulation_cell) -> None:
+    """paper-simulation keeps self pairs 5 mm apart (``self_margin``) and the environment 10 mm
+    (``margin``; no obstacles there). A configuration whose nearest self pair is 6-9 mm apart
+    (checked by brute force on the capsule axes) is certified, with a box around it, against
+    that pair's own margin: η = d − δ_s − ε. With the self margin defaulting to the margin
+    the same configuration is refused."""
+    cell = simulation_cell
+    world = CollisionWorld.from_cell(cell)
+    assert world.self_collision and world.self_margin == 0.005 < world.margin == 0.01
+    dcc = Dcc(world)
+    robot = world.robot
+    rng = np.random.default_rng(8)
+    for _ in range(20000):
+        q = rng.uniform(robot.lower, robot.upper)
+        d = world.self_pair_distances(q)
+        if 0.006 < d.min() < 0.009:
+            break
+    else:
+        raise AssertionError("no configuration with a self pair 6-9 mm apart")
+    i = int(np.argmin(d))
+    truth = _capsule_distance_by_sampling(world, q, i)
+    assert 0.006 - 1e-4 < truth < 0.009 + 1e-4 and abs(truth - d[i]) < 1e-4
+    eta = dcc.eta_channels(q)
+    assert eta.min() > 0 and np.isclose(eta.min(), d.min() - 0.005 - world.distance_tolerance, atol=1e-12)
+    box = dcc.box_at(q)
+    assert box is not None and np.all(box[1] > box[0])
+    assert dcc.certify_box(q - 1e-5, q + 1e-5)[0]
+    padded = cell.model_copy(update={"collision": cell.collision.model_copy(update={"self_margin": None})})
+    strict = Dcc(CollisionWorld.from_cell(padded))
+    assert strict.self_margin == strict.margin == 0.01
+    assert strict.box_at(q) is None and not strict.certify_box(q - 1e-5, q + 1e-5)[0]
+
+
+def test_margins_are_validated_at_the_boundary(a465) -> None:
+    for kw in ({"margin": -0.001}, {"self_margin": -1e-9}, {"self_margin": float("nan")}, {"margin": float("inf")}):
+        with pytest.raises(ObstacleError, match="margin: must be a finite distance >= 0 m"):
+            CollisionWorld(a465, [], self_collision=True, **kw)
+    w = CollisionWorld(a465, [], margin=0.02, self_collision=True)
+    assert w.self_margin == 0.02
+    assert Dcc(w).self_margin == 0.02 and Dcc(w, margin=0.03).self_margin == 0.03 and Dcc(w, self_margin=0.0).self_margin == 0.0
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        Dcc(w, self_margin=-0.001)
 
 
 def test_a_folded_arm_truly_self_collides(simulation_cell) -> None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ground_truth import dense_segment
+from ground_truth import dense_segment, margin_slack
 
 from planner.bounds import motion_bounds, paper_radii
 from planner.collision import CollisionWorld
@@ -146,24 +146,19 @@ def test_margin_is_respected(experiment_cell, rng: np.random.Generator, margin: 
 def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Generator) -> None:
     """No obstacles, self-collision only: segments between configurations 1-4 cm from
     self-contact and random steps from them. Along every certified segment (densely, no
-    point moving more than 1 mm) and in its boxes, every checked self pair stays beyond the
-    margin. Both bodies of a pair move; the bound that certifies it is the later body's
-    (a pair channel without its motion bound fails here: wrist-only and one-joint motions
-    then look free)."""
-    cell = simulation_cell.model_copy(update={"collision": simulation_cell.collision.model_copy(update={"self_collision": True})})
-    world = CollisionWorld.from_cell(cell)  # paper-simulation ships with self-collision off
-    assert not world.obstacles and world.self_pairs
+    point moving more than 1 mm) and in its boxes, every checked self pair stays beyond its
+    own margin (paper-simulation's ``self_margin``, 5 mm; ``ground_truth.margin_slack``).
+    Both bodies of a pair move; the bound that certifies it is the later body's (a pair
+    channel without its motion bound fails here: wrist-only and one-joint motions then look
+    free)."""
+    world = CollisionWorld.from_cell(simulation_cell)
+    assert not world.obstacles and world.self_pairs and world.self_margin < world.margin
     dcc = Dcc(world)
     robot = world.robot
-    delta = world.margin
-
-    def self_min(Q: np.ndarray) -> np.ndarray:
-        return np.array([world.self_pair_distances(q).min() for q in np.atleast_2d(Q)])
-
     starts = []
     while len(starts) < 120:
         q = rng.uniform(robot.lower, robot.upper)
-        if delta < self_min(q)[0] < delta + 0.03:
+        if 0.0 < margin_slack(world, q)[0] < 0.03:
             starts.append(q)
     free = tried = 0
     for a in starts:
@@ -178,9 +173,9 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
             if not res.free:
                 continue
             free += 1
-            assert self_min(dense_segment(dcc, a, b)).min() > delta - 1e-9, "DCC certified a segment into self-contact"
+            assert margin_slack(world, dense_segment(dcc, a, b)).min() > -1e-9, "DCC certified a segment into a self pair's margin"
             for lo, hi in zip(res.boxes_lo, res.boxes_hi):
                 corners = np.where(rng.random((4, robot.dof)) < 0.5, lo, hi)
-                assert self_min(corners).min() > delta - 1e-9, "a certified box reaches into self-contact"
+                assert margin_slack(world, corners).min() > -1e-9, "a certified box reaches into a self pair's margin"
     print(f"DCC self-collision: {tried} segments, {free} certified")
     assert free > 60 and tried - free > 30
