@@ -213,7 +213,8 @@ def test_ibvs_episode_on_paper_simulation(simulation_cell: Cell, sim_world: Coll
     assert isinstance(res["converged"], bool) and isinstance(res["steps"], int)
     assert isinstance(res["final_error_px"], float) and isinstance(res["min_clearance_m"], float)
     assert set(res["violations"]) == VIOLATION_KEYS and all(isinstance(v, int) for v in res["violations"].values())
-    assert res["min_clearance_m"] == math.inf  # no obstacles, and this cell checks no self-collision
+    # no obstacles; self pairs only, measured on the executed motion (IBVS ignores them: a few mm above contact)
+    assert 0.0 < res["min_clearance_m"] < math.inf and res["violations"]["collision"] == 0
     assert res["reason"] in ("converged", "false_convergence", "max_steps") or res["reason"]
     if res["converged"]:
         assert res["final_error_px"] < 2 * simulation_cell.mpc.converged_px
