@@ -34,6 +34,7 @@ import numpy as np
 from planner.cell import MAX_DOF, Cell
 from planner.collision import CollisionWorld
 from planner.dcc import DCC_VERSION, Dcc
+from planner.dcc_batch import check_edges
 from planner.transforms import Array
 from planner.version import version
 
@@ -381,41 +382,19 @@ class EdgeCertifier(_LocalDcc):
 
     Each motion runs from ``milestones[a]`` to ``milestones[b]`` (the direction OMPL's PRM
     checks it in: from the earlier milestone to the new one). The milestones' η travel with
-    the certifier and seed the DCC cache, so no endpoint is measured twice. Returns
+    the certifier, so no endpoint is measured twice; the checks run in one compiled call
+    (``planner.dcc_batch.check_edges``: ``Dcc.check`` bit for bit). Returns
     ``(free (C,) bool, boxes per edge (C,) int, boxes_lo, boxes_hi, distance queries)``, the
     boxes of the free edges in order, each edge's boxes ordered from a to b.
     """
-
-    _transient = ("_dcc", "_seeded")
 
     def __init__(self, cell: Cell, milestones: Array, eta: Array, dcc: Dcc | None = None) -> None:
         super().__init__(cell, dcc)
         self.milestones = np.ascontiguousarray(milestones, dtype=float)
         self.eta = np.asarray(eta, dtype=float)
-        self._seeded: Dcc | None = None
 
     def __call__(self, pairs: Array) -> tuple[Array, Array, Array, Array, int]:
-        dcc = self.dcc()
-        if self._seeded is not dcc:
-            for q, e in zip(self.milestones, self.eta):
-                dcc.seed_eta(q, e)
-            self._seeded = dcc
-        q0 = dcc.queries
-        pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
-        free = np.zeros(len(pairs), dtype=bool)
-        count = np.zeros(len(pairs), dtype=np.int64)
-        lo_parts, hi_parts = [], []
-        for c, (a, b) in enumerate(pairs):
-            res = dcc.check(self.milestones[a], self.milestones[b])
-            if res.free:
-                free[c] = True
-                count[c] = len(res.boxes_lo)
-                lo_parts.append(res.boxes_lo)
-                hi_parts.append(res.boxes_hi)
-        dof = self.milestones.shape[1]
-        lo = np.concatenate(lo_parts) if lo_parts else np.zeros((0, dof))
-        hi = np.concatenate(hi_parts) if hi_parts else np.zeros((0, dof))
-        return free, count, lo, hi, dcc.queries - q0
+        return check_edges(self.dcc(), self.milestones, self.eta, pairs)
 
 
 def candidate_edges(milestones: Array, k: int, block: int = CANDIDATE_BLOCK) -> Array:
