@@ -40,6 +40,7 @@ def check_address(address: str) -> str:
 
 
 WARM_UP = ("planner.roadmap", "sim.campaign")
+_NONE = object()
 
 
 def _apply(fn: Callable[[Any], Any], item: Any) -> Any:
@@ -65,22 +66,38 @@ class DaskMap:
         return len(self.client.scheduler_info(n_workers=-1)["workers"])
 
     def __call__(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
-        items = list(items)
-        if not items:
+        """A list or tuple goes to the scheduler in one message; any other iterable (a
+        generator, say) item by item as it produces them, so the workers start on the
+        first items while the caller still computes the later ones."""
+        if isinstance(items, (list, tuple)):
+            if not items:
+                return iter(())
+            return self._run(fn, items[0], lambda shared: self.client.map(_apply, [shared] * len(items), items, pure=True))
+        it = iter(items)
+        first = next(it, _NONE)
+        if first is _NONE:
             return iter(())
-        return self._run(fn, items)
 
-    def _run(self, fn: Callable[[Any], Any], items: list[Any]) -> Iterator[Any]:
+        def submit(shared: Any) -> list[Any]:
+            futures = [self.client.submit(_apply, shared, first, pure=True)]
+            for item in it:
+                futures.append(self.client.submit(_apply, shared, item, pure=True))
+            return futures
+
+        return self._run(fn, first, submit)
+
+    def _run(self, fn: Callable[[Any], Any], first: Any, submit: Callable[[Any], list[Any]]) -> Iterator[Any]:
         from distributed.protocol.pickle import dumps
 
         try:  # distributed logs a task it cannot serialize and its futures never finish: fail here instead
             dumps(fn)
-            dumps(items[0])
+            dumps(first)
         except Exception as exc:
             raise TypeError(f"cannot send {type(fn).__name__} to the Dask workers: {exc}") from exc
         shared = self.client.scatter(fn, broadcast=True, hash=False)
-        futures = self.client.map(_apply, [shared] * len(items), items, pure=True)
+        futures: list[Any] = []
         try:
+            futures = submit(shared)
             for fut in futures:
                 yield fut.result()
         finally:

@@ -273,6 +273,19 @@ def batch_ready(dcc: Dcc, Q: Array, eta: Array) -> bool:
     return bool(np.array_equal(eta_many(Q[rows], W, delta, eps), eta[rows]))
 
 
+def eta_rows(dcc: Dcc, Q: Array) -> Array:
+    """``dcc.eta_channels`` of every row of Q, (M, channels): one compiled call when the
+    compiled formula gives ``eta_channels``' value on the first row bit for bit, else row by row."""
+    Q = np.ascontiguousarray(Q, dtype=float).reshape(len(Q), -1)
+    got = _consts(dcc)
+    if got is not None and len(Q):
+        W, delta, eps = got
+        out = eta_many(Q, W, delta, eps)
+        if np.array_equal(out[0], dcc.eta_channels(Q[0])):
+            return out
+    return np.array([dcc.eta_channels(q) for q in Q]).reshape(len(Q), -1)
+
+
 def check_edges(dcc: Dcc, Q: Array, eta: Array, pairs: Array) -> tuple[Array, Array, Array, Array, int]:
     """``dcc.check(Q[a], Q[b])`` for every row (a, b) of ``pairs``, given η(Q[i]) = ``eta[i]``
     per channel as ``dcc.eta_channels`` gives it. Returns ``(free (C,) bool, boxes per

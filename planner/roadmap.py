@@ -24,7 +24,7 @@ import hashlib
 import json
 import time
 import zipfile
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -34,7 +34,7 @@ import numpy as np
 from planner.cell import MAX_DOF, Cell
 from planner.collision import CollisionWorld
 from planner.dcc import DCC_VERSION, Dcc
-from planner.dcc_batch import check_edges
+from planner.dcc_batch import check_edges, eta_rows
 from planner.transforms import Array
 from planner.version import version
 
@@ -310,8 +310,8 @@ of the items. ``builtins.map`` is the serial one; the function is pure and pickl
 mapper may run it in other processes or on other machines, and run an item again."""
 
 CANDIDATE_BLOCK = 512
-SAMPLE_BATCH = 128
-EDGE_BATCH = 256
+SAMPLE_BATCH = 1024
+EDGE_BATCH = 1024
 
 _PROCESS_DCC: dict[tuple[str, str], Dcc] = {}
 
@@ -373,8 +373,7 @@ class ClearanceBatch(_LocalDcc):
     configuration is a valid milestone when every η > 0."""
 
     def __call__(self, qs: Array) -> Array:
-        dcc = self.dcc()
-        return np.array([dcc.eta_channels(q) for q in np.asarray(qs, dtype=float)]).reshape(len(qs), -1)
+        return eta_rows(self.dcc(), qs)
 
 
 class EdgeCertifier(_LocalDcc):
@@ -404,14 +403,24 @@ def candidate_edges(milestones: Array, k: int, block: int = CANDIDATE_BLOCK) -> 
 
     PRM's connection rule tries every one of them whatever the earlier checks said, so the
     candidate set is fixed by the milestones alone and the checks can run in any order or
-    in parallel. Blocks of ``block`` milestones: a k-d tree over all earlier blocks plus exact
-    distances within the block; O(V·log V) per block.
+    in parallel. Blocks of ``block`` milestones (``candidate_blocks``): a k-d tree over all
+    earlier blocks plus exact distances within the block; O(V·log V) per block.
     """
+    rows = list(candidate_blocks(milestones, k, block))
+    return np.concatenate(rows) if rows else np.zeros((0, 2), dtype=np.int64)
+
+
+def candidate_count(n: int, k: int) -> int:
+    """How many rows ``candidate_edges`` gives for n milestones: Σ_m min(k, m)."""
+    return int(np.minimum(np.arange(n), k).sum())
+
+
+def candidate_blocks(milestones: Array, k: int, block: int = CANDIDATE_BLOCK) -> Iterator[Array]:
+    """``candidate_edges`` block by block of ``block`` milestones, as each is computed."""
     from scipy.spatial import cKDTree
 
     Q = np.ascontiguousarray(milestones, dtype=float)
     V = len(Q)
-    rows: list[Array] = []
     for s in range(0, V, block):
         e = min(s + block, V)
         B = Q[s:e]
@@ -430,8 +439,7 @@ def candidate_edges(milestones: Array, k: int, block: int = CANDIDATE_BLOCK) -> 
         Ik = np.take_along_axis(I, order, axis=1)
         m = np.broadcast_to(np.arange(s, e)[:, None], Ik.shape)
         keep = np.isfinite(Dk)
-        rows.append(np.stack([Ik[keep], m[keep]], axis=1))
-    return np.concatenate(rows).astype(np.int64) if rows else np.zeros((0, 2), dtype=np.int64)
+        yield np.stack([Ik[keep], m[keep]], axis=1).astype(np.int64)
 
 
 def _sample_milestones(
@@ -529,7 +537,7 @@ def build_roadmap(
     (k-nearest connection, ``build_roadmap_ompl``) computed in batches.
 
     1. milestones: the first ``milestones`` draws of ``default_rng(seed).uniform`` over the
-       joint box with η > 0 for every body (``ClearanceBatch``, mapped);
+       joint box with η > 0 for every body (``ClearanceBatch``);
     2. candidates: each milestone's ``k_neighbors`` nearest earlier ones (``candidate_edges``);
     3. certification: DCC on every candidate, from the earlier milestone to the later
        (``EdgeCertifier``, mapped; the parallel part);
@@ -542,11 +550,16 @@ def build_roadmap(
     (``planner.view.ViewSet``): the task's view set, where a servo corridor has to run, is
     a tiny share of the joint box (0.4 % on a465-post) and uniform draws almost never land in it.
 
-    ``executor`` maps the pure functions of steps 1 and 3 over batches (``Mapper``; default
+    ``executor`` maps step 3 over batches of ``EDGE_BATCH`` candidates (``Mapper``; default
     serial, in this process, with ``world`` if given, which must be
-    ``CollisionWorld.from_cell(cell)``). The same cell, seed and parameters give the same
-    roadmap, bit for bit, whatever the executor, the number of workers or the process.
-    ``progress(phase, done, total)`` with phase "milestones" then "edges".
+    ``CollisionWorld.from_cell(cell)``), handed to it as step 2 finds them, block by block,
+    so a parallel executor certifies while the k-d tree still runs. Steps 1 and 2 run in
+    this process (step 1 is one compiled distance query per draw, about 2 % of a build's
+    queries: shipping it costs more than it takes). The same cell, seed and parameters give
+    the same roadmap, bit for bit, whatever the executor, the number of workers or the
+    process. ``progress(phase, done, total)`` with phase "milestones" then "edges". The
+    phase times in ``meta["phase_seconds"]`` add up to the build: "candidates" is the k-d
+    tree's time, "certification" the rest of steps 2-3 (waiting for the executor).
     """
     if milestones < 2:
         raise ValueError("a roadmap needs at least 2 milestones")
@@ -563,32 +576,54 @@ def build_roadmap(
     t0 = time.perf_counter()
     n_view = int(round(cell.roadmap.view_share * int(milestones)))
     sampler = ClearanceBatch(cell, dcc)
-    Q, eta, drawn = _sample_milestones(sampler, robot.lower, robot.upper, int(milestones) - n_view, rng, run, progress)
+    Q, eta, drawn = _sample_milestones(sampler, robot.lower, robot.upper, int(milestones) - n_view, rng, map, progress)
     if n_view:
-        Qv, etav, drawn_v = _sample_view_milestones(sampler, cell, world, n_view, np.random.default_rng([int(seed), 1]), run)
+        Qv, etav, drawn_v = _sample_view_milestones(sampler, cell, world, n_view, np.random.default_rng([int(seed), 1]), map)
         Q, eta, drawn = np.vstack([Q, Qv]), np.vstack([eta, etav]), drawn + drawn_v
     t1 = time.perf_counter()
     timings["milestones"] = t1 - t0
-    pairs = candidate_edges(Q, int(k_neighbors))
-    t2 = time.perf_counter()
-    timings["candidates"] = t2 - t1
 
     certifier = EdgeCertifier(cell, Q, eta, dcc)
-    batches = [pairs[i : i + EDGE_BATCH] for i in range(0, len(pairs), EDGE_BATCH)]
+    total = candidate_count(len(Q), int(k_neighbors))
+    pair_parts: list[Array] = []
+    spent = [0.0]
+
+    def batches() -> Iterator[Array]:
+        """Edge batches of ``EDGE_BATCH`` candidates, handed out as the candidate blocks are found."""
+        pending = np.zeros((0, 2), dtype=np.int64)
+        blocks = candidate_blocks(Q, int(k_neighbors))
+        while True:
+            tb = time.perf_counter()
+            rows = next(blocks, None)
+            spent[0] += time.perf_counter() - tb
+            if rows is None:
+                break
+            pair_parts.append(rows)
+            pending = np.concatenate([pending, rows])
+            while len(pending) >= EDGE_BATCH:
+                yield pending[:EDGE_BATCH]
+                pending = pending[EDGE_BATCH:]
+        if len(pending):
+            yield pending
+
     free_parts, count_parts, lo_parts, hi_parts = [], [], [], []
     queries = drawn
     done = 0
-    for batch, (free, count, lo, hi, nq) in zip(batches, run(certifier, batches)):
+    for free, count, lo, hi, nq in run(certifier, batches()):
         free_parts.append(free)
         count_parts.append(count)
         lo_parts.append(lo)
         hi_parts.append(hi)
         queries += int(nq)
-        done += len(batch)
+        done += len(free)
         if progress is not None:
-            progress("edges", done, len(pairs))
+            progress("edges", done, total)
     t3 = time.perf_counter()
-    timings["certification"] = t3 - t2
+    pairs = np.concatenate(pair_parts) if pair_parts else np.zeros((0, 2), dtype=np.int64)
+    if len(pairs) != total or done != total:
+        raise RuntimeError(f"roadmap build: {len(pairs)} candidate edges found, {done} checked, {total} expected")
+    timings["candidates"] = spent[0]
+    timings["certification"] = t3 - t1 - spent[0]
 
     free = np.concatenate(free_parts) if free_parts else np.zeros(0, dtype=bool)
     count = np.concatenate(count_parts)[free] if count_parts else np.zeros(0, dtype=np.int64)

@@ -53,6 +53,23 @@ def test_cluster_is_local_and_sized(dask_map: DaskMap) -> None:
     assert list(dask_map(abs, [-3, 2, -1])) == [3, 2, 1], "results in the order of the items"
 
 
+def test_a_generator_is_submitted_as_it_yields(dask_map: DaskMap) -> None:
+    """Items from a generator go to the workers one by one, the results in their order; an
+    empty generator gives nothing."""
+    made: list[int] = []
+
+    def items() -> Iterator[int]:
+        for x in range(-6, 6):
+            made.append(x)
+            yield x
+
+    results = dask_map(abs, items())
+    assert made == [], "nothing is drawn before the results are asked for"
+    assert list(results) == [abs(x) for x in range(-6, 6)]
+    assert made == list(range(-6, 6))
+    assert list(dask_map(abs, iter(()))) == []
+
+
 def test_a_task_that_cannot_be_sent_is_an_error_not_a_hang(dask_map: DaskMap) -> None:
     """distributed logs an unserializable task and its futures never finish; the map refuses it at once."""
     import threading

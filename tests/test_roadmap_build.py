@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.cell import Cell
-from planner.roadmap import ClearanceBatch, EdgeCertifier, build_roadmap, build_roadmap_ompl, candidate_edges
+from planner.roadmap import ClearanceBatch, EdgeCertifier, build_roadmap, build_roadmap_ompl, candidate_blocks, candidate_count, candidate_edges
 
 
 @pytest.mark.parametrize("milestones, seed, k", [(150, 3, 10), (90, 8, 4)])
@@ -45,6 +45,10 @@ def test_candidate_edges_equal_brute_force() -> None:
         got = candidate_edges(Q, k, block=block)
         assert got.tolist() == [list(p) for p in want], f"k={k}, block={block}"
     assert candidate_edges(Q[:1], 3).shape == (0, 2)
+    for n, k, block in ((61, 5, 7), (61, 70, 16), (1, 3, 512), (0, 3, 512)):
+        blocks = list(candidate_blocks(Q[:n], k, block))
+        assert sum(len(b) for b in blocks) == candidate_count(n, k) == len(candidate_edges(Q[:n], k, block))
+        assert all(len(b) <= block * k for b in blocks)
 
 
 def test_mapped_functions_pickle_without_their_process_state(experiment_cell: Cell, experiment_world: Any) -> None:
