@@ -73,10 +73,12 @@ class DaskMap:
             if not items:
                 return iter(())
             return self._run(fn, items[0], lambda shared: self.client.map(_apply, [shared] * len(items), items, pure=True))
-        it = iter(items)
+        return self._stream(fn, iter(items))
+
+    def _stream(self, fn: Callable[[Any], Any], it: Iterator[Any]) -> Iterator[Any]:
         first = next(it, _NONE)
         if first is _NONE:
-            return iter(())
+            return
 
         def submit(shared: Any) -> list[Any]:
             futures = [self.client.submit(_apply, shared, first, pure=True)]
@@ -84,7 +86,7 @@ class DaskMap:
                 futures.append(self.client.submit(_apply, shared, item, pure=True))
             return futures
 
-        return self._run(fn, first, submit)
+        yield from self._run(fn, first, submit)
 
     def _run(self, fn: Callable[[Any], Any], first: Any, submit: Callable[[Any], list[Any]]) -> Iterator[Any]:
         from distributed.protocol.pickle import dumps
