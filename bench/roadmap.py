@@ -171,8 +171,9 @@ def _parallel_figures(ctx: BenchContext, n: int, seed: int, serial, serial_check
         Figure(f"  baseline: OMPL og.PRM, DCC inline, {n} milestones", ompl_s, "s", detail=f"one process, every motion checked inside growRoadmap (the build before batching); {ompl_cpu:.1f} s CPU"),
         Figure(f"  serial batched build, {n} milestones", serial_s, "s", detail=f"this process, {serial_cpu:.1f} s CPU; phases: milestones {sph['milestones']:.2f} s, candidates {sph['candidates']:.2f} s, "
                f"certification {sph['certification']:.2f} s, assembly {sph['assembly']:.2f} s"),
-        Figure(f"  Dask build phases, {n} milestones", ph["certification"], "s", detail=f"certification (parallel); the rest {rest:.2f} s: milestones {ph['milestones']:.2f} s (parallel FCL), "
-               f"candidates {ph['candidates']:.2f} s (serial k-d tree), assembly {ph['assembly']:.2f} s (serial)"),
+        Figure(f"  Dask build phases, {n} milestones", ph["certification"], "s", detail=f"certification (parallel, waited for beyond the k-d tree); the rest {rest:.2f} s: "
+               f"milestones {ph['milestones']:.2f} s (this process, compiled distances), candidates {ph['candidates']:.2f} s (k-d tree, this process, "
+               f"while the workers certify the earlier blocks), assembly {ph['assembly']:.2f} s (this process)"),
         Figure("  Dask cluster start-up", startup_s, "s", detail=f"LocalCluster, {cores} processes, until all workers joined"),
         Figure(f"same roadmap on Dask as serial ({n})", float(got["checksum"] == serial_checksum), "bool", 1.0, compare=">=", detail="checksums of all arrays (the Dask build in a fresh process)"),
         Figure(f"same graph as OMPL's og.PRM ({n})", float(same_graph), "bool", 1.0, compare=">=", detail="milestones, edges and boxes bit for bit; numbering aside"),
