@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 import os
 import sys
+from collections.abc import Callable
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.console import Console
@@ -95,14 +96,7 @@ def roadmap_build(
 
     c = _load_cell(cell)
     with _executor(scheduler, workers, serial) as executor, _progress("PRM") as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(phase: str, done: int, total: int) -> None:
-            if phase not in tasks:
-                tasks[phase] = bar.add_task(f"{c.name}: {phase}", total=total)
-            bar.update(tasks[phase], completed=done, total=total)
-
-        rm = build_roadmap(c, milestones=milestones, seed=seed, k_neighbors=neighbors, progress=progress, executor=executor)
+        rm = build_roadmap(c, milestones=milestones, seed=seed, k_neighbors=neighbors, progress=_phases(bar, c.name), executor=executor)
     rm.save(out)
     _print_summary(rm.summary(), f"roadmap {out}")
 
@@ -111,6 +105,18 @@ def _progress(title: str):  # noqa: ANN202
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     return Progress(TextColumn(f"[bold]{title}[/] {{task.description}}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), console=err)
+
+
+def _phases(bar: Any, name: str) -> Callable[[str, int, int], None]:
+    """A roadmap build's ``progress(phase, done, total)``: one bar per phase."""
+    tasks: dict[str, int] = {}
+
+    def progress(phase: str, done: int, total: int) -> None:
+        if phase not in tasks:
+            tasks[phase] = bar.add_task(f"{name}: {phase}", total=total)
+        bar.update(tasks[phase], completed=done, total=total)
+
+    return progress
 
 
 @contextmanager
@@ -392,7 +398,8 @@ def campaign(
         if "mpc-roadmap" in names:
             from clients.roadmap_cache import cached_roadmap
 
-            _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err, executor=executor)
+            with _progress("roadmap") as bar:
+                _, roadmap_path, cached = cached_roadmap(c, milestones=milestones, console=err, executor=executor, progress=_phases(bar, c.name))
             err.print(f"roadmap {'reused' if cached else 'built'}: {roadmap_path}")
         with _progress("campaign") as bar:
             task = bar.add_task(c.name, total=episodes * len(names))

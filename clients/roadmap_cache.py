@@ -21,9 +21,10 @@ def _view_tag(cell: Any) -> str:
     return "" if r.view_share == 0 else f"-view{r.view_share:g}-{r.view_pad_deg:g}-{r.view_margin_px:g}"
 
 
-def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None, executor: Any = None):  # noqa: ANN201
+def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Console | None = None, directory: Path | None = None, executor: Any = None,
+                   progress: Any = None):  # noqa: ANN201
     """The cell's roadmap from the cache (keyed by its content hash and certificate
-    version), built if missing (on ``executor``, see ``build_roadmap``): (roadmap, path, reused)."""
+    version), built if missing (on ``executor``, with ``progress``, see ``build_roadmap``): (roadmap, path, reused)."""
     from planner.roadmap import Roadmap, RoadmapError, build_roadmap, certificate_version
 
     directory = directory or cache_dir() / "roadmaps"
@@ -36,6 +37,6 @@ def cached_roadmap(cell: Any, milestones: int = 2000, seed: int = 0, console: Co
                 console.print(f"[yellow]cached roadmap unusable, rebuilding:[/] {exc}")
     if console:
         console.print(f"building the roadmap of {cell.name} ({milestones} milestones, once; cached in {directory}) ...")
-    rm = build_roadmap(cell, milestones=milestones, seed=seed, executor=executor)
+    rm = build_roadmap(cell, milestones=milestones, seed=seed, executor=executor, progress=progress)
     rm.save(path)
     return rm, path, False

@@ -73,6 +73,7 @@ def test_campaign_cli(tmp_path: Path) -> None:
     r = subprocess.run([str(exe), "campaign", "paper-experiment", "--episodes", "2", "--seed", "3", "--milestones", "80",
                         "--out", str(out), "--json", str(js)], capture_output=True, text=True, env={**os.environ, **env_cache}, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert "paper-experiment: edges" in r.stderr, "the roadmap build shows its progress"
     summary = json.loads(js.read_text())
     assert set(summary["controllers"]) == {"mpc", "mpc-roadmap", "ibvs"}
     for name, s in summary["controllers"].items():
