@@ -175,11 +175,11 @@ def test_sim_tuning_reaches_the_session_over_rest(tmp_path: Path) -> None:
 ROOT = Path(__file__).resolve().parents[1]
 CONVERGENCE_ROWS = [  # (cell, MPC controller, summary with the cell's weights, summary with tuning "fast" or None), as in the README
     ("paper-experiment", "mpc", "paper-experiment.json", "paper-experiment-fast.json"),
-    ("paper-simulation", "mpc", "paper-simulation-30ep-convergence.json", None),
-    ("a465-post", "mpc", "a465-post-20ep-seed7.json", None),
-    ("a465-post", "mpc-roadmap", "a465-post-20ep-seed7.json", "a465-post-20ep-seed7-fast.json"),
-    ("a465-bin", "mpc", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
-    ("a465-bin", "mpc-roadmap", "a465-bin-20ep-seed7-convergence.json", "a465-bin-20ep-seed7-fast.json"),
+    ("paper-simulation", "mpc", "paper-simulation.json", None),
+    ("a465-post", "mpc", "a465-post.json", None),
+    ("a465-post", "mpc-roadmap", "a465-post.json", "a465-post-fast-20ep.json"),
+    ("a465-bin", "mpc", "a465-bin.json", "a465-bin-fast-20ep.json"),
+    ("a465-bin", "mpc-roadmap", "a465-bin.json", "a465-bin-fast-20ep.json"),
 ]
 
 
