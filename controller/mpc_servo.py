@@ -320,9 +320,12 @@ class MpcServo:
         return StepResult.stop(q, reason, detail, error, **kw)  # type: ignore[arg-type]
 
     def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
-                 lambdas: tuple[float, ...], limits: bool) -> tuple[Array, BoxCover, float, int] | None:
+                 lambdas: tuple[float, ...], limits: bool | str) -> tuple[Array, BoxCover, float, int] | None:
         """The largest shortening λ·q̇ (shaped to the budget) whose execution cover is certified
-        (and inside the joint limits when ``limits``): (q̇, cover, λ, queries)."""
+        and, with ``limits``, inside the joint limits: (q̇, cover, λ, queries). ``limits="now"``
+        (a margin retreat): inside them except where the cover's own box around the measured q
+        (q ± the inflation w) already reaches past a limit, and there no farther out than q ∓ w:
+        the retreat never takes a joint farther out than where the arm may be now."""
         ex = self.execution
         robot = self.task.robot
         queries = 0
@@ -330,11 +333,15 @@ class MpcServo:
             cmd, _ = ex.shape(lam * qdot, qp)
             q_ref = q_e + self.dt * cmd
             pts = np.vstack(pre + [q_ref, q_ref + ex.brake_travel(cmd)])
-            cover = self.dcc.certify_polyline(pts, ex.inflation(qp, cmd), self.max_boxes, floor)
+            w = ex.inflation(qp, cmd)
+            cover = self.dcc.certify_polyline(pts, w, self.max_boxes, floor)
             queries += cover.queries
             if not cover.ok:
                 continue
-            if limits and (np.any(cover.boxes_lo < robot.lower) or np.any(cover.boxes_hi > robot.upper)):
+            lo, hi = robot.lower, robot.upper
+            if limits == "now":
+                lo, hi = np.minimum(lo, q - w), np.maximum(hi, q + w)
+            if limits and (np.any(cover.boxes_lo < lo) or np.any(cover.boxes_hi > hi)):
                 continue
             return cmd, cover, lam, queries
         return None
@@ -372,10 +379,16 @@ class MpcServo:
         Past a joint limit (by at most ``recovery_limit``): q̇ drives the offending joints
         back inside (to 1 mrad within the limit) and holds the others; accepted when the
         largest violation at q_ref is smaller than now. Inside the margin (some η_k(q) <= 0):
-        q̇ follows the finite-difference gradient of min_k η_k at q_e; accepted when the exact distances give
+        q̇ follows the finite-difference gradient of min_k η_k at q_e, without the components
+        that point out of a joint limit the joint is within ``limit_inset`` of (the clearance
+        gradient may point out of a limit: a retreat that left the limits would trade one
+        violation for another); accepted when the exact distances give
         min_k η_k(q_ref) > min_k η_k(q) (the clearance strictly increases over the step).
 
-        Either way the execution cover is certified with ``Dcc.certify_box`` against a floor:
+        Either way the execution cover is certified with ``Dcc.certify_box`` against a floor,
+        and a margin retreat's cover lies inside the joint limits as every moving answer's does,
+        except where the box around the measured q already reaches past one (``_execute``'s
+        ``limits="now"``); a joint-limit retreat's cannot: it starts outside them:
         a body outside the margin (by more than τ_k) keeps it; a body inside it, or within
         τ_k of it, stays farther from the obstacles than its present distance less τ_k = Σ_j R[j, k]·2·w_j + ``recovery_tolerance``
         (w: the execution inflation, which no certificate can beat) and never closer than
@@ -397,8 +410,11 @@ class MpcServo:
                 e = np.zeros(robot.dof)
                 e[j] = h
                 grad[j] = (np.min(self.dcc.eta(q_e + e)) - np.min(self.dcc.eta(q_e - e))) / (2 * h)
+            out_lo = (q_e - robot.lower < self.limit_inset) & (grad < 0.0)
+            out_hi = (robot.upper - q_e < self.limit_inset) & (grad > 0.0)
+            grad = np.where(out_lo | out_hi, 0.0, grad)
             if not np.any(grad):
-                return self._stop(q, t_e, "no_region", "inside the margin and no direction increases the clearance", error)
+                return self._stop(q, t_e, "no_region", "inside the margin and no direction within the joint limits increases the clearance", error)
             lim = ex.budget(np.zeros(robot.dof))[1]
             want = grad * float(np.min(lim / np.maximum(np.abs(grad), 1e-12)))
             kind = "margin"
@@ -409,7 +425,7 @@ class MpcServo:
         floor = np.minimum(floor, 0.0)
         queries = 0
         for lam in (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125):
-            got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False)
+            got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False if outside else "now")
             if got is None:
                 continue
             cmd, cover, _, n = got
