@@ -365,6 +365,13 @@ def _channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind
     per-body minima (obstacles, pairs with the base) and, per moving body pair group, the
     smallest segment distance minus both radii (the groups are contiguous from ``group_start``)."""
     per_body = kernels.body_minima(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, ba, bb, bbody, True)
+    return per_body, _group_minima(P0, P1, rad, ma, mb, group_start)
+
+
+@numba.njit(cache=True, nogil=True)
+def _group_minima(P0: Array, P1: Array, rad: Array, ma: Array, mb: Array, group_start: Array) -> Array:
+    """Per moving body pair group (contiguous from ``group_start``), the smallest segment
+    distance minus both radii; NaN propagates, as np.minimum does."""
     G = group_start.shape[0]
     pairs = np.empty(G)
     n = ma.shape[0]
@@ -377,10 +384,10 @@ def _channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies: int, kind
         for i in range(lo, hi):
             a, c = ma[i], mb[i]
             d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c]
-            if i == lo or d < best or d != d:  # NaN propagates, as np.minimum does
+            if i == lo or d < best or d != d:
                 best = d
         pairs[g] = best
-    return per_body, pairs
+    return pairs
 
 
 @numba.njit(cache=True, nogil=True)
@@ -396,22 +403,10 @@ def _clearance_channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies:
         d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c] - self_margin
         if d < per_body[bbody[i]]:
             per_body[bbody[i]] = d
-    G = group_start.shape[0]
-    out = np.empty(n_bodies + G)
+    pairs = _group_minima(P0, P1, rad, ma, mb, group_start)
+    out = np.empty(n_bodies + pairs.shape[0])
     out[:n_bodies] = per_body
-    n = ma.shape[0]
-    for g in range(G):
-        lo = group_start[g]
-        hi = group_start[g + 1] if g + 1 < G else n
-        if hi <= lo:
-            hi = lo + 1
-        best = np.inf
-        for i in range(lo, hi):
-            a, c = ma[i], mb[i]
-            d = kernels._seg_seg(P0[a], P1[a], P0[c], P1[c]) - rad[a] - rad[c]
-            if i == lo or d < best or d != d:
-                best = d
-        out[n_bodies + g] = best - self_margin
+    out[n_bodies:] = pairs - self_margin
     return out
 
 
