@@ -694,6 +694,12 @@ class MpcServo:
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
         cmd, cover, lam, n = got
         queries += n
+        q_ref = q_e + self.dt * cmd
+        at_ref = task.model.evaluate_batch(q_ref[None])
+        d = 0.0 if res.disturbance is None else res.disturbance
+        inside = task.camera.in_image(at_ref.uv[0] + d, 0.0, Z=at_ref.depths[0])  # the bounds themselves
+        if not np.all(inside[tracked]):  # a feature measured outside the image is not one this command may keep there
+            return self._stop(q, t_e, "infeasible", "the command would leave a tracked feature outside the image", error)
         self._warm = res.u
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         reason = "shortened_to_certified" if lam < 1.0 else ""
