@@ -99,6 +99,8 @@ def run_viewer(file: Path | None, web: bool, web_port: int, grpc_port: int, say:
     Ctrl-C / SIGTERM; the viewer's whole process group is stopped either way. 0 on a clean
     stop, 1 when the live stream failed (the viewer keeps what it got until stopped)."""
     previous = signal.signal(signal.SIGTERM, _on_sigterm)
+    # "Ctrl-C to stop" holds even when started with SIGINT ignored (a shell's background job)
+    previous_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     proc = start_viewer(file, web, web_port, grpc_port)
     copier: threading.Thread | None = None
     failed: list[str] = []
@@ -143,4 +145,5 @@ def run_viewer(file: Path | None, web: bool, web_port: int, grpc_port: int, say:
         if copier is not None:
             copier.join(timeout=5)
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
     return 1 if failed else 0

@@ -73,7 +73,7 @@ def _check_page(page: ViewerPage, name: str, tmp_path: Path) -> None:
 def _stop(cli: Cli, sig: int, ports: list[int]) -> None:
     viewer = cli.descendants()
     assert viewer, "servoplan replay started no viewer process"
-    rc = cli.stop(sig, timeout=90.0)  # under xdist the other worker's campaign tests share the 2 cores with chromium's software renderer
+    rc = cli.stop(sig)
     assert rc == 0, f"exit {rc} after signal {sig}: {cli.output()}"
     wait_gone(viewer, ports)
 
