@@ -260,6 +260,7 @@ class MpcServo:
         q_b = q_ref + self.execution.brake_travel(cmd)
         t = np.linspace(0.25, 1.0, 4)[:, None]
         ev = self.task.model.evaluate_batch(np.vstack([q_e + t * (q_ref - q_e), q_ref + t * (q_b - q_ref)]))
+        self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
         known = np.all(np.isfinite(err), axis=1)
         uv = ev.uv[:, known] + err[known]
         lo, hi = self._fov_bounds()
@@ -694,10 +695,9 @@ class MpcServo:
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
         cmd, cover, lam, n = got
         queries += n
-        q_ref = q_e + self.dt * cmd
-        at_ref = task.model.evaluate_batch(q_ref[None])
+        uv_ref, z_ref = self._model_at_ref  # the model at q_ref, from the view check of this very command
         d = 0.0 if res.disturbance is None else res.disturbance
-        inside = task.camera.in_image(at_ref.uv[0] + d, 0.0, Z=at_ref.depths[0])  # the bounds themselves
+        inside = task.camera.in_image(uv_ref + d, 0.0, Z=z_ref)  # the bounds themselves
         if not np.all(inside[tracked]):  # a feature measured outside the image is not one this command may keep there
             return self._stop(q, t_e, "infeasible", "the command would leave a tracked feature outside the image", error)
         self._warm = res.u

@@ -26,7 +26,7 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 from fastapi import APIRouter, FastAPI
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.types import ASGIApp, Receive, Scope, Send
 
 from planner.version import version
 from service import http_errors
@@ -45,7 +45,7 @@ from service.routes import sessions as sessions_routes
 from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
-from service.step_lane import StepLane
+from service.step_lane import StepLane, replay_body
 from service.stream import router as stream_router
 
 
@@ -85,17 +85,7 @@ class BodyLimit:
                 return
             chunks.append(body)
             more = msg.get("more_body", False)
-        whole = b"".join(chunks)
-        sent = False
-
-        async def replay() -> Message:
-            nonlocal sent
-            if not sent:
-                sent = True
-                return {"type": "http.request", "body": whole, "more_body": False}
-            return await receive()
-
-        await self.app(scope, replay, send)
+        await self.app(scope, replay_body(b"".join(chunks), receive), send)
 
     async def _too_large(self, send: Send) -> None:
         await self._reject(send, 413, "too_large", f"request body larger than the service's limit of {self.limit} bytes")

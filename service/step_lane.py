@@ -78,7 +78,7 @@ class StepLane:
         body = chunks[0] if len(chunks) == 1 else b"".join(chunks)
         req = plain_step(body)
         if req is None:
-            await self.app(scope, _replay(body, receive), send)
+            await self.app(scope, replay_body(body, receive), send)
             return
         state = self.state
         manager = state.sessions
@@ -96,7 +96,7 @@ class StepLane:
         await response(scope, receive, send)
 
 
-def _replay(body: bytes, receive: Receive) -> Receive:
+def replay_body(body: bytes, receive: Receive) -> Receive:
     """``receive`` with the body already read given back first."""
     sent = False
 
