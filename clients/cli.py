@@ -470,13 +470,13 @@ def campaign(
             runs = trace_episode(c, k, seed, names, roadmap_path, summary["max_steps"], plant=plant, executor=executor, tuning=tuning)
             figure = draw_paths(c, runs, paths_figure, k, seed)
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant, MPC tuning {tuning}, at most {summary['max_steps']} steps ({summary['max_time_s']:g} s)")
-    for col in ("controller", "success", "violations (joint/vel/fov/coll)", "min clearance", "max |q̇|/limit", "median steps", "median time", "converged", "median steps (converged)", "median final error"):
+    for col in ("controller", "success", "violations (joint/vel/fov/coll/cert)", "min clearance", "max |q̇|/limit", "median steps", "median time", "converged", "median steps (converged)", "median final error"):
         table.add_column(col)
     for name, s in summary["controllers"].items():
         v = s["violations"]
         clear = "n/a" if s["min_clearance_m"] is None else f"{s['min_clearance_m'] * 1000:.1f} mm"
         table.add_row(
-            name, f"{s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %)", f"{v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']}", clear,
+            name, f"{s['successes']}/{s['episodes']} ({100 * s['success_rate']:.0f} %)", f"{v['joint']}/{v['velocity']}/{v['fov']}/{v['collision']}/{v.get('certificate', 0)}", clear,
             "–" if s.get("max_velocity_ratio") is None else f"{s['max_velocity_ratio']:.3f}",
             "–" if s["median_steps_to_converge"] is None else f"{s['median_steps_to_converge']:.0f}",
             "–" if s["median_time_to_converge_s"] is None else f"{s['median_time_to_converge_s']:.1f} s",

@@ -6,7 +6,7 @@ effect at t_e = t + L_c and the previous one is in force until then. From t_e th
 loop tracks, for one period dt, a reference from the arm's state (p_0, v_0) to
 q_ref = q_e + dt·q̇ (q_e: the measured q extrapolated to t_e with the command in force)
 arriving with velocity q̇. If no new command has taken effect by ``valid_until`` = t_e + dt
-the cell controller brakes.
+the cell controller brakes; stop answers while it brakes (or holds) continue that brake.
 
 ``quintic-pid``: the reference is the quintic with zero acceleration at both ends. With
 p_1 = p_0 + v_1·T it is exactly
@@ -97,7 +97,8 @@ class Nominal:
     """The commanded motion as the cell executes it, relative to the measured q.
 
     Pieces in time: a moving answer adds a line from t_e (velocity q̇ until valid_until)
-    followed by a brake; a stop answer adds a brake from t_e. Positions are nominal
+    followed by a brake; a stop answer adds a brake from t_e unless a brake (or the hold
+    after it) is already in force, which then continues. Positions are nominal
     (the reference's straight part); the controller reads differences, measured q plus
     the nominal displacement since the joints were read.
     """
@@ -139,6 +140,11 @@ class Nominal:
         self._brake(t_e + dt)
 
     def stop(self, t_e: float) -> None:
+        """A stop taking effect at t_e brakes from the motion in force; if that is already a
+        brake (or the hold after one) it continues, as the cell controller does."""
+        p = self._piece(t_e)
+        if p is not None and p.kind in ("brake", "hold"):
+            return
         self._brake(t_e)
 
     def _brake(self, t: float) -> None:

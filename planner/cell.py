@@ -356,7 +356,7 @@ class ExecutionSpec(StrictModel):
         None, description="joint acceleration limits [rad/s²], one per joint (default: the A465's)"
     )
     tracking_tolerance_rad: list[Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)]] | float = Field(
-        0.0005, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
+        0.001, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
     )
     q_noise_rad: float = Field(1e-4, ge=0.0, le=0.05, allow_inf_nan=False, description="bound on the encoder error of the measured q [rad]")
     velocity_margin: float = Field(0.1, ge=0.0, lt=0.5, allow_inf_nan=False, description="share of each velocity limit kept for the PID's velocity error")

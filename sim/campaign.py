@@ -23,8 +23,10 @@ executes q += dt·q̇ and tells the controller so.
 
 Every controller runs the same episodes (``mpc``: online DCC; ``mpc-roadmap``: with the
 cell's roadmap and its corridor; ``ibvs``: the baseline). Ground truth comes from the
-simulated plant: convergence, steps, final error, smallest clearance (dense FCL) and
-violation counts. An episode ends unconverged after ``max_time_s`` simulated seconds
+simulated plant: convergence, steps, final error, smallest clearance (dense FCL),
+violation counts, the inner loop's worst tracking error, and the certificate audit
+(``sim.certificate_audit``: answers whose executed 1 kHz motion left their boxes count as
+violations of kind ``certificate``; IBVS gives no certificate, so it has none to break). An episode ends unconverged after ``max_time_s`` simulated seconds
 (``ceil(max_time_s / cell.mpc.dt)`` commands, the same time on a 10 Hz and a 100 Hz cell)
 unless ``max_steps`` overrides it. Each (episode, controller) run is a pure task (``EpisodeTask``) mapped
 over an executor: serial by default, a Dask cluster from the CLI (``clients.cluster``);
@@ -52,6 +54,7 @@ CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
 START_LIMIT_MARGIN = 0.1  # rad: start joints this far inside the limits (beyond the MPC's inset on the bundled cells)
 MAX_TIME_S = 200.0  # simulated seconds per episode
 START_TRIES = 2000
+VIOLATION_COLUMNS = ("joint", "velocity", "fov", "collision", "certificate")  # the plant's kinds, then sim.certificate_audit's
 
 
 @dataclass(frozen=True)
@@ -277,7 +280,7 @@ def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, A
         mine = [r for r in rows if r["controller"] == c]
         ok = [r for r in mine if r["success"]]
         conv = [r for r in mine if r["converged"]]
-        viol = {k: int(sum(r["violations"][k] for r in mine)) for k in ("joint", "velocity", "fov", "collision")}
+        viol = {k: int(sum(r["violations"].get(k, 0) for r in mine)) for k in VIOLATION_COLUMNS}
         clear = [r["min_clearance_m"] for r in mine if r["min_clearance_m"] is not None and math.isfinite(r["min_clearance_m"])]
         out["controllers"][c] = {
             "episodes": len(mine),
@@ -287,6 +290,10 @@ def summarize(rows: list[dict[str, Any]], controllers: list[str]) -> dict[str, A
             "violations": viol,
             "min_clearance_m": min(clear) if clear else None,
             "max_velocity_ratio": max((r["max_velocity_ratio"] for r in mine), default=None),
+            "max_tracking_error_rad": max((r["max_tracking_error_rad"] for r in mine if r.get("max_tracking_error_rad") is not None), default=None),
+            "max_tracking_ratio": max((r["max_tracking_ratio"] for r in mine if r.get("max_tracking_ratio") is not None), default=None),
+            "certified_answers": sum(r.get("certificate", {}).get("certified_answers", 0) for r in mine),
+            "worst_certificate_excursion_rad": max((r.get("certificate", {}).get("worst_excursion_rad", 0.0) for r in mine), default=None),
             "median_steps_to_converge": float(np.median([r["steps"] for r in ok])) if ok else None,
             "median_time_to_converge_s": float(np.median([r["time_s"] for r in ok])) if ok else None,
             "converged": len(conv),
@@ -310,7 +317,7 @@ def write_outputs(rows: list[dict[str, Any]], summary: dict[str, Any], out_dir: 
 
     out_dir.mkdir(parents=True, exist_ok=True)
     fields = ["episode", "controller", "success", "converged", "reason", "steps", "time_s", "final_error_px", "min_clearance_m",
-              "joint", "velocity", "fov", "collision"]
+              *VIOLATION_COLUMNS]
     with open(out_dir / "episodes.csv", "w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()

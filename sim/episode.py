@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from controller.step import MOVING, StepResult
+from sim.certificate_audit import CertificateAudit
 from sim.plant import Plant
 
 CONTROLLERS = ("mpc", "ibvs")
@@ -76,7 +77,12 @@ def run_episode(
     ``q`` (k, dof), ``qdot`` (k, dof), ``features`` (k, n, 2) as measured,
     ``true_features`` (k, n, 2), ``error_px`` (controller's), ``true_error_px``,
     ``true_q`` (k, dof: the plant's configuration when measured) and ``camera_xyz`` (k, 3:
-    the real camera's position in the base frame there), ``status`` and ``reason`` (lists of str)."""
+    the real camera's position in the base frame there), ``status`` and ``reason`` (lists of str).
+
+    Every answer with ``boxes`` is audited against the executed samples
+    (``sim.certificate_audit``): ``violations["certificate"]`` counts the answers whose
+    executed motion left their boxes, and ``certificate`` gives the details (answers
+    certified and breached, samples outside, worst excursion in rad)."""
     if reset:
         controller.reset()
     if max_steps is None:
@@ -88,11 +94,13 @@ def run_episode(
     last_error = float("nan")
     t_ctrl = t_plant = 0.0
     k = 0
+    audit = CertificateAudit(plant.q_latency, plant.t, plant.q)
     while True:
         q, features, t = plant.measure()
         t0 = time.perf_counter()
         result = controller.step(q, features, t)
         t_ctrl += time.perf_counter() - t0
+        audit.answer(t, result.boxes, result.valid_until)
         last_error = float(result.error_px)
         true_err = plant.true_error_px()
         hist["t"].append(t)
@@ -128,7 +136,12 @@ def run_episode(
         t0 = time.perf_counter()
         plant.apply(result.qdot, plant.dt, q_ref=result.q_ref if result.status in MOVING else None)
         t_plant += time.perf_counter() - t0
+        audit.executed(*plant.last_path[:2])
     out = plant.summary(converged)
+    cert = audit.result()
+    out["violations"]["certificate"] = cert.breached
+    out["certificate"] = {"certified_answers": cert.certified, "breached_answers": cert.breached,
+                          "samples_outside": cert.samples_outside, "worst_excursion_rad": cert.worst_excursion_rad}
     out["reason"] = reason
     out["controller"] = getattr(controller, "name", type(controller).__name__)
     out["controller_error_px"] = last_error

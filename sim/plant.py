@@ -30,7 +30,8 @@ Latency and the camera clock (the realistic plant, ``Plant.from_cell(..., execut
     command given by ``apply`` at t takes effect at t + command_latency; until then the
     previous reference continues. ``apply(q̇, dt, q_ref)`` takes the answer's q_ref; a
     stop (q̇ = 0 and no q_ref) brakes: ṙ = v_0·(1 − s(σ)), the min-jerk ramp of
-    ``controller.execution`` with peak deceleration (1 − velocity_margin)·a_max.
+    ``controller.execution`` with peak deceleration (1 − velocity_margin)·a_max; a stop
+    while the arm already brakes or holds continues that brake.
     ``friction`` (rad/s², realistic default ``REALISTIC_FRICTION``): an unmodelled
     Coulomb-like deceleration f·tanh(q̇ / 0.01) on every joint that the PID's feed-forward
     does not know, and ``coupling`` (realistic default ``REALISTIC_COUPLING``): each joint's
@@ -72,7 +73,9 @@ Ground truth (recorded along the executed motion, never seen by the controller)
     per kind, violations of: joint limits (q outside [lower, upper] by more than 1e-9),
     velocity limits (|q̇| > limit·(1 + 1e-6)), field of view (a target point projected
     outside the actual image bounds or behind the camera; dropout is not a violation)
-    and collision (clearance <= 0).
+    and collision (clearance <= 0). The inner loop's tracking error |r(t) − q(t)| is kept
+    per joint (``max_tracking_error``; the summary's ``max_tracking_error_rad`` and, against
+    the cell's ``tracking_tolerance_rad``, ``max_tracking_ratio``).
 """
 
 from __future__ import annotations
@@ -153,6 +156,7 @@ class Plant:
         q_noise: float = 0.0,
         pid_gains: tuple[float, float, float] | None = None,
         velocity_margin: float = 0.0,
+        tracking_tolerance: ArrayLike | None = None,
         friction: float = 0.0,
         coupling: float = 0.0,
         vibration: tuple[float, float] = (0.0, 0.0),
@@ -180,6 +184,7 @@ class Plant:
         self.frame_rate = None if frame_rate is None else float(frame_rate)
         self.q_noise = float(q_noise)
         self.velocity_margin = float(velocity_margin)
+        self.tracking_tolerance = None if tracking_tolerance is None else np.asarray(tracking_tolerance, dtype=float)
         if not (math.isfinite(friction) and friction >= 0):
             raise ValueError(f"friction must be finite and >= 0, got {friction}")
         self.friction = float(friction)
@@ -261,7 +266,7 @@ class Plant:
                 "q_latency": ex.q_latency_s, "feature_latency": ex.feature_latency_s, "command_latency": ex.command_latency_s,
                 "frame_rate": ex.frame_rate_hz, "q_noise": ex.q_noise_rad, "pid_rate_hz": ex.rate_hz,
                 "pid_gains": (ex.gains.kp, ex.gains.ki, ex.gains.kd), "accel_limit": ex.accel(world.robot.dof),
-                "velocity_margin": ex.velocity_margin, **kw,
+                "velocity_margin": ex.velocity_margin, "tracking_tolerance": ex.tolerance(world.robot.dof), **kw,
             }
         return cls(
             world,
@@ -295,6 +300,7 @@ class Plant:
         self.violations = dict.fromkeys(VIOLATION_KINDS, 0)
         self.path_length_rad = 0.0
         self.max_velocity_ratio = 0.0
+        self.max_tracking_error = np.zeros(self.robot.dof)  # per joint, max |r(t) − q(t)| of the inner loop
         self.distance_queries = 0
         self.samples = 0
         self.last_truth: StepTruth | None = None
@@ -433,11 +439,16 @@ class Plant:
         Q[-1] = self.q + dq  # exact
         return Q, np.broadcast_to(qdot, Q.shape).copy()
 
-    def _install(self, q: Array, v: Array, t: float) -> None:
-        """Make the pending command the inner loop's reference, from the state (q, v) at t."""
+    def _install(self, q: Array, v: Array, t: float) -> bool:
+        """Make the pending command the inner loop's reference, from the state (q, v) at t;
+        False when it leaves the reference as it is: a stop while the arm already brakes
+        or holds continues that brake (restarting it would begin a new ramp at zero
+        deceleration every period and let the arm glide on)."""
         assert self._pending is not None
         _, qdot, ref, stop, T = self._pending
         self._pending = None
+        if stop and self._ref[0] in ("brake", "hold"):
+            return False
         if stop:
             b = brake_accel(self.accel_limit, self.velocity_margin)
             Tb = brake_time(v, b)
@@ -447,6 +458,7 @@ class Plant:
         else:
             r1 = q + T * qdot if ref is None else ref
             self._ref = ("quintic", t, _quintic(q, v, r1, qdot, T), T, r1, qdot)
+        return True
 
     def _reference(self, t: float) -> tuple[Array, Array, Array]:
         kind = self._ref[0]
@@ -478,10 +490,10 @@ class Plant:
         kp, kd, ki = self.kp, self.kd, self.ki
         Q = np.empty((n, q.size))
         V = np.empty((n, q.size))
+        worst = self.max_tracking_error
         for i in range(n):
             tau = self.t + i * h
-            if self._pending is not None and tau >= self._pending[0] - 1e-9:
-                self._install(q, v, tau)
+            if self._pending is not None and tau >= self._pending[0] - 1e-9 and self._install(q, v, tau):
                 integ = np.zeros_like(q)  # the reference is re-anchored; old error means nothing
             if self.tracking == "ideal":
                 r, rd, _ = self._reference(tau + h)
@@ -489,6 +501,7 @@ class Plant:
             else:
                 r, rd, rdd = self._reference(tau)
                 e = r - q
+                worst = np.maximum(worst, np.abs(e))
                 u = rdd + kp * e + kd * (rd - v) + ki * integ
                 a = np.minimum(np.maximum(u, -amax), amax)
                 integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
@@ -502,6 +515,7 @@ class Plant:
                 q = q + h * v
             Q[i], V[i] = q, v
         self._pid_integral = integ
+        self.max_tracking_error = worst
         return Q, V
 
     # ---------------------------------------------------------------- ground truth
@@ -559,9 +573,22 @@ class Plant:
             "time_s": float(self.t),
             "path_length_rad": float(self.path_length_rad),
             "max_velocity_ratio": float(self.max_velocity_ratio),
+            "max_tracking_error_rad": float(self.max_tracking_error.max()),
+            "max_tracking_ratio": self.tracking_ratio(),
             "tracking": self.tracking,
             "plant": self.describe(),
         }
+
+    def tracking_ratio(self) -> float | None:
+        """max over joints of (worst |r(t) − q(t)| of the inner loop) / (the cell's
+        ``tracking_tolerance_rad``): at most 1 when the inner loop kept its promise; None
+        without a PID loop or a tolerance to compare with."""
+        if self.tracking != "pid" or self.tracking_tolerance is None:
+            return None
+        tol = np.broadcast_to(self.tracking_tolerance, self.max_tracking_error.shape)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = np.where(tol > 0, self.max_tracking_error / tol, np.where(self.max_tracking_error > 0, np.inf, 0.0))
+        return float(r.max())
 
     def describe(self) -> dict[str, Any]:
         """The plant's execution parameters (the JSON's ``plant``)."""

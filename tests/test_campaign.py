@@ -78,9 +78,12 @@ def test_campaign_cli(tmp_path: Path) -> None:
     assert set(summary["controllers"]) == {"mpc", "mpc-roadmap", "ibvs"}
     for name, s in summary["controllers"].items():
         assert s["episodes"] == 2 and isinstance(s["successes"], int)
-        assert set(s["violations"]) == {"joint", "velocity", "fov", "collision"}
+        assert set(s["violations"]) == {"joint", "velocity", "fov", "collision", "certificate"}
         assert s["min_clearance_m"] is None or s["min_clearance_m"] > 0
+        assert 0.0 < s["max_tracking_ratio"] <= 1.0, "the realistic plant's inner loop keeps the cell's tracking tolerance"
     for name in ("mpc", "mpc-roadmap"):
         assert sum(summary["controllers"][name]["violations"].values()) == 0
+        assert summary["controllers"][name]["certified_answers"] > 0, "the audit saw the certificates"
+    assert summary["controllers"]["ibvs"]["certified_answers"] == 0
     assert (out / "episodes.csv").read_text().count("\n") == 1 + 2 * 3
     assert (out / "campaign.png").stat().st_size > 10_000

@@ -18,6 +18,7 @@ from controller.task import ServoTask
 from planner.cell import ExecutionSpec, QuinticPidGains, load_cell
 from planner.collision import CollisionWorld
 from planner.dcc import Dcc
+from sim.certificate_audit import CertificateAudit
 from sim.plant import Plant, _quintic, _quintic_eval, make_plant
 
 
@@ -32,7 +33,7 @@ def run_and_check(cell, steps: int, settings: MpcSettings | None = None, seed: i
     ctrl = MpcServo(task, settings=settings)
     plant = make_plant(cell, "realistic", world=task.world, noise_px=0.3, dropout=0.01, seed=seed, q0=q0, **plant_kw)
     ex = cell.execution
-    times, samples = [np.array([0.0])], [plant.q[None].copy()]
+    audit = CertificateAudit(ex.q_latency_s, plant.t, plant.q)
     answers = []
     for _ in range(steps):
         q, f, t = plant.measure()
@@ -40,31 +41,15 @@ def run_and_check(cell, steps: int, settings: MpcSettings | None = None, seed: i
             f = np.full_like(f, np.nan)
         r = ctrl.step(q, f, t)
         answers.append((t, r))
+        audit.answer(t, r.boxes, r.valid_until)
+        if r.boxes is not None:
+            assert r.valid_until == pytest.approx(t + ex.command_latency_s + plant.dt)
         if r.status == "converged":
             break
         plant.apply(r.qdot, plant.dt, q_ref=r.q_ref if r.status in MOVING else None)
-        tt, Q, _ = plant.last_path
-        times.append(tt)
-        samples.append(Q)
-    T, Q = np.concatenate(times), np.vstack(samples)
-    outside, worst = 0, 0.0
-    for i, (t, r) in enumerate(answers):
-        if r.boxes is None:
-            continue
-        assert r.valid_until == pytest.approx(t + ex.command_latency_s + plant.dt)
-        end = r.valid_until
-        j = i + 1
-        while j < len(answers) and answers[j][1].boxes is None:  # stops: the arm brakes inside this certificate
-            j += 1
-            end = answers[j][0] if j < len(answers) else T[-1]
-        m = (T >= t - ex.q_latency_s - 1e-9) & (T <= end + 1e-9)
-        lo, hi = r.boxes
-        P = Q[m]
-        inside = np.all((P[:, None, :] >= lo[None]) & (P[:, None, :] <= hi[None]), axis=2).any(axis=1)
-        outside += int((~inside).sum())
-        if (~inside).any():
-            gap = np.maximum(lo[None] - P[~inside][:, None, :], P[~inside][:, None, :] - hi[None]).max(axis=2).min(axis=1)
-            worst = max(worst, float(gap.max()))
+        audit.executed(*plant.last_path[:2])
+    res = audit.result()
+    outside, worst = res.samples_outside, res.worst_excursion_rad
     return outside, worst, plant, answers
 
 
@@ -82,6 +67,20 @@ def test_certificate_contains_the_executed_1khz_path(experiment):
     assert outside == 0, f"{outside} executed samples outside the certificate (by up to {worst:.2e} rad)"
     assert plant.violations == {"joint": 0, "velocity": 0, "fov": 0, "collision": 0}
     assert plant.max_velocity_ratio <= 1.0  # measured on the executed 1 kHz velocities
+
+
+def test_a_run_of_stops_continues_one_brake():
+    """Twenty stop answers in a row on the 100 Hz paper-simulation cell (a tracker blackout
+    longer than a brake) continue the brake that the last moving answer certified. Restarting
+    the brake at every stop (its min-jerk ramp begins with zero deceleration) let the arm
+    glide on at nearly full speed and out of that answer's boxes (0.057 rad in campaign
+    episode 26, seed 7)."""
+    cell = load_cell("paper-simulation")
+    outside, worst, plant, answers = run_and_check(cell, 70, blackout=range(40, 60))
+    assert [r.status for _, r in answers[40:60]] == ["stopped"] * 20
+    assert max(np.abs(answers[39][1].qdot)) > 0.2  # it was moving fast when the tracker went blind
+    assert outside == 0, f"{outside} executed samples outside the certificate (by up to {worst:.2e} rad)"
+    assert plant.violations == {"joint": 0, "velocity": 0, "fov": 0, "collision": 0}
 
 
 def test_a_too_small_tracking_tolerance_is_caught(experiment):

@@ -21,7 +21,7 @@ from planner.collision import CollisionWorld
 from planner.transforms import inv_transform, make_transform
 
 SUMMARY_KEYS = {"converged", "steps", "final_error_px", "min_clearance_m", "violations"}
-VIOLATION_KEYS = {"joint", "velocity", "fov", "collision"}
+VIOLATION_KEYS = {"joint", "velocity", "fov", "collision", "certificate"}  # the plant's kinds and the certificate audit's
 
 
 @pytest.fixture(scope="module")
