@@ -420,7 +420,7 @@ class RemoteServo:
         if self.use_stream:
             self._stream = self.client.stream(self.session_id)
 
-    def step(self, q: Any, features: Any, t: float = 0.0) -> StepResult:
+    def step(self, q: Any, features: Any, t: float = 0.0, features_t: float | None = None) -> StepResult:
         if not self._live:
             self.reset()
         assert self.session_id is not None

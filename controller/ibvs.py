@@ -30,7 +30,9 @@ class IbvsController:
     def reset(self) -> None:
         pass
 
-    def step(self, q: Array, features: Array, t: float = 0.0) -> StepResult:
+    def step(self, q: Array, features: Array, t: float = 0.0, features_t: float | None = None) -> StepResult:
+        """Classical IBVS on the features as measured (``features_t`` is accepted for the
+        servo interface and not used: the baseline does not compensate the image's age)."""
         t0 = time.perf_counter()
         task = self.task
         ok = np.all(np.isfinite(features), axis=1)

@@ -75,6 +75,7 @@ says which cell. Without a store every step is as before, bit for bit.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 
@@ -607,12 +608,18 @@ class MpcServo:
         return self._answer("moving", "shortened_to_certified" if lam < 1.0 else "", q_e, cmd, cover, t_e, error, lam, region, None, timings, extra)
 
     # -------------------------------------------------------------------- step
-    def step(self, q: Array, features: Array, t: float = 0.0) -> StepResult:
-        """One servo step (module docstring). For the session's record, the answer's
+    def step(self, q: Array, features: Array, t: float = 0.0, features_t: float | None = None) -> StepResult:
+        """One servo step (module docstring). ``features_t``: when the image was captured, in
+        the clock of ``t`` (at most t); without it, t − ``feature_latency_s``. At 30 fps the
+        newest frame's age varies by a frame period between steps, and the features are
+        moved to q_e by the model over the age, so a cell controller that knows the capture
+        time (the camera's timestamp) should send it. For the session's record, the answer's
         ``extra`` also carries ``corridor_new`` (the waypoints (W, dof) of the corridor being
         followed when it was planned since the last answer, at creation or in this step) and
         ``corridor_events`` (the planning events since the last answer)."""
-        r = self._step(q, features, t)
+        if features_t is not None and not (math.isfinite(features_t) and features_t <= t):
+            raise ValueError(f"features_t must be finite and at most t ({t}), got {features_t}")
+        r = self._step(q, features, t, features_t)
         n_planned, n_events = self._reported
         if len(self.planned) > n_planned and self._corridor is not None and self._corridor is self.planned[-1]:
             r.extra["corridor_new"] = self._corridor.waypoints
@@ -621,7 +628,7 @@ class MpcServo:
         self._reported = (len(self.planned), len(self.corridor_events))
         return r
 
-    def _step(self, q: Array, features: Array, t: float) -> StepResult:
+    def _step(self, q: Array, features: Array, t: float, features_t: float | None = None) -> StepResult:
         t0 = time.perf_counter()
         task = self.task
         robot = task.robot
@@ -648,7 +655,7 @@ class MpcServo:
         if error < task.cell.mpc.converged_px:
             return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
         feats = features
-        t_feat = t - ex.feature_latency
+        t_feat = t - ex.feature_latency if features_t is None else features_t
         if t_feat != t_e:
             q_f = q + self.nominal.displacement(t_read, t_feat, dof)
             if np.any(q_f != q_e):

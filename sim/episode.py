@@ -2,8 +2,9 @@
 
     measure → controller.step(q, features, t) → apply(q̇, dt) → …
 
-``run_episode`` works with any controller object that has ``.step(q, features, t) ->
-StepResult``, ``.reset()`` (and, for the report, ``.name``). It ends when
+``run_episode`` works with any controller object that has ``.step(q, features, t,
+features_t) -> StepResult`` (``features_t``: the frame's capture time, as a camera
+timestamps it), ``.reset()`` (and, for the report, ``.name``). It ends when
 
 - the controller says ``converged``: the episode counts as converged only if the *true*
   mean pixel error (noise-free, through the actual camera) is also below
@@ -98,7 +99,7 @@ def run_episode(
     while True:
         q, features, t = plant.measure()
         t0 = time.perf_counter()
-        result = controller.step(q, features, t)
+        result = controller.step(q, features, t, plant.frame_time)
         t_ctrl += time.perf_counter() - t0
         audit.answer(t, result.boxes, result.valid_until)
         last_error = float(result.error_px)

@@ -57,9 +57,9 @@ def record(task: ServoTask, path: Path, session_id: str, steps: int) -> SessionR
         rec.log_step(k, last["t"], last["q"], last["f"], r)
 
     class Recording(MpcServo):
-        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+        def step(self, q, features, t=0.0, features_t=None):  # noqa: ANN001, ANN201
             last.update(q=q, f=features, t=t)
-            return super().step(q, features, t)
+            return super().step(q, features, t, features_t)
 
     run_episode(Recording(task), plant, max_steps=steps, on_step=on_step)
     return rec
@@ -239,9 +239,9 @@ def _rows(task: ServoTask, steps: int) -> list[tuple]:
     last: dict[str, np.ndarray] = {}
 
     class Recording(MpcServo):
-        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+        def step(self, q, features, t=0.0, features_t=None):  # noqa: ANN001, ANN201
             last.update(q=np.copy(q), f=np.copy(features), t=t)
-            return super().step(q, features, t)
+            return super().step(q, features, t, features_t)
 
     keep = Keep()
     run_episode(Recording(task), plant, max_steps=steps, on_step=lambda k, r, p: keep.log_step(k, last["t"], last["q"], last["f"], r))
