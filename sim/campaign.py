@@ -46,6 +46,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planner.cell import CameraSpec, Cell, Pose
+from sim.campaign_tables import VIOLATION_COLUMNS
 
 if TYPE_CHECKING:
     from planner.roadmap import Mapper
@@ -54,7 +55,6 @@ CONTROLLERS = ("mpc", "mpc-roadmap", "ibvs")
 START_LIMIT_MARGIN = 0.1  # rad: start joints this far inside the limits (beyond the MPC's inset on the bundled cells)
 MAX_TIME_S = 200.0  # simulated seconds per episode
 START_TRIES = 2000
-VIOLATION_COLUMNS = ("joint", "velocity", "fov", "collision", "certificate")  # the plant's kinds, then sim.certificate_audit's
 
 
 @dataclass(frozen=True)
@@ -507,40 +507,3 @@ def paths_figure(cell: Cell, runs: dict[str, dict[str, Any]], path: Path, episod
     from sim.plots import plot_tool_paths
 
     return plot_tool_paths(cell, runs, path, goal_camera_xyz(cell), f"{cell.name}, episode {episode} of seed {seed}")
-
-
-# ------------------------------------------------------------------ convergence table
-def _convergence_cell(s: dict[str, Any] | None) -> str:
-    """One controller's entry. A summary written before ``median_steps_converged`` existed
-    still gives it exactly when every converged episode was a success (then the two medians
-    are over the same episodes); otherwise the entry says it is not in that summary."""
-    if s is None:
-        return "–"
-    conv = s.get("converged", s.get("reasons", {}).get("converged", 0))
-    if "median_steps_converged" in s:
-        med, sec = s["median_steps_converged"], s["median_time_converged_s"]
-    elif conv == s["successes"]:
-        med, sec = s["median_steps_to_converge"], s["median_time_to_converge_s"]
-    else:
-        med = sec = "absent"
-    if med == "absent":
-        steps = "not in this summary"
-    elif med is None:
-        steps = "never converged"
-    else:
-        steps = f"{med:.0f} ({sec:.1f} s)"
-    return f"{steps}; {conv}/{s['episodes']} converged, {sum(s['violations'].values())} violations"
-
-
-def convergence_table(rows: list[tuple[str, str, dict[str, Any], dict[str, Any] | None]]) -> str:
-    """The README's convergence table (Markdown) from campaign summaries: one line per
-    (cell, controller label, summary of the paper's weights, summary of the ``fast``
-    tuning or None): median steps (time) to converge over the converged episodes
-    (``median_steps_converged``, violations or not), how many converged, the violations;
-    IBVS from the default summary (a tuning changes only the MPC)."""
-    lines = ["| cell | episodes | controller | MPC, the cell's weights | MPC, tuning `fast` | IBVS |", "| --- | --- | --- | --- | --- | --- |"]
-    for cell, label, base, fast in rows:
-        ctrl = base["controllers"]
-        lines.append(f"| {cell} | {base['episodes']} (seed {base['seed']}) | {label} | {_convergence_cell(ctrl.get(label))} | "
-                     f"{_convergence_cell(None if fast is None else fast['controllers'].get(label))} | {_convergence_cell(ctrl.get('ibvs'))} |")
-    return "\n".join(lines)

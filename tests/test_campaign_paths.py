@@ -188,7 +188,7 @@ def test_readme_convergence_table_is_the_committed_summaries() -> None:
     (no number typed by hand); the fast summaries ran the tuning they are named after."""
     import json
 
-    from sim.campaign import convergence_table
+    from sim.campaign_tables import convergence_table
 
     def load(name: str | None) -> dict[str, Any] | None:
         if name is None or not (ROOT / "docs" / "campaigns" / name).is_file():
