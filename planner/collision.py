@@ -1,8 +1,8 @@
 """The collision world: the robot's bodies against the cell's obstacles, exact distances.
 
 The robot gets swept-sphere shapes only (spheres and capsules; any other shape is
-replaced by the capsule that bounds it, ``Shape.swept_sphere``): conservative, never
-optimistic. Obstacles are boxes, cylinders, spheres and capsules. Every distance is the
+replaced by the capsule that bounds it, a box by up to four, ``Shape.swept_spheres``):
+conservative, never optimistic. Obstacles are boxes, cylinders, spheres and capsules. Every distance is the
 exact closed form of ``planner.distance`` (a segment against a box, a cylinder, a point or
 a segment, minus the radii), at most ``DISTANCE_TOLERANCE`` above the truth at every range.
 FCL is not used: its capsule-box distance was measured up to 9 mm too large far from
@@ -135,10 +135,10 @@ class CollisionWorld:
                 f"robot {robot.name!r}: self-collision is supported for serial chains (one body per joint); this robot's bodies "
                 "form a tree or follow mimic joints: turn collision.self_collision off"
             )
-        moving = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body >= 0]
+        moving = [BodyShape(bs.body, bs.link, sw) for bs in robot.shapes if bs.body >= 0 for sw in bs.shape.swept_spheres()]
         moving.sort(key=lambda bs: bs.body)
         self.shapes = moving
-        base = [BodyShape(bs.body, bs.link, bs.shape.swept_sphere()) for bs in robot.shapes if bs.body < 0]
+        base = [BodyShape(bs.body, bs.link, sw) for bs in robot.shapes if bs.body < 0 for sw in bs.shape.swept_spheres()]
         self.base_shapes = base
         self._shape_body = np.array([bs.body for bs in moving], dtype=np.int64)
         segs = [_segment(bs.shape) for bs in moving + base]

@@ -15,6 +15,7 @@ import numpy as np
 from planner.transforms import Array
 
 SHAPE_KINDS = ("box", "cylinder", "sphere", "capsule", "mesh")
+BOX_SPLIT_EXCESS = 0.005  # m: a box whose bounding capsule stands farther than this off a face is covered by four
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,35 @@ class Shape:
         local[:3, :3] = R
         local[:3, 3] = centre + mid * axis
         return Shape("capsule", (max(radius, 1e-6), max(2.0 * half, 1e-9)), self.origin @ local, self.name)
+
+    def swept_spheres(self) -> list[Shape]:
+        """Swept-sphere shapes whose union covers this one: ``[swept_sphere()]``, except for a
+        box whose single bounding capsule stands more than ``BOX_SPLIT_EXCESS`` off a face.
+
+        For half extents a >= b >= c the single capsule has radius sqrt(b² + c²), so it
+        stands sqrt(b² + c²) − c off the box's widest faces and its caps sqrt(b² + c²) past
+        the box's ends (a 29 × 29 × 30 mm camera: 6.0 mm and 20.5 mm, more than a 5 mm self
+        margin). Such a box is split into 2 × 2 boxes across its long axis, each covered by
+        its own bounding capsule (radius sqrt(b² + c²) / 2): every point of the box lies in
+        one of the four, so the union is still conservative, with half the excess."""
+        if self.kind != "box":
+            return [self.swept_sphere()]
+        h = np.asarray(self.size, dtype=float) / 2.0
+        ia, ib, ic = (int(i) for i in np.argsort(-h, kind="stable"))
+        if float(np.hypot(h[ib], h[ic]) - h[ic]) <= BOX_SPLIT_EXCESS:
+            return [self.swept_sphere()]
+        part = h.copy()
+        part[ib] /= 2.0
+        part[ic] /= 2.0
+        out = []
+        for sb in (-1.0, 1.0):
+            for sc in (-1.0, 1.0):
+                local = np.eye(4)
+                local[ib, 3] = sb * part[ib]
+                local[ic, 3] = sc * part[ic]
+                sub = Shape("box", tuple(float(x) for x in 2.0 * part), self.origin @ local, self.name)
+                out.append(sub.swept_sphere())
+        return out
 
     def local_support_points(self) -> Array:
         """Points (n, 3) in the shape frame whose convex hull contains the shape.

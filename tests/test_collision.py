@@ -36,18 +36,90 @@ def box_at(x: float, y: float = 0.0, z: float = 0.0, size: tuple[float, float, f
 
 
 R_BOX = float(np.hypot(0.1, 0.1))  # bounding-capsule radius of a 0.2 m cube
+R_QUARTER = R_BOX / 2.0  # a 0.2 m cube is covered by four capsules, each bounding a 0.2 x 0.1 x 0.1 quarter
 
 
 @pytest.mark.parametrize(
     "obstacle_x, expected",
-    [(1.0, 1.0 - 0.1 - 0.1 - R_BOX), (0.5, 0.5 - 0.1 - 0.1 - R_BOX)],
+    [(1.0, 1.0 - 0.1 - 0.1 - R_QUARTER), (0.5, 0.5 - 0.1 - 0.1 - R_QUARTER)],
 )
-def test_robot_box_is_bounded_by_its_capsule(tmp_path: Path, obstacle_x: float, expected: float) -> None:
+def test_robot_box_is_bounded_by_its_capsules(tmp_path: Path, obstacle_x: float, expected: float) -> None:
     robot = one_link(tmp_path, '<box size="0.2 0.2 0.2"/>')
     world = CollisionWorld(robot, [box_at(obstacle_x)])
     d = world.distance(np.zeros(1))
     assert d == pytest.approx(expected, abs=1e-4)
     assert d <= obstacle_x - 0.2  # never more than the box-box distance
+
+
+def _in_capsule(P: np.ndarray, cap: Shape) -> np.ndarray:
+    a = cap.origin[:3, :3] @ [0.0, 0.0, -cap.size[1] / 2] + cap.origin[:3, 3]
+    b = cap.origin[:3, :3] @ [0.0, 0.0, cap.size[1] / 2] + cap.origin[:3, 3]
+    t = np.clip((P - a) @ (b - a) / max(float((b - a) @ (b - a)), 1e-30), 0.0, 1.0)
+    return np.linalg.norm(P - (a + t[:, None] * (b - a)), axis=1) <= cap.size[0] + 1e-12
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_box_cover_contains_the_box_and_is_tighter(seed: int) -> None:
+    """Every point of a box (its corners, faces and inside, random sizes and poses) lies in one
+    of ``swept_spheres()``; a box the single capsule would pad by more than BOX_SPLIT_EXCESS
+    gets four, whose farthest reach beyond the box is smaller than the single capsule's."""
+    from planner.shapes import BOX_SPLIT_EXCESS
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    size = tuple(float(x) for x in rng.uniform(0.01, 0.2, 3))
+    T = make_transform(Rotation.random(random_state=seed).as_matrix(), rng.uniform(-1, 1, 3))
+    box = Shape("box", size, T)
+    caps = box.swept_spheres()
+    h = np.asarray(size) / 2.0
+    local = np.vstack([np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * h,
+                       rng.uniform(-1, 1, (4000, 3)) * h,
+                       np.where(rng.random((2000, 3)) < 0.34, np.sign(rng.uniform(-1, 1, (2000, 3))), rng.uniform(-1, 1, (2000, 3))) * h])
+    P = local @ T[:3, :3].T + T[:3, 3]
+    covered = np.zeros(len(P), dtype=bool)
+    for cap in caps:
+        assert cap.kind == "capsule"
+        covered |= _in_capsule(P, cap)
+    assert covered.all(), f"{(~covered).sum()} box points outside the cover of {size}"
+    single = box.swept_sphere()
+    b, c = sorted(h)[1], sorted(h)[0]
+    assert len(caps) == (4 if np.hypot(b, c) - c > BOX_SPLIT_EXCESS else 1)
+    if len(caps) == 4:
+        assert max(cp.size[0] for cp in caps) == pytest.approx(single.size[0] / 2.0)
+
+
+def test_the_camera_box_cover_gains_clearance_on_paper_simulation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """At a stall of paper-simulation's campaign (episode 48, seed 7) the camera was held
+    6.9 mm from the elbow housing by its single bounding capsule (20.5 mm radius around a
+    29 mm box); the four-capsule cover is farther there, yet never farther than FCL's
+    distance between the URDF's own camera box and the housing's capsule."""
+    import fcl
+
+    import planner.shapes
+
+    cell = load_cell("paper-simulation")
+    q = np.array([-1.806, -0.26, -1.869, -1.891, 0.791, -0.521])
+
+    def camera_housing(world: CollisionWorld) -> float:
+        d = world.self_pair_distances(q)
+        return min(float(x) for (a, b), x in zip(world.self_pairs, d) if {a, b} == {"link3", "camera"})
+
+    world = CollisionWorld.from_cell(cell)
+    cam = camera_housing(world)
+    with monkeypatch.context() as m:
+        m.setattr(planner.shapes, "BOX_SPLIT_EXCESS", np.inf)
+        single = camera_housing(CollisionWorld.from_cell(cell))
+    assert single == pytest.approx(0.0069, abs=2e-4) and cam > single + 0.001
+    robot = world.robot
+    bodies = robot.body_transforms(q[None])[0]
+
+    def fcl_object(name: str) -> fcl.CollisionObject:
+        bs = next(bs for bs in robot.shapes if bs.shape.name == name)
+        T = bodies[bs.body] @ bs.shape.origin
+        return fcl.CollisionObject(bs.shape.fcl_geometry(), fcl.Transform(T[:3, :3], T[:3, 3]))
+
+    urdf_shapes = fcl.distance(fcl_object("camera_body"), fcl_object("forearm_cable_housing"), fcl.DistanceRequest(), fcl.DistanceResult())
+    assert cam <= urdf_shapes + 1e-6
 
 
 def test_robot_box_overlap_is_a_collision(tmp_path: Path) -> None:
@@ -161,7 +233,7 @@ SELF_HIT_SHARE = {"ur5-shelf": 0.6}
 @pytest.mark.parametrize("cell_name", BUNDLED)
 def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generator) -> None:
     """Every bundled cell checks self-collision; its start is clear of every self pair by
-    more than the self margin; random configurations are not all colliding (with every
+    more than the self margin; random configurations are rarely but sometimes colliding (with every
     non-adjacent pair checked, all of them are: the allowed-collision file is what makes
     self-collision usable)."""
     cell = load_cell(cell_name)
@@ -169,7 +241,7 @@ def test_self_collision_is_on_and_usable(cell_name: str, rng: np.random.Generato
     world = CollisionWorld.from_cell(cell)
     assert world.self_collision and world.self_pairs and world.self_margin == cell.collision.self_delta
     assert world.self_pair_distances(cell.q0).min() > world.self_margin
-    Q = rng.uniform(world.robot.lower, world.robot.upper, size=(400, world.robot.dof))
+    Q = rng.uniform(world.robot.lower, world.robot.upper, size=(10_000, world.robot.dof))  # the A465's own contacts are rare (~0.1 %: the gripper on the base)
     hits = CollisionWorld(world.robot, [], self_collision=True, ignore_pairs=world_ignored(cell)).collides(Q)
     assert 0 < hits.sum() < SELF_HIT_SHARE.get(cell_name, 0.2) * len(Q)
     everything = CollisionWorld(world.robot, [], self_collision=True)

@@ -49,7 +49,8 @@ def test_panda_loads_with_its_fingers_geometry() -> None:
     world = CollisionWorld(robot, [])
     links = {bs.link for bs in world.shapes}
     assert {"panda_hand", "panda_leftfinger", "panda_rightfinger"} <= links
-    assert sum(bs.link.endswith("finger") for bs in world.shapes) == 8
+    assert sum(bs.link.endswith("finger") for bs in robot.shapes) == 8
+    assert sum(bs.link.endswith("finger") for bs in world.shapes) == sum(len(bs.shape.swept_spheres()) for bs in robot.shapes if bs.link.endswith("finger"))
 
 
 def _mesh_file(tmp_path: Path, ext: str) -> Path:
