@@ -83,6 +83,10 @@ RecorderFactory = Callable[[Path, ServoTask, str], Any]
 #: machine wall time says how loaded it is); the loop serves no other request meanwhile
 INLINE_MAX_MS = 10.0
 
+#: the cell ``SessionManager.warm_up`` steps (a bundled one), and how many steps
+WARM_UP_CELL = "paper-experiment"
+WARM_UP_STEPS = 3
+
 
 def default_recorder_factory() -> RecorderFactory | None:
     """``service.recording.SessionRecorder``, or None when that module is not there."""
@@ -215,6 +219,34 @@ class SessionManager:
             parts = [f"joint {i + 1} = {arr[i]:.4f} rad not in [{robot.lower[i]:.4f}, {robot.upper[i]:.4f}]" for i in bad]
             raise validation(f"{what}: outside the joint limits by more than the {tol:g} rad tolerance: {'; '.join(parts)}")
         return arr
+
+    # ---------------------------------------------------------------- warm-up
+    def warm_up(self) -> float:
+        """Load what the first step in this process would otherwise load, before any session
+        steps: numba's compiled functions of the step (read from numba's cache and linked on
+        first call: 30-100 ms, more than a 30 Hz period) and the answer's serializer. A
+        scratch controller of the bundled ``WARM_UP_CELL`` (no roadmap, no recording) takes
+        ``WARM_UP_STEPS`` steps from its q0, with the features its own image model predicts
+        there, each answered into bytes as a real step; nothing of it is kept or counted.
+        A failure is logged and the service starts cold. Returns the milliseconds it took."""
+        import pydantic_core
+
+        t0 = time.perf_counter()
+        try:
+            cell = self.cells.get(WARM_UP_CELL)
+            if cell is None:
+                return 0.0
+            task = ServoTask.from_cell(cell)
+            servo = MpcServo(task, Regions(Dcc(task.world), None), MpcSettings.from_task(task))
+            q = np.asarray(cell.q0, dtype=float)
+            for k in range(WARM_UP_STEPS):
+                features = task.camera.project(task.model.points_in_camera(q))
+                result = servo.step(q, features, k * task.dt)
+                pydantic_core.to_json(self.step_body(result, k, 0.0))
+                q = q + task.dt * np.asarray(result.qdot, dtype=float)
+        except Exception as exc:  # noqa: BLE001 - a cold first step is slow, not wrong
+            log_event("service.warm_up_failed", level="warning", reason=f"{type(exc).__name__}: {exc}")
+        return (time.perf_counter() - t0) * 1e3
 
     # ------------------------------------------------------------------ create
     def create(self, body: SessionCreate) -> Session:

@@ -116,15 +116,12 @@ def _worker_main(conn: Any, settings: Settings) -> None:
 
 
 def _warm_up(manager: Any) -> None:
-    """Imports and bundled cells a create needs, loaded before the worker answers its first call."""
+    """Imports a create needs and the step's compiled functions (``SessionManager.warm_up``),
+    loaded before the worker answers its first call (the bundled cells are loaded by its
+    ``CellRegistry``)."""
     import planner.ik  # noqa: F401
-    from planner.cell import BUNDLED_CELLS
 
-    for name in BUNDLED_CELLS:
-        try:
-            manager._bundled(name)
-        except Exception:  # noqa: BLE001  # pragma: no cover - a create names the problem
-            pass
+    manager.warm_up()
 
 
 class _WorkerGone(Exception):
