@@ -120,11 +120,12 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             log_event("service.refused", level="error", reason=str(exc))
             raise
         app.state.pools = Pools(settings.max_sessions)
+        warm_up_ms = None
         if hasattr(manager, "wait_ready"):
             await asyncio.to_thread(manager.wait_ready)  # each worker warmed itself up (service.shards)
         else:
-            await asyncio.to_thread(manager.warm_up)  # the first session's first step is not 30-100 ms late
-        log_event("service.started", version=version(), roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), cells=len(cells), cells_skipped=len(cells.skipped), auth=bool(settings.token),
+            warm_up_ms = round(await asyncio.to_thread(manager.warm_up), 1)  # the first session's first step is not 30-100 ms late
+        log_event("service.started", version=version(), warm_up_ms=warm_up_ms, roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), cells=len(cells), cells_skipped=len(cells.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 
         async def watchdog() -> None:

@@ -137,7 +137,11 @@ class Session:
     record_lock: threading.Lock = field(default_factory=threading.Lock)
     recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
     grown: GrownRegions | None = None  # the shared store of grown regions (grow_regions), None when not opted in
-    step_cpu_ms: float = math.inf  # CPU time of the last answered step (``SessionManager.try_step``)
+    # CPU time of the last answered step, or a bound of it (``SessionManager.try_step``); inf: not known to be short.
+    # Reading a CPU clock is a system call, and on a loaded machine the kernel takes it as a chance to schedule
+    # another task (measured here: 0.7 ms of wall time per read, two per step): so it is read only for a step run
+    # in a thread whose last CPU time is not known; any other step's bound is its wall time (CPU <= wall)
+    step_cpu_ms: float = math.inf
 
     @property
     def dof(self) -> int:
@@ -177,6 +181,7 @@ class SessionManager:
         if self.recordings_dir is not None:
             self.recordings_dir.mkdir(parents=True, exist_ok=True)
             self.recorder_factory = default_recorder_factory() if recorder_factory == "default" else recorder_factory  # type: ignore[assignment]
+        self._default_recorder = recorder_factory == "default"
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -224,11 +229,14 @@ class SessionManager:
     def warm_up(self) -> float:
         """Load what the first step in this process would otherwise load, before any session
         steps: numba's compiled functions of the step (read from numba's cache and linked on
-        first call: 30-100 ms, more than a 30 Hz period) and the answer's serializer. A
-        scratch controller of the bundled ``WARM_UP_CELL`` (no roadmap, no recording) takes
+        first call: 30-100 ms, more than a 30 Hz period), the answer's serializer and, when
+        the service records, the recorder's first batch (rerun, the clearance query). A
+        scratch controller of the bundled ``WARM_UP_CELL`` (no roadmap) takes
         ``WARM_UP_STEPS`` steps from its q0, with the features its own image model predicts
-        there, each answered into bytes as a real step; nothing of it is kept or counted.
-        A failure is logged and the service starts cold. Returns the milliseconds it took."""
+        there, each answered into bytes as a real step, and a scratch recorder (the default
+        one, ``service.recording``) writes them to a temporary file that is then deleted;
+        nothing of it is kept or counted. A failure is logged and the service starts cold.
+        Returns the milliseconds it took."""
         import pydantic_core
 
         t0 = time.perf_counter()
@@ -239,11 +247,21 @@ class SessionManager:
             task = ServoTask.from_cell(cell)
             servo = MpcServo(task, Regions(Dcc(task.world), None), MpcSettings.from_task(task))
             q = np.asarray(cell.q0, dtype=float)
+            rows = []
             for k in range(WARM_UP_STEPS):
-                features = task.camera.project(task.model.points_in_camera(q))
+                features = task.model.features(q)
                 result = servo.step(q, features, k * task.dt)
                 pydantic_core.to_json(self.step_body(result, k, 0.0))
+                rows.append((k, k * task.dt, q, features, result))
                 q = q + task.dt * np.asarray(result.qdot, dtype=float)
+            if self.recording_enabled and self._default_recorder:  # an injected factory's recorders are its own (the tests count them)
+                assert self.recorder_factory is not None
+                with tempfile.TemporaryDirectory(prefix="servoplan-warm-up-") as tmp:  # not in the recordings directory
+                    recorder = self.recorder_factory(Path(tmp) / "warm-up.rrd", ServoTask.from_cell(cell), "warm-up")
+                    try:
+                        recorder.log_steps(rows)
+                    finally:
+                        recorder.close()
         except Exception as exc:  # noqa: BLE001 - a cold first step is slow, not wrong
             log_event("service.warm_up_failed", level="warning", reason=f"{type(exc).__name__}: {exc}")
         return (time.perf_counter() - t0) * 1e3
@@ -394,10 +412,13 @@ class SessionManager:
         return self._step(sid, req, wait=False)
 
     def _step(self, sid: str, req: StepRequest, wait: bool) -> dict[str, Any] | None:
-        t_in, cpu_in = time.perf_counter(), time.thread_time()
+        t_in = time.perf_counter()
         s = self._lookup(sid)
         if not wait and (s.roadmap_id is not None or not s.step_cpu_ms <= INLINE_MAX_MS):
             return None
+        # the CPU clock is read only when the step's CPU is not known to be short (see step_cpu_ms)
+        measure_cpu = wait and s.roadmap_id is None and not s.step_cpu_ms <= INLINE_MAX_MS
+        cpu_in = time.thread_time() if measure_cpu else 0.0
         task = s.task
         q = self._check_q(task, req.q, "q")
         n = task.n_points
@@ -454,7 +475,10 @@ class SessionManager:
         finally:
             s.lock.release()
         service_ms = (time.perf_counter() - t_in) * 1e3
-        s.step_cpu_ms = (time.thread_time() - cpu_in) * 1e3
+        if measure_cpu:
+            s.step_cpu_ms = (time.thread_time() - cpu_in) * 1e3
+        else:  # a thread's CPU time is at most the wall time: short in wall time is short in CPU; else unknown, measured next time
+            s.step_cpu_ms = service_ms if service_ms <= INLINE_MAX_MS else math.inf
         self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
         return self.step_body(result, index, service_ms, lock_wait)
 
