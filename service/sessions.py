@@ -405,8 +405,9 @@ class SessionManager:
     def try_step(self, sid: str, req: StepRequest) -> dict[str, Any] | None:
         """``step`` when it is short and cannot wait, for a caller that must not block (the
         event loop); None, with nothing changed, when it should run in a thread instead: the
-        session follows a roadmap (a step may plan a corridor), its last step took more than
-        ``INLINE_MAX_MS`` of CPU (or it has not stepped yet), its lock is held (a delete, the
+        session follows a roadmap (a step may plan a corridor), its last step is not known to
+        have taken at most ``INLINE_MAX_MS`` of CPU (it took more, took longer than that in wall
+        time, or it has not stepped yet), its lock is held (a delete, the
         watchdog's sweep), or the watchdog is due to halt it (closing a recording takes long).
         Errors are raised as by ``step``."""
         return self._step(sid, req, wait=False)
