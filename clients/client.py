@@ -63,14 +63,18 @@ def _pixels(features: Any) -> list[list[float] | None]:
     return [row if ok else None for row, ok in zip(uv.tolist(), np.isfinite(uv).all(axis=1).tolist())]
 
 
-def _step_body(q: Any, features: Any, t: float) -> bytes:
-    """The step request as JSON bytes (orjson). Non-finite q or t raise ``ValueError`` before
-    anything is sent, as ``json.dumps(allow_nan=False)`` did (orjson would write null)."""
+def _step_body(q: Any, features: Any, t: float, features_t: float | None = None) -> bytes:
+    """The step request as JSON bytes (orjson). Non-finite q, t or features_t raise
+    ``ValueError`` before anything is sent, as ``json.dumps(allow_nan=False)`` did (orjson
+    would write null); ``features_t`` is sent only when given."""
     qs = np.asarray(q, dtype=float).ravel()
     t = float(t)
-    if not (np.isfinite(qs).all() and math.isfinite(t)):
-        raise ValueError("Out of range float values are not JSON compliant: q and t must be finite")
-    return orjson.dumps({"q": qs.tolist(), "features": _pixels(features), "t": t})
+    if not (np.isfinite(qs).all() and math.isfinite(t) and (features_t is None or math.isfinite(features_t))):
+        raise ValueError("Out of range float values are not JSON compliant: q, t and features_t must be finite")
+    body: dict[str, Any] = {"q": qs.tolist(), "features": _pixels(features), "t": t}
+    if features_t is not None:
+        body["features_t"] = float(features_t)
+    return orjson.dumps(body)
 
 
 def _service_error(status: int, content: bytes, reason: str) -> ServiceError:
@@ -165,10 +169,11 @@ class ServoClient:
             body["execution"] = execution
         return self._request("POST", "/v1/sessions", body=body, ok=(201,)).json()
 
-    def step(self, session_id: str, q: Any, features: Any, t: float) -> dict[str, Any]:
-        """One step (``POST /v1/sessions/{id}/step``): the answer body. ``ValueError`` for a
-        non-finite q or t (nothing sent); ``ServiceError`` for an error answer or no answer."""
-        body = _step_body(q, features, t)
+    def step(self, session_id: str, q: Any, features: Any, t: float, features_t: float | None = None) -> dict[str, Any]:
+        """One step (``POST /v1/sessions/{id}/step``): the answer body. ``features_t``: the
+        image's capture time (optional, at most t). ``ValueError`` for a non-finite q or t
+        (nothing sent); ``ServiceError`` for an error answer or no answer."""
+        body = _step_body(q, features, t, features_t)
         path = f"/v1/sessions/{quote(str(session_id), safe='')}/step"
         if self._steps is None:
             try:
@@ -301,8 +306,8 @@ class StepStream:
         code, reason = (rcvd.code, rcvd.reason) if rcvd is not None else (1006, "connection lost")
         return ServiceError(int(code), f"the service closed the step stream ({code}): {reason}", "stream_closed")
 
-    def step(self, q: Any, features: Any, t: float) -> dict[str, Any]:
-        return self._exchange(_step_body(q, features, t), text=True)
+    def step(self, q: Any, features: Any, t: float, features_t: float | None = None) -> dict[str, Any]:
+        return self._exchange(_step_body(q, features, t, features_t), text=True)
 
     def send_raw(self, frame: str | bytes) -> dict[str, Any]:
         """Send one frame as is (``str``: a text frame, ``bytes``: a binary one) and return the answer (for tests and tools)."""
@@ -425,8 +430,8 @@ class RemoteServo:
             self.reset()
         assert self.session_id is not None
         if self._stream is not None:
-            return step_result_from_json(self._stream.step(q, features, t))
-        return step_result_from_json(self.client.step(self.session_id, q, features, t))
+            return step_result_from_json(self._stream.step(q, features, t, features_t))
+        return step_result_from_json(self.client.step(self.session_id, q, features, t, features_t))
 
     def close(self) -> dict[str, Any] | None:
         if self._stream is not None:

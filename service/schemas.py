@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.mpc import CELL_FIELDS
 from planner.cell import MAX_DOF, MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW
@@ -152,6 +152,20 @@ class StepRequest(StrictModel):
         "within a session (an earlier t than the last step's is a stale or reordered frame: 422); the same t again is answered "
         "like any other step",
     )
+    features_t: Finite | None = Field(
+        None,
+        ge=-MAX_T,
+        le=MAX_T,
+        description="when the image of `features` was captured [s], in the clock of `t`, at most `t` (the camera's timestamp). "
+        "The servo moves the features to the moment its command takes effect over this age; without it the age is the cell's "
+        "`execution.feature_latency_s`, which at 30 fps is off by up to a frame period from step to step",
+    )
+
+    @model_validator(mode="after")
+    def _captured_before_t(self) -> StepRequest:
+        if self.features_t is not None and self.features_t > self.t:
+            raise ValueError(f"features_t ({self.features_t:.6g} s) is after t ({self.t:.6g} s): an image cannot be captured after the step's time")
+        return self
 
     model_config = ConfigDict(
         json_schema_extra={

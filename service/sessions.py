@@ -456,7 +456,7 @@ class SessionManager:
                     )
                 s.last_t = t
                 try:
-                    result = s.servo.step(q, feats, t)
+                    result = s.servo.step(q, feats, t, req.features_t)
                 except Exception as exc:  # noqa: BLE001 - answer a stop, never leave the cell guessing
                     log.exception("servo step failed in session %s", sid)
                     s.servo.reset()

@@ -26,7 +26,7 @@ from planner.cell import MAX_DOF
 from service.schemas import MAX_POINTS, MAX_T, StepRequest
 
 BIG = 1e18  # below 2**63: orjson and json.loads agree on every number smaller than this
-_FIELDS = frozenset(("q", "features", "t"))
+_FIELDS = frozenset(("q", "features", "t", "features_t"))
 _isfinite = math.isfinite
 
 
@@ -46,9 +46,9 @@ def plain_step(raw: bytes | str) -> StepRequest | None:
         data = orjson.loads(raw)
     except orjson.JSONDecodeError:
         return None
-    if type(data) is not dict or len(data) != 3 or not _FIELDS.issuperset(data):
+    if type(data) is not dict or not 3 <= len(data) <= 4 or not _FIELDS.issuperset(data) or "t" not in data:
         return None
-    q, features, t = data["q"], data["features"], data["t"]
+    q, features, t = data.get("q"), data.get("features"), data["t"]
     if type(q) is not list or not 1 <= len(q) <= MAX_DOF or type(features) is not list or not 1 <= len(features) <= MAX_POINTS:
         return None
     qf = [_num(x) for x in q]
@@ -68,4 +68,9 @@ def plain_step(raw: bytes | str) -> StepRequest | None:
     tf = _num(t)
     if tf is None or not -MAX_T <= tf <= MAX_T:
         return None
-    return StepRequest.model_construct(q=qf, features=pixels, t=tf)
+    ft = None
+    if "features_t" in data and data["features_t"] is not None:
+        ft = _num(data["features_t"])
+        if ft is None or not -MAX_T <= ft <= tf:
+            return None
+    return StepRequest.model_construct(q=qf, features=pixels, t=tf, features_t=ft)

@@ -146,6 +146,31 @@ def test_step_answer_matches_schema_and_inprocess(client: ServoClient, task: Ser
     client.delete(sid)
 
 
+def test_step_with_the_image_capture_time(client: ServoClient, task: ServoTask, cell: Cell) -> None:
+    """``features_t`` reaches the servo (the same answers as ``MpcServo.step(..., features_t)``,
+    which differ from those without it once the arm moves), and one after ``t`` is a 422 that
+    names it, leaving the session as it was."""
+    sid = client.create_session("paper-experiment")
+    ref, plain = MpcServo(task, settings=None), MpcServo(task, settings=None)
+    q = cell.q0.copy()
+    differs = False
+    for k in range(5):
+        f = task.model.features(q)
+        t, ft = 0.1 * k, 0.1 * k - 0.06
+        ans = client.step(sid, q, f, t, features_t=ft)
+        local = ref.step(q, f, t, ft)
+        assert ans["status"] == local.status == "moving"
+        np.testing.assert_allclose(ans["qdot"], local.qdot, atol=1e-9)
+        differs |= not np.allclose(plain.step(q, f, t).qdot, local.qdot, atol=1e-9)
+        q = np.asarray(ans["q_ref"])
+    assert differs, "the capture time changes the answer once the arm moves"
+    with pytest.raises(ServiceError) as err:
+        client.step(sid, q, task.model.features(q), 0.5, features_t=0.6)
+    assert err.value.status == 422 and "features_t" in str(err.value) and "after t" in str(err.value)
+    assert client.state(sid)["steps"] == 5
+    client.delete(sid)
+
+
 # ========================================================================== auth
 def test_auth(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("SERVOPLAN_TOKEN", TOKEN)

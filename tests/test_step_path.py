@@ -63,6 +63,7 @@ _step_like = st.fixed_dictionaries(
         "q": st.one_of(st.lists(_numbers, min_size=0, max_size=9), _numbers),
         "features": st.one_of(st.lists(_pixel, min_size=0, max_size=12), _numbers),
         "t": _numbers,
+        "features_t": st.one_of(st.none(), _numbers),
         "extra": _numbers,
     },
 )
@@ -98,6 +99,12 @@ def test_plain_step_accepts_nothing_pydantic_refuses(doc: dict[str, Any]) -> Non
     b'{"q": [0.5], "features": [[1, 2]], "t": 0, "x": null}',
     b'\xef\xbb\xbf{"q": [0.5], "features": [[1, 2]], "t": 0}',
     b'[{"q": [0.5], "features": [[1, 2]], "t": 0}]',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "features_t": 0.95}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "features_t": 1.5}',  # captured after t: pydantic refuses
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "features_t": null}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "features_t": NaN}',
+    b'{"q": [0.5], "features": [[1, 2]], "t": 1, "features_t": true}',
+    b'{"q": [0.5], "features": [[1, 2]], "features_t": 0.5, "x": 1}',
 ])
 def test_plain_step_on_the_edges(raw: bytes) -> None:
     fast, truth = plain_step(raw), _truth(raw)
@@ -113,7 +120,7 @@ def test_plain_step_takes_every_frame_the_client_sends() -> None:
         q = CELL.q0 + rng.normal(0, 0.05, CELL.q0.shape)
         f = _measurement(q)
         f[rng.random(len(f)) < 0.2] = np.nan
-        raw = _step_body(q, f, 0.1 * k)
+        raw = _step_body(q, f, 0.1 * k, 0.1 * k - 0.04 if k % 2 else None)
         fast = plain_step(raw)
         assert fast is not None, raw
         _same(fast, _truth(raw))  # type: ignore[arg-type]
