@@ -86,7 +86,7 @@ from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
 from planner.dcc import BoxCover, Dcc
-from planner.corridor import Corridor, plan_corridor
+from planner.corridor import Corridor, plan_corridor, shortcut
 from planner.regions import Region, Regions
 from planner.transforms import Array
 
@@ -151,6 +151,8 @@ class MpcServo:
         lookahead: float = 0.1,
         leave_tolerance: float = 0.25,
         max_replans: int = 3,
+        clearance_weight: float = 1.0,
+        shortcuts: bool = True,
     ) -> None:
         self.task = task
         self.regions = regions or Regions(Dcc(task.world))
@@ -167,6 +169,8 @@ class MpcServo:
         self.lookahead = float(lookahead)
         self.leave_tolerance = float(leave_tolerance)
         self.max_replans = int(max_replans)
+        self.clearance_weight = float(clearance_weight)
+        self.shortcuts = bool(shortcuts)
         self.nominal = Nominal(self.execution.brake_accel)
         self.limit_inset = self._limit_inset()
         self.reset()
@@ -298,7 +302,8 @@ class MpcServo:
             goals += list(self._image_goals())
         c = None
         for i, g in enumerate(goals):
-            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible)
+            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible, clearance_weight=self.clearance_weight,
+                              joint_speed=(1.0 - self.execution.velocity_margin) * self.task.robot.velocity_limit)
             if c is not None:
                 break
         if c is not None:
@@ -334,6 +339,14 @@ class MpcServo:
                 else:
                     self._corridor = c = None
                     self.corridor_events.append("given up: final image goal")
+            if c is not None and self.shortcuts:
+                cut = shortcut(c, q, self._progress, self.dcc, self._admissible)
+                if cut is not None:
+                    self.corridor_events.append(f"shortcut: {len(c.waypoints) - len(cut.waypoints) + 1} waypoint(s) skipped, {cut.plan_ms:.1f} ms")
+                    self.planned.append(cut)
+                    self._corridor = c = cut
+                    self._progress = 0.0
+                    self._progress_log.clear()
             if c is not None:
                 target = self._progress + self.lookahead
                 if target < c.length:

@@ -13,7 +13,9 @@ Planning (``plan_corridor``):
 
        c(e) = L_e · (1 + w · s_ref / s_e),
 
-   L_e the edge's joint length, s_e its bottleneck box size (the smallest geometric-mean
+   L_e the edge's joint length (Euclidean [rad], or, with ``joint_speed`` v, its time at
+   those speeds, max_j |Δq_j| / v_j [s]: what the arm takes to travel it when each
+   joint may move at v_j), s_e its bottleneck box size (the smallest geometric-mean
    width of the DCC boxes stored with the edge), s_ref the median of s_e over the roadmap,
    w = ``clearance_weight``: short joint paths through large (high-clearance) boxes. The
    search runs over the admissible milestones only (scipy's Dijkstra from every connected
@@ -155,13 +157,15 @@ def plan_corridor(
     edge_samples: int = 3,
     max_repairs: int = 20,
     direct_step: float = 0.05,
+    joint_speed: Array | None = None,
 ) -> Corridor | None:
     """The corridor from q0 to goal (module docstring), or None when DCC certifies no
     connection of q0 or the goal, or no admissible milestone path joins them.
 
     Assumptions, checked: q0 and goal finite, of the roadmap's dof. The boxes come from DCC
     (``dcc``) and the roadmap; the roadmap must have been built for ``dcc``'s world
-    (``Roadmap.check_cell``), which is the caller's to ensure."""
+    (``Roadmap.check_cell``), which is the caller's to ensure. ``joint_speed``: (dof,) finite
+    and > 0, else ValueError."""
     t0 = time.perf_counter()
     q0 = np.asarray(q0, dtype=float)
     goal = np.asarray(goal, dtype=float)
@@ -169,6 +173,13 @@ def plan_corridor(
     for name, v in (("q0", q0), ("goal", goal)):
         if v.shape != (dof,) or not np.all(np.isfinite(v)):
             raise ValueError(f"{name} must be {dof} finite joint values, got {v.tolist()}")
+    if joint_speed is not None:
+        joint_speed = np.asarray(joint_speed, dtype=float)
+        if joint_speed.shape != (dof,) or not np.all(np.isfinite(joint_speed) & (joint_speed > 0.0)):
+            raise ValueError(f"joint_speed must be {dof} finite speeds > 0, got {joint_speed.tolist()}")
+
+    def length(d: Array) -> Array:
+        return np.linalg.norm(d, axis=-1) if joint_speed is None else np.max(np.abs(d) / joint_speed, axis=-1)
     direct = dcc.check(q0, goal)
     straight = direct.free
     if straight and admissible is not None:
@@ -179,10 +190,12 @@ def plan_corridor(
     if straight:
         W = np.array([q0, goal])
         return Corridor(direct.boxes_lo, direct.boxes_hi, np.zeros(len(direct.boxes_lo), dtype=np.int64), W, [],
-                        float(np.linalg.norm(goal - q0)), (time.perf_counter() - t0) * 1e3)
+                        float(length(goal - q0)), (time.perf_counter() - t0) * 1e3)
     if roadmap is None or len(roadmap.milestones) == 0 or len(roadmap.edges) == 0:
         return None
     tree, L, size, adj = _structures(roadmap)
+    if joint_speed is not None:
+        L = length(roadmap.milestones[roadmap.edges[:, 0]] - roadmap.milestones[roadmap.edges[:, 1]])
     V = len(roadmap.milestones)
     ok = np.ones(V, dtype=bool) if admissible is None else np.asarray(admissible(roadmap.milestones), dtype=bool)
     starts = _connect(q0, dcc, roadmap, tree, ok, k_connect, connections)
@@ -195,7 +208,7 @@ def plan_corridor(
     cost = L * (1.0 + clearance_weight / size)  # size: s_e / s_ref
     alive = ok[E[:, 0]] & ok[E[:, 1]]
     src = np.array([m for m, _, _ in starts])
-    src_cost = {m: float(np.linalg.norm(roadmap.milestones[m] - q0)) for m, _, _ in starts}
+    src_cost = {m: float(length(roadmap.milestones[m] - q0)) for m, _, _ in starts}
     base, slot = adj
     for _ in range(max_repairs + 1):
         graph = base.copy()
@@ -204,7 +217,7 @@ def plan_corridor(
         best = None
         for m, lo, hi in ends:
             if np.isfinite(dist[m]):
-                total = dist[m] + src_cost[int(origin[m])] + np.linalg.norm(roadmap.milestones[m] - goal)
+                total = dist[m] + src_cost[int(origin[m])] + length(roadmap.milestones[m] - goal)
                 if best is None or total < best[0]:
                     best = (total, m, lo, hi)
         if best is None:
@@ -241,3 +254,47 @@ def plan_corridor(
     seg.append(np.full(len(end_lo), len(path), dtype=np.int64))
     W = np.vstack([q0, roadmap.milestones[path], goal])
     return Corridor(np.vstack(los), np.vstack(his), np.concatenate(seg), W, path, float(total), (time.perf_counter() - t0) * 1e3)
+
+
+def _width(lo: Array, hi: Array) -> Array:
+    """Geometric-mean width of each box [rad], (B,)."""
+    return np.exp(np.mean(np.log(np.maximum(hi - lo, 1e-12)), axis=1))
+
+
+def shortcut(c: Corridor, q: Array, progress: float, dcc: Dcc, admissible: Admissible | None = None, direct_step: float = 0.05) -> Corridor | None:
+    """The corridor from q that skips the next waypoint ahead of arc length ``progress``:
+    q → the waypoint after it → the rest of ``c`` unchanged, if DCC certifies the segment from
+    q to that waypoint and ``admissible`` holds along it (sampled every ``direct_step``
+    rad, as ``plan_corridor``'s direct segment) and its narrowest box is no narrower
+    (geometric-mean width) than the narrowest of the boxes it replaces (those of the
+    segments from q's to the skipped waypoint's); else None (also when the next waypoint is
+    the goal: nothing to skip).
+
+    The new first segment's boxes are its fresh DCC certificate (they contain q); the boxes
+    of the segments kept are ``c``'s, so every box stays a DCC certificate. q must be
+    finite, of the corridor's dof (ValueError)."""
+    t0 = time.perf_counter()
+    q = np.asarray(q, dtype=float)
+    W = c.waypoints
+    if q.shape != W[0].shape or not np.all(np.isfinite(q)):
+        raise ValueError(f"q must be {W.shape[1]} finite joint values, got {q.tolist()}")
+    i = int(np.searchsorted(c.cumulative, progress, side="right"))  # the next waypoint ahead
+    j = i + 1
+    if j >= len(W):
+        return None
+    res = dcc.check(q, W[j])
+    if not res.free or not len(res.boxes_lo):
+        return None
+    skipped = (c.box_segment >= i - 1) & (c.box_segment < j)
+    if skipped.any() and _width(res.boxes_lo, res.boxes_hi).min() < _width(c.boxes_lo[skipped], c.boxes_hi[skipped]).min():
+        return None  # never narrower than the boxes it replaces: a shortcut grazing an obstacle is no faster to follow
+    if admissible is not None:
+        n = int(np.ceil(np.linalg.norm(W[j] - q) / direct_step))
+        if n > 1 and not np.all(admissible(q + (np.arange(1, n)[:, None] / n) * (W[j] - q))):
+            return None
+    keep = c.box_segment >= j
+    lo, hi = np.vstack([res.boxes_lo, c.boxes_lo[keep]]), np.vstack([res.boxes_hi, c.boxes_hi[keep]])
+    seg = np.concatenate([np.zeros(len(res.boxes_lo), dtype=np.int64), c.box_segment[keep] - j + 1])
+    new = np.vstack([q, W[j:]])
+    return Corridor(lo, hi, seg, new, list(c.milestones[j - 1:]), c.cost,
+                    (time.perf_counter() - t0) * 1e3)

@@ -213,3 +213,62 @@ def test_a_feature_in_the_margin_band_cannot_creep_out() -> None:
             q = r.q_ref
         err[j, 0] += 1.0  # what the camera sees drifts 1 px outward per step beyond the model
     assert worst <= entered + VIEW_TOLERANCE_PX + 1.0 + 1e-9, (worst, entered)
+
+
+def _detour(task: ServoTask, q0: np.ndarray, goal: np.ndarray, offset: np.ndarray) -> Corridor:
+    """A corridor q0 → (midpoint + offset) → goal of DCC-certified segments: a needless detour
+    (the straight q0 → goal is certified too)."""
+    dcc = Dcc(task.world)
+    W = np.array([q0, 0.5 * (q0 + goal) + offset, goal])
+    los, his, seg = [], [], []
+    for k, (a, b) in enumerate(zip(W[:-1], W[1:])):
+        res = dcc.check(a, b)
+        assert res.free
+        los.append(res.boxes_lo)
+        his.append(res.boxes_hi)
+        seg.append(np.full(len(res.boxes_lo), k, dtype=np.int64))
+    return Corridor(np.vstack(los), np.vstack(his), np.concatenate(seg), W)
+
+
+def test_the_follower_skips_a_needless_waypoint_and_every_executed_sample_is_certified() -> None:
+    """A seeded corridor with a detour waypoint on a465-bin: the follower cuts it short (once
+    DCC certifies the straight segment from where the arm is to the goal and the target stays
+    in view along it) and reaches the final image goal in fewer steps than following the
+    detour at the execution budget could (the old follower's lower bound: each segment at
+    (1 − velocity_margin) of its binding joint's limit). Every executed sample (20 per
+    period along the ideal plant's motion) lies in a box of that step's certified execution
+    cover and is clear of the obstacles by the margin (FCL)."""
+    cell = load_cell("a465-bin")
+    task = _task(cell)
+    world = task.world
+    q0 = cell.q0
+    goal = goal_configuration(cell, robot=task.robot, world=world).q
+    assert Dcc(world).check(q0, goal).free
+    servo = MpcServo(task, Regions(Dcc(world), None), goal_q=goal)
+    c = _detour(task, q0, goal, np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]))
+    assert np.all(servo._admissible(np.vstack([c.point_at(s) for s in np.linspace(0.0, c.length, 60)])))
+    servo._corridor = c
+    v = (1.0 - servo.execution.velocity_margin) * task.robot.velocity_limit * servo.dt
+    detour_steps = float(np.sum(np.max(np.abs(np.diff(c.waypoints, axis=0)) / v, axis=1)))
+    plant = make_plant(controller_cell(cell, PLANT), PLANT, world=world, noise_px=0.3, seed=SEED)
+    covers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    handover: list[int] = []
+
+    def on_step(k: int, r: Any, p: Any) -> None:
+        if r.status in ("moving", "recovering"):
+            covers.append((p.q.copy(), r.q_ref.copy(), *r.boxes))
+        if servo.corridor is None and not handover:
+            handover.append(k)
+
+    res = run_episode(servo, plant, max_steps=int(detour_steps) + 40, on_step=on_step, reset=False)
+    assert handover, ("never reached the final image goal", servo.corridor_events)
+    assert any(e.startswith("shortcut") for e in servo.corridor_events), servo.corridor_events
+    assert handover[0] < detour_steps - 5, (handover[0], detour_steps, servo.corridor_events)
+    assert not any(res["violations"].values()), res["violations"]
+    t = np.linspace(0.0, 1.0, 20)[:, None]
+    for a, b, lo, hi in covers:
+        S = a + t * (b - a)
+        inside = np.all((lo[None] <= S[:, None]) & (S[:, None] <= hi[None]), axis=2).any(axis=1)
+        assert inside.all(), f"an executed sample outside the step's certified cover: {S[~inside][0]}"
+        d = np.array([world.distance(x) for x in S])
+        assert np.all(d > world.margin), f"FCL distance {d.min():.4g} m <= margin {world.margin}"
