@@ -153,6 +153,7 @@ class MpcServo:
         max_replans: int = 3,
         clearance_weight: float = 1.0,
         shortcuts: bool = True,
+        blocked_steps: int = 10,
     ) -> None:
         self.task = task
         self.regions = regions or Regions(Dcc(task.world))
@@ -171,6 +172,7 @@ class MpcServo:
         self.max_replans = int(max_replans)
         self.clearance_weight = float(clearance_weight)
         self.shortcuts = bool(shortcuts)
+        self.blocked_steps = int(blocked_steps)
         self.nominal = Nominal(self.execution.brake_accel)
         self.limit_inset = self._limit_inset()
         self.reset()
@@ -187,6 +189,8 @@ class MpcServo:
     def reset(self) -> None:
         self._warm: Array | None = None
         self._errors: deque[float] = deque(maxlen=self.stall_steps)
+        self._steps = 0  # final-image-goal steps (``_subgoal``)
+        self._blocked: deque[int] = deque(maxlen=max(self.blocked_steps, 1))  # of those, the last that needed a region (``_choose_region``)
         self._corridor: Corridor | None = None
         self._plan_pending = self.regions.roadmap is not None
         self._progress = 0.0
@@ -358,7 +362,12 @@ class MpcServo:
                 self.corridor_events.append("final image goal at the last box")
                 self._errors.clear()
         self._errors.append(error)
+        self._steps += 1
         stalled = len(self._errors) == self._errors.maxlen and self._errors[0] - self._errors[-1] < 0.02 * max(self._errors[0], 1.0)
+        k = self.blocked_steps
+        if 0 < k < len(self._errors) and len(self._blocked) == k and self._blocked[0] == self._steps - k:
+            # blocked: each of the last k predictions met an obstacle (a region had to hold it) and the error fell by < 10 %
+            stalled = stalled or self._errors[-1 - k] - self._errors[-1] < 0.1 * self._errors[-1 - k]
         if stalled and self.regions.roadmap is not None and self._replans < self.max_replans:
             self._replans += 1
             if self.plan(q, "stalled") is not None:
@@ -366,6 +375,8 @@ class MpcServo:
         return self.task.desired, "final"
 
     def _choose_region(self, q: Array, free: MpcResult) -> tuple[Region | None, int]:
+        if not self._blocked or self._blocked[-1] != self._steps:
+            self._blocked.append(self._steps)
         q_end = free.q_pred[-1]
         c = self._corridor
         if c is not None:
