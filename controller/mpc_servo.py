@@ -58,9 +58,13 @@ that step cannot be certified or would take a feature into the margin, the MPC s
 present model error) with the corridor box that holds q as its region. Once the point
 ahead is the goal the final image goal takes over. The arm farther than
 ``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
-from q (at most ``max_replans`` times, then the final image goal). Without a planned
-corridor a stall (the error stops falling) plans one from q, the straight segment to the
-goal included: the after-a-stall corridor.
+from q (at most ``max_replans`` times, then the final image goal). Each step first tries
+to skip the next waypoint (``planner.corridor.shortcut``: DCC certifies the straight
+segment from q to the waypoint after it, the features stay in view along it and its boxes
+are no narrower than those it replaces). Without a planned corridor a stall (the error
+stops falling over ``stall_steps``, or the descent is blocked: each of the last
+``blocked_steps`` predictions needed a region and the error fell by < 10 %) plans one from
+q, the straight segment to the goal included: the after-a-stall corridor.
 
 Grown regions (``planner.grown_regions``, opt-in: ``Regions(..., grown=store)``): the
 boxes DCC certifies in step 3 (the pieces of a checked prediction, of the bisection along

@@ -25,6 +25,9 @@ Planning (``plan_corridor``):
    ``admissible``; an edge that fails is removed and the search repeated (at most
    ``max_repairs`` times).
 
+Following (``shortcut``): the follower may replace the path ahead of q by the straight
+segment from q to the waypoint after the next one, with that segment's fresh DCC boxes.
+
 Every box of a corridor is a DCC certificate of a segment between consecutive waypoints
 (the roadmap's stored edge boxes or a connection's fresh check), so every configuration
 inside any of them is collision-free with the margin (docs/certificate.md); the

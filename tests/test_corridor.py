@@ -57,7 +57,9 @@ def test_online_mpc_stalls_and_the_roadmap_session_converges(roadmap_cell: tuple
     res, servo = run_roadmap_episode(cell, rm)
     assert res["converged"], (res["reason"], res["final_error_px"], servo.corridor_events)
     assert not any(res["violations"].values()), res["violations"]
-    assert servo.planned and any(c.milestones for c in servo.planned), "converged through a roadmap corridor"
+    assert servo.planned, "converged along a planned corridor"
+    if cell.name == "a465-post":  # the straight segment is not free: through the roadmap's milestones
+        assert any(c.milestones for c in servo.planned), "converged through a roadmap corridor"
 
 
 def test_corridor_boxes_are_certified(roadmap_cell: tuple[Cell, Roadmap]) -> None:
@@ -245,7 +247,7 @@ def test_the_follower_skips_a_needless_waypoint_and_every_executed_sample_is_cer
     goal = goal_configuration(cell, robot=task.robot, world=world).q
     assert Dcc(world).check(q0, goal).free
     servo = MpcServo(task, Regions(Dcc(world), None), goal_q=goal)
-    c = _detour(task, q0, goal, np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.0]))
+    c = _detour(task, q0, goal, np.array([0.0, 0.0, 0.0, 0.3, 0.0, 0.3]))
     assert np.all(servo._admissible(np.vstack([c.point_at(s) for s in np.linspace(0.0, c.length, 60)])))
     servo._corridor = c
     v = (1.0 - servo.execution.velocity_margin) * task.robot.velocity_limit * servo.dt
@@ -262,8 +264,8 @@ def test_the_follower_skips_a_needless_waypoint_and_every_executed_sample_is_cer
 
     res = run_episode(servo, plant, max_steps=int(detour_steps) + 40, on_step=on_step, reset=False)
     assert handover, ("never reached the final image goal", servo.corridor_events)
+    assert handover[0] < 0.85 * detour_steps, (handover[0], detour_steps, servo.corridor_events)
     assert any(e.startswith("shortcut") for e in servo.corridor_events), servo.corridor_events
-    assert handover[0] < detour_steps - 5, (handover[0], detour_steps, servo.corridor_events)
     assert not any(res["violations"].values()), res["violations"]
     t = np.linspace(0.0, 1.0, 20)[:, None]
     for a, b, lo, hi in covers:
