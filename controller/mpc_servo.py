@@ -58,9 +58,13 @@ that step cannot be certified or would take a feature into the margin, the MPC s
 present model error) with the corridor box that holds q as its region. Once the point
 ahead is the goal the final image goal takes over. The arm farther than
 ``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
-from q (at most ``max_replans`` times, then the final image goal). Without a planned
-corridor a stall (the error stops falling) plans one from q, the straight segment to the
-goal included: the after-a-stall corridor.
+from q (at most ``max_replans`` times, then the final image goal). Each step first tries
+to skip the next waypoint (``planner.corridor.shortcut``: DCC certifies the straight
+segment from q to the waypoint after it, the features stay in view along it and its boxes
+are no narrower than those it replaces). Without a planned corridor a stall (the error
+stops falling over ``stall_steps``, or the descent is blocked: each of the last
+``blocked_steps`` predictions needed a region and the error fell by < 10 %) plans one from
+q, the straight segment to the goal included: the after-a-stall corridor.
 
 Grown regions (``planner.grown_regions``, opt-in: ``Regions(..., grown=store)``): the
 boxes DCC certifies in step 3 (the pieces of a checked prediction, of the bisection along
@@ -87,7 +91,7 @@ from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
 from planner.dcc import BoxCover, Dcc
-from planner.corridor import Corridor, plan_corridor
+from planner.corridor import Corridor, plan_corridor, shortcut
 from planner.regions import Region, Regions
 from planner.transforms import Array
 
@@ -152,6 +156,9 @@ class MpcServo:
         lookahead: float = 0.1,
         leave_tolerance: float = 0.25,
         max_replans: int = 3,
+        clearance_weight: float = 1.0,
+        shortcuts: bool = True,
+        blocked_steps: int = 10,
     ) -> None:
         self.task = task
         self.regions = regions or Regions(Dcc(task.world))
@@ -168,6 +175,9 @@ class MpcServo:
         self.lookahead = float(lookahead)
         self.leave_tolerance = float(leave_tolerance)
         self.max_replans = int(max_replans)
+        self.clearance_weight = float(clearance_weight)
+        self.shortcuts = bool(shortcuts)
+        self.blocked_steps = int(blocked_steps)
         self.nominal = Nominal(self.execution.brake_accel)
         self.limit_inset = self._limit_inset()
         self.reset()
@@ -184,6 +194,8 @@ class MpcServo:
     def reset(self) -> None:
         self._warm: Array | None = None
         self._errors: deque[float] = deque(maxlen=self.stall_steps)
+        self._steps = 0  # final-image-goal steps (``_subgoal``)
+        self._blocked: deque[int] = deque(maxlen=max(self.blocked_steps, 1))  # of those, the last that needed a region (``_choose_region``)
         self._corridor: Corridor | None = None
         self._plan_pending = self.regions.roadmap is not None
         self._progress = 0.0
@@ -299,7 +311,8 @@ class MpcServo:
             goals += list(self._image_goals())
         c = None
         for i, g in enumerate(goals):
-            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible)
+            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible, clearance_weight=self.clearance_weight,
+                              joint_speed=(1.0 - self.execution.velocity_margin) * self.task.robot.velocity_limit)
             if c is not None:
                 break
         if c is not None:
@@ -335,6 +348,14 @@ class MpcServo:
                 else:
                     self._corridor = c = None
                     self.corridor_events.append("given up: final image goal")
+            if c is not None and self.shortcuts:
+                cut = shortcut(c, q, self._progress, self.dcc, self._admissible)
+                if cut is not None:
+                    self.corridor_events.append(f"shortcut: {len(c.waypoints) - len(cut.waypoints) + 1} waypoint(s) skipped, {cut.plan_ms:.1f} ms")
+                    self.planned.append(cut)
+                    self._corridor = c = cut
+                    self._progress = 0.0
+                    self._progress_log.clear()
             if c is not None:
                 target = self._progress + self.lookahead
                 if target < c.length:
@@ -346,7 +367,12 @@ class MpcServo:
                 self.corridor_events.append("final image goal at the last box")
                 self._errors.clear()
         self._errors.append(error)
+        self._steps += 1
         stalled = len(self._errors) == self._errors.maxlen and self._errors[0] - self._errors[-1] < 0.02 * max(self._errors[0], 1.0)
+        k = self.blocked_steps
+        if 0 < k < len(self._errors) and len(self._blocked) == k and self._blocked[0] == self._steps - k:
+            # blocked: each of the last k predictions met an obstacle (a region had to hold it) and the error fell by < 10 %
+            stalled = stalled or self._errors[-1 - k] - self._errors[-1] < 0.1 * self._errors[-1 - k]
         if stalled and self.regions.roadmap is not None and self._replans < self.max_replans:
             self._replans += 1
             if self.plan(q, "stalled") is not None:
@@ -354,6 +380,8 @@ class MpcServo:
         return self.task.desired, "final"
 
     def _choose_region(self, q: Array, free: MpcResult) -> tuple[Region | None, int]:
+        if not self._blocked or self._blocked[-1] != self._steps:
+            self._blocked.append(self._steps)
         q_end = free.q_pred[-1]
         c = self._corridor
         if c is not None:
