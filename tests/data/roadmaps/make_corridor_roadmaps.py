@@ -61,7 +61,10 @@ def main(full_dir: Path) -> None:
         for m in used:
             keep.update(rm.edges[rm.edges[:, 0] == m, 1].tolist())
             keep.update(rm.edges[rm.edges[:, 1] == m, 0].tolist())
-        sub = subroadmap(rm, np.array(sorted(keep)))
+        if not keep:
+            print(name, res["reason"], res["steps"], "steps; the episode planned through no milestone: kept the existing file")
+            continue
+        sub = subroadmap(rm, np.array(sorted(keep), dtype=np.int64))
         out = sub.save(HERE / f"{name}-corridor.npz")
         print(name, res["reason"], res["steps"], "steps;", len(sub.milestones), "milestones", len(sub.edges), "edges ->", out)
 
