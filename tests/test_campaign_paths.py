@@ -204,3 +204,27 @@ def test_readme_convergence_table_is_the_committed_summaries() -> None:
     text = (ROOT / "README.md").read_text()
     block = text.split("<!-- convergence:begin -->\n", 1)[1].split("\n<!-- convergence:end -->", 1)[0]
     assert block == convergence_table(rows)
+
+
+SAFETY_BLOCKS = {  # README block -> the committed summaries it is generated from, in order
+    "safety": ("paper-experiment.json", "paper-simulation.json"),
+    "roadmap-safety": ("a465-post.json", "a465-bin.json"),
+}
+
+
+@pytest.mark.parametrize("block", sorted(SAFETY_BLOCKS))
+def test_readme_safety_tables_are_the_committed_summaries(block: str) -> None:
+    """The README's campaign tables are ``safety_table`` of the committed summaries, which ran
+    the realistic plant with the certificate audit (every controller has its certificate count)."""
+    import json
+
+    from sim.campaign_tables import safety_table
+
+    summaries = [json.loads((ROOT / "docs" / "campaigns" / name).read_text()) for name in SAFETY_BLOCKS[block]]
+    for s in summaries:
+        assert s["plant"]["kind"] == "realistic" and s["episodes"] == 100
+        for name, c in s["controllers"].items():
+            assert "certificate" in c["violations"] and "max_tracking_ratio" in c, (s["cell"], name)
+    text = (ROOT / "README.md").read_text()
+    got = text.split(f"<!-- {block}:begin -->\n", 1)[1].split(f"\n<!-- {block}:end -->", 1)[0]
+    assert got == safety_table(summaries)
