@@ -57,6 +57,14 @@ BRAKE_S1 = 1.875
 STOP_SHARE = 0.75  # share of the budget's velocity change per period that ExecutionModel.stoppable plans to brake with
 
 
+def _unit(x: float) -> float:
+    """``float(np.clip(x, 0.0, 1.0))`` for one number, bit for bit (NaN and −0.0 stay), without
+    numpy's per-call overhead."""
+    x = float(x)
+    m = 0.0 if x < 0.0 else x
+    return 1.0 if m > 1.0 else m
+
+
 def brake_time(v0: Array, accel: Array) -> float:
     """T_b of a brake from v0 whose peak deceleration per joint is ``accel``."""
     v0 = np.asarray(v0)
@@ -194,15 +202,41 @@ class ExecutionModel:
         From the module docstring: |v_1 + κ·(v_1 − v_0)| <= v with κ = −H_VEL_MIN, i.e.
         (−v + κ·qp)/(1 + κ) <= v_1 <= (v + κ·qp)/(1 + κ), and |v_1 − qp| <= (1 − margin)·a·dt / H_ACC.
         qp itself is inside whenever |qp| <= v, so the bounds are never empty then."""
-        v = (1.0 - self.velocity_margin) * self.velocity_limit
+        v, nv, dv = self._consts()[:3]
         if not self.pid:
             return -v, v
         k = -H_VEL_MIN
-        qp = np.clip(qp, -v, v)
-        dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        lo = np.maximum(np.maximum(-v, (-v + k * qp) / (1.0 + k)), qp - dv)
+        qp = np.clip(qp, nv, v)
+        lo = np.maximum(np.maximum(nv, (nv + k * qp) / (1.0 + k)), qp - dv)
         hi = np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
         return lo, hi
+
+    def _consts(self) -> tuple[Array, Array, Array, Array, Array]:
+        """What ``budget``, ``stoppable`` and the brake compute from the fields alone:
+        (v, −v, the largest velocity change dv, the stopping step δ, the brake's deceleration),
+        kept while the fields they come from are the same objects."""
+        key = (self.velocity_limit, self.accel, self.velocity_margin, self.dt)
+        cached = self.__dict__.get("_const_cache")
+        if cached is not None and all(a is b for a, b in zip(cached[0], key)):
+            return cached[1]
+        v = (1.0 - self.velocity_margin) * self.velocity_limit
+        dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
+        delta = STOP_SHARE * (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
+        consts = (v, -v, dv, delta, brake_accel(self.accel, self.velocity_margin))
+        self.__dict__["_const_cache"] = (key, consts)
+        self.__dict__.pop("_ramp_cache", None)
+        return consts
+
+    def _ramp(self, H: int) -> tuple[Array, Array]:
+        """``stoppable``'s (ramp δ·(H·k + k(k−1)/2), H + k) over k = 0, 1, …, (K, 1), for horizon H."""
+        delta = self._consts()[3]
+        cached = self.__dict__.get("_ramp_cache")
+        if cached is not None and cached[0] == H and cached[1] is delta:
+            return cached[2]
+        k = np.arange(int(np.ceil(np.max(self.velocity_limit / delta))) + 2, dtype=float)[:, None]
+        ramp = (delta * (H * k + k * (k - 1.0) / 2.0), H + k)
+        self.__dict__["_ramp_cache"] = (H, delta, ramp)
+        return ramp
 
     def stoppable(self, q: Array, lo_q: Array, hi_q: Array, lo: Array, hi: Array, horizon: int) -> tuple[Array, Array]:
         """The command bounds (lo, hi) tightened so that, from q, the arm can keep a
@@ -224,15 +258,9 @@ class ExecutionModel:
         if not self.pid:
             return lo, hi
         q = np.asarray(q, dtype=float)
-        H = max(int(horizon), 1)
-        delta = STOP_SHARE * (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        k = np.arange(int(np.ceil(np.max(self.velocity_limit / delta))) + 2, dtype=float)[:, None]
-        ramp = delta * (H * k + k * (k - 1.0) / 2.0)
-
-        def bound(d: Array) -> Array:
-            return np.min((np.maximum(d, 0.0) / self.dt + ramp) / (H + k), axis=0)
-
-        v_lo, v_hi = bound(q - lo_q), bound(hi_q - q)
+        ramp, Hk = self._ramp(max(int(horizon), 1))
+        d = np.maximum(np.stack([q - lo_q, hi_q - q]), 0.0) / self.dt  # (2, dof): to the lower and the upper bound
+        v_lo, v_hi = np.min((d[:, None, :] + ramp) / Hk, axis=1)
         return np.minimum(np.maximum(lo, -v_lo), hi), np.maximum(np.minimum(hi, v_hi), lo)
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
@@ -241,10 +269,9 @@ class ExecutionModel:
         lo, hi = self.budget(qp)
         base = np.clip(qp, lo, hi)
         d = qdot - base
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_hi = np.where(d > 0, (hi - base) / d, np.inf)
-            s_lo = np.where(d < 0, (lo - base) / d, np.inf)
-        s = float(np.clip(min(s_hi.min(), s_lo.min(), 1.0), 0.0, 1.0))
+        s_hi = np.divide(hi - base, d, out=np.full_like(d, np.inf), where=d > 0)
+        s_lo = np.divide(lo - base, d, out=np.full_like(d, np.inf), where=d < 0)
+        s = _unit(min(s_hi.min(), s_lo.min(), 1.0))
         return base + s * d, s
 
     def inflation(self, qp: Array, qdot: Array) -> Array:
@@ -257,7 +284,7 @@ class ExecutionModel:
 
     @property
     def brake_accel(self) -> Array:
-        return brake_accel(self.accel, self.velocity_margin)
+        return self._consts()[4]
 
     def brake_travel(self, v: Array) -> Array:
         """Nominal displacement of a brake from v."""

@@ -36,6 +36,7 @@ import daqp
 import numpy as np
 
 from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, RegionLimits, VelocityLimits
+from controller.image_model import ImageEval
 from controller.task import ServoTask
 from planner.cell import MpcSpec
 from planner.transforms import Array
@@ -121,6 +122,13 @@ class Mpc:
         e = it.uv - desired if it.tracked.all() else (it.uv - desired)[:, it.tracked]
         return 0.5 * (self.s.Q * float((e * e).sum()) + float(self.w_diag @ (it.u * it.u)))
 
+    def _cost_of(self, it: Iterate, desired: Array) -> float:
+        """``cost``, the value ``_merit`` last computed when it was for this very iterate and goal."""
+        last = getattr(self, "_last_cost", None)
+        if last is not None and last[0] is it and last[1] is desired:
+            return last[2]
+        return self.cost(it, desired)
+
     def gradient(self, it: Iterate, desired: Array) -> Array:
         keep = np.repeat(it.tracked, 2)
         e = (it.uv - desired).reshape(self.H, -1)[:, keep]
@@ -138,20 +146,22 @@ class Mpc:
         extra: list[Constraint] | None = None,
         held: Array | None = None,
         fov_current: Array | None = None,
+        at_q0: ImageEval | None = None,
     ) -> MpcResult:
         """Optimise the inputs from q0 given the measured features (NaN rows: not tracked).
 
         ``held`` (n, 2): for untracked features, their last known model error (NaN rows:
         unknown); those with one are kept in the field of view like tracked ones.
         ``fov_current`` (n, 2): where the field of view relaxes to for a feature already
-        inside the margin (``FieldOfView``); default: the measurement (tracked features)."""
+        inside the margin (``FieldOfView``); default: the measurement (tracked features).
+        ``at_q0``: the image model already evaluated at q0 (one row), when the caller has it."""
         t0 = time.perf_counter()
         task = self.task
         q0 = np.asarray(q0, dtype=float)
         measured = np.asarray(measured, dtype=float)
         desired = task.desired if desired is None else desired
         tracked = np.all(np.isfinite(measured), axis=1)
-        ev0 = task.model.evaluate_batch(q0[None])
+        ev0 = task.model.evaluate_batch(q0[None]) if at_q0 is None else at_q0
         d = np.where(tracked[:, None], measured - ev0.uv[0], 0.0)
         seen = None
         if held is not None:
@@ -178,7 +188,7 @@ class Mpc:
         u = np.clip(u, lb, ub)
         solve = self._solve_slsqp if self.s.solver == "slsqp" else self._solve_sqp
         it, status, n_iter = solve(u, q0, d, tracked, desired, pieces, lb, ub, seen)
-        return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces, found=found)
+        return self._result(it, desired, first, d, status, n_iter, t0, pieces=pieces, found=found, bounds=(lb, ub))
 
     def _linear_iterate(self, q0: Array, tracked: Array) -> Iterate:
         """The prediction at u = 0 without the image model: enough for the linear pieces' bounds."""
@@ -222,7 +232,9 @@ class Mpc:
     def _merit(self, it: Iterate, desired: Array, pieces: list[Constraint]) -> float:
         _, lo, hi, _ = self._rows(pieces, it)
         excess = float(np.maximum(lo, 0.0).sum() + np.maximum(-hi, 0.0).sum()) if len(lo) else 0.0
-        return self.cost(it, desired) + self.s.merit_weight * excess
+        cost = self.cost(it, desired)
+        self._last_cost = (it, desired, cost)  # ``_result`` asks for the accepted iterate's again
+        return cost + self.s.merit_weight * excess
 
     def _solve_sqp(self, u, q0, d, tracked, desired, pieces, lb, ub, seen=None) -> tuple[Iterate, str, int]:  # noqa: ANN001
         keep = np.repeat(tracked, 2)
@@ -298,8 +310,10 @@ class Mpc:
         return it, status, int(res.nit)
 
     def _result(self, it: Iterate, desired: Array, first: tuple[Array, Array], d: Array, status: str, n_iter: int, t0: float,
-                pieces: list[Constraint] | None = None, active: list[str] | None = None, found: list | None = None) -> MpcResult:
-        """The answer at the final iterate; ``found``: the pieces' simple bounds (they depend on q0 only)."""
+                pieces: list[Constraint] | None = None, active: list[str] | None = None, found: list | None = None,
+                bounds: tuple[Array, Array] | None = None) -> MpcResult:
+        """The answer at the final iterate; ``found``: the pieces' simple bounds (they depend on q0
+        only), ``bounds``: their intersection (``_bounds``), if already computed."""
         q_pred = np.vstack([it.q0[None], it.q])
         uv_pred = np.concatenate([first[0][None], it.uv])
         depth_pred = np.vstack([first[1][None], it.depth])
@@ -310,7 +324,7 @@ class Mpc:
                 if isinstance(p, FieldOfView):
                     excess = p.excess(r)
             found = found if found is not None else [p.bounds(it) for p in pieces]
-            lb, ub = self._bounds(pieces, it, found)
+            lb, ub = self._bounds(pieces, it, found) if bounds is None else bounds
             tight = (np.abs(it.u - lb) < 1e-9) | (np.abs(it.u - ub) < 1e-9)
             if tight.any():
                 for p, b in zip(pieces, found):
@@ -327,7 +341,7 @@ class Mpc:
             qdot=it.u[: self.dof].copy(),
             status=status,
             iterations=n_iter,
-            cost=self.cost(it, desired),
+            cost=self._cost_of(it, desired),
             q_pred=q_pred,
             uv_pred=uv_pred,
             depth_pred=depth_pred,

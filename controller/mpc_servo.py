@@ -82,6 +82,7 @@ import numpy as np
 
 from controller.constraints import JointLimits
 from controller.execution import ExecutionModel, Nominal
+from controller.image_model import ImageEval
 from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
@@ -91,6 +92,7 @@ from planner.regions import Region, Regions
 from planner.transforms import Array
 
 VIEW_TOLERANCE_PX = 1.0  # what the MPC's executed command may exceed its field-of-view bounds by (the SQP's linearisation)
+_QUARTERS = np.linspace(0.25, 1.0, 4)[:, None]  # where ``_in_view`` checks each segment
 
 def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
     """Largest t in [0, 1] with q + t·(q_end − q) inside [lo, hi] (q inside)."""
@@ -209,7 +211,7 @@ class MpcServo:
         inside = self.task.camera.in_image(uv, self.mpc.s.fov_margin_px + 10.0) & (P[..., 2] > 0.05)
         return np.all(inside, axis=1)
 
-    def _image_state(self, q_e: Array, feats: Array, tracked: Array) -> tuple[Array, Array, Array]:
+    def _image_state(self, q_e: Array, feats: Array, tracked: Array, model: Array | None = None) -> tuple[Array, Array, Array]:
         """The image as far as it is known at q_e: (model error e (n, 2), image estimate
         ŝ(q_e) (n, 2), field-of-view relaxation r (n, 2)), and the state behind them updated.
 
@@ -223,8 +225,10 @@ class MpcServo:
         moves outward while the coordinate stays in the band), elsewhere ŝ_j(q_e). Relaxing
         to the present value instead lets the model's one-step error (the model's image
         Jacobian is not the camera's) walk a feature out step by step: each step is "no
-        worse than now" in the model and a few pixels worse in the camera."""
-        model = self.task.model.evaluate_batch(q_e[None]).uv[0]
+        worse than now" in the model and a few pixels worse in the camera. ``model``: s_model(q_e)
+        (n, 2), if the caller has it."""
+        if model is None:
+            model = self.task.model.evaluate_batch(q_e[None]).uv[0]
         if self._model_error is None or self._model_error.shape != model.shape:
             self._model_error = np.full_like(model, np.nan)
             self._ceiling = np.full_like(model, np.nan)
@@ -245,9 +249,12 @@ class MpcServo:
 
     def _fov_bounds(self) -> tuple[Array, Array]:
         """(lower, upper) pixel bounds (2,) of the image less ``fov_margin_px``."""
-        umin, umax, vmin, vmax = self.task.camera.bounds
-        m = self.mpc.s.fov_margin_px
-        return np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m])
+        key = (self.task.camera.bounds, self.mpc.s.fov_margin_px)
+        cached = getattr(self, "_fov_cache", None)
+        if cached is None or cached[0] != key:
+            (umin, umax, vmin, vmax), m = key
+            cached = self._fov_cache = (key, np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m]))
+        return cached[1], cached[2]
 
     def _in_view(self, q_e: Array, cmd: Array, err: Array, allow: Array, tol: float) -> bool:
         """Every feature's image estimate ŝ_j = s_model,j + e_j (``_image_state``) inside the
@@ -258,8 +265,7 @@ class MpcServo:
         own bounds are the ceilings; a command that stands still always passes)."""
         q_ref = q_e + self.dt * cmd
         q_b = q_ref + self.execution.brake_travel(cmd)
-        t = np.linspace(0.25, 1.0, 4)[:, None]
-        ev = self.task.model.evaluate_batch(np.vstack([q_e + t * (q_ref - q_e), q_ref + t * (q_b - q_ref)]))
+        ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
         self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
         known = np.all(np.isfinite(err), axis=1)
         uv = ev.uv[:, known] + err[known]
@@ -648,13 +654,17 @@ class MpcServo:
         if error < task.cell.mpc.converged_px:
             return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
         feats = features
+        at_e: ImageEval | None = None  # the image model at q_e, evaluated once for the step
         t_feat = t - ex.feature_latency
         if t_feat != t_e:
             q_f = q + self.nominal.displacement(t_read, t_feat, dof)
             if np.any(q_f != q_e):
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
-        err, est, relax = self._image_state(q_e, feats, tracked)
+                at_e = ImageEval(ev.uv[:1], ev.jacobian[:1], ev.depths[:1])
+        if at_e is None:
+            at_e = task.model.evaluate_batch(q_e[None])
+        err, est, relax = self._image_state(q_e, feats, tracked, at_e.uv[0])
         desired, goal_kind = self._subgoal(q_e, error, feats)
         if goal_kind.startswith("corridor"):
             followed = self._follow(q, pre, q_e, qp, t_e, err, relax, error, timings, t0, goal_kind)
@@ -665,7 +675,7 @@ class MpcServo:
         self.mpc.joint = JointLimits(lo_q, hi_q, self.mpc.s.Nc)
         # and the first input is one the arm can still brake from before those bounds (a short horizon cannot see it)
         budget = [_FirstInput(*ex.stoppable(q_e, lo_q, hi_q, *ex.budget(qp), self.mpc.H), self.mpc.s.Nc)]
-        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget, held=err, fov_current=relax)
+        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget, held=err, fov_current=relax, at_q0=at_e)
         timings["solve_free_ms"] = free.solve_ms
         if free.status == "infeasible":
             return self._stop(q, t_e, "infeasible", "no input satisfies joint, velocity and field-of-view limits", error, cost=free.cost)
@@ -678,7 +688,7 @@ class MpcServo:
             queries += n
             if region is None:
                 return self._stop(q, t_e, "no_region", "q has no certified box (no clearance)", error)
-            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget, held=err, fov_current=relax)
+            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget, held=err, fov_current=relax, at_q0=at_e)
             timings["solve_region_ms"] = res.solve_ms
             if res.status == "infeasible":
                 return self._stop(q, t_e, "infeasible", f"no input keeps the prediction inside the {region.source} box", error, cost=res.cost)

@@ -227,6 +227,8 @@ class Dcc:
         if not prefix and (eb <= 0).any():
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
         lam = self.motion_channels(dq)
+        if (lam < ea + eb).all():  # certified whole: the queue below would pop this one piece and stop
+            return self._finish(qa, dq, [(0.0, 1.0, ea, eb, lam)], q0)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
         heap: list = []
         counter = 0
@@ -363,17 +365,18 @@ class Dcc:
         then they cover the certified parts only)."""
         if not done:
             return
-        done = sorted(done, key=lambda d: d[0])
-        t0 = np.array([d[0] for d in done])
-        t1 = np.array([d[1] for d in done])
-        a = qa + t0[:, None] * dq
-        b = qa + t1[:, None] * dq
+        if len(done) > 1:
+            done = sorted(done, key=lambda d: d[0])
+        res.pieces = [(float(d[0]), float(d[1])) for d in done]
+        t = np.array(res.pieces)
+        a = qa + t[:, :1] * dq
+        b = qa + t[:, 1:] * dq
         lo, hi = np.minimum(a, b), np.maximum(a, b)
         if self.inflate:
-            grow = self._grow_many(np.array([d[2] + d[3] - d[4] for d in done]))
+            d = done[0]
+            grow = self._grow_many((d[2] + d[3] - d[4])[None] if len(done) == 1 else np.array([d[2] + d[3] - d[4] for d in done]))
             lo, hi = lo - grow, hi + grow
         res.boxes_lo, res.boxes_hi = self._clip(lo, hi)
-        res.pieces = list(zip(t0.tolist(), t1.tolist()))
 
     def _fail(self, qa: Array, dq: Array, done: list, q0: int, reason: str, t_fail: float, certified_to: float) -> DccResult:
         res = self._result(False, done, q0, reason, t_fail, certified_to)

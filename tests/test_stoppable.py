@@ -9,6 +9,8 @@ and the MPC's joint constraint for a constant input held for H periods must stay
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -88,6 +90,6 @@ def test_bound_never_narrower_than_the_budget_allows() -> None:
         lo, hi = ex.budget(qp)
         lo2, hi2 = ex.stoppable(q, q - rng.uniform(0, 0.05, len(v)), q + rng.uniform(0, 0.05, len(v)), lo, hi, H)
         assert np.all(lo2 >= lo - 1e-15) and np.all(hi2 <= hi + 1e-15) and np.all(lo2 <= hi2 + 1e-15)
-    ideal = ExecutionModel(**{**ex.__dict__, "pid": False})
+    ideal = dataclasses.replace(ex, pid=False)
     lo, hi = ideal.budget(np.zeros(len(v)))
     assert all(np.array_equal(a, b) for a, b in zip(ideal.stoppable(np.zeros(len(v)), -np.ones(len(v)) * 1e-3, np.ones(len(v)), lo, hi, H), (lo, hi)))
