@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from planner.cell import Cell, ExecutionSpec
@@ -55,14 +56,6 @@ H_VEL_MIN = _extreme(_h.deriv(), "min")  # −0.512
 H_ACC = _extreme(_h.deriv(2), "abs")  # 3.940
 BRAKE_S1 = 1.875
 STOP_SHARE = 0.75  # share of the budget's velocity change per period that ExecutionModel.stoppable plans to brake with
-
-
-def _unit(x: float) -> float:
-    """``float(np.clip(x, 0.0, 1.0))`` for one number, bit for bit (NaN and −0.0 stay), without
-    numpy's per-call overhead."""
-    x = float(x)
-    m = 0.0 if x < 0.0 else x
-    return 1.0 if m > 1.0 else m
 
 
 def brake_time(v0: Array, accel: Array) -> float:
@@ -205,11 +198,7 @@ class ExecutionModel:
         v, nv, dv = self._consts()[:3]
         if not self.pid:
             return -v, v
-        k = -H_VEL_MIN
-        qp = np.clip(qp, nv, v)
-        lo = np.maximum(np.maximum(nv, (nv + k * qp) / (1.0 + k)), qp - dv)
-        hi = np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
-        return lo, hi
+        return _budget(np.asarray(qp, dtype=float), v, nv, dv, -H_VEL_MIN)
 
     def _consts(self) -> tuple[Array, Array, Array, Array, Array]:
         """What ``budget``, ``stoppable`` and the brake compute from the fields alone:
@@ -257,22 +246,15 @@ class ExecutionModel:
         loop (``ideal``) any command can stop at once: (lo, hi) unchanged."""
         if not self.pid:
             return lo, hi
-        q = np.asarray(q, dtype=float)
         ramp, Hk = self._ramp(max(int(horizon), 1))
-        d = np.maximum(np.stack([q - lo_q, hi_q - q]), 0.0) / self.dt  # (2, dof): to the lower and the upper bound
-        v_lo, v_hi = np.min((d[:, None, :] + ramp) / Hk, axis=1)
-        return np.minimum(np.maximum(lo, -v_lo), hi), np.maximum(np.minimum(hi, v_hi), lo)
+        f = lambda x: np.asarray(x, dtype=float)  # noqa: E731
+        return _stoppable(f(q), f(lo_q), f(hi_q), f(lo), f(hi), ramp, Hk, float(self.dt))
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
         """The command within ``budget``: qp + s·(q̇ − qp) with the largest s in [0, 1]
         (a blend from the velocity in force, so the direction changes smoothly), and s."""
         lo, hi = self.budget(qp)
-        base = np.clip(qp, lo, hi)
-        d = qdot - base
-        s_hi = np.divide(hi - base, d, out=np.full_like(d, np.inf), where=d > 0)
-        s_lo = np.divide(lo - base, d, out=np.full_like(d, np.inf), where=d < 0)
-        s = _unit(min(s_hi.min(), s_lo.min(), 1.0))
-        return base + s * d, s
+        return _shape(np.asarray(qdot, dtype=float), np.asarray(qp, dtype=float), lo, hi)
 
     def inflation(self, qp: Array, qdot: Array) -> Array:
         """Per-joint half-width added around the nominal polyline: encoder error, tracking
@@ -289,3 +271,90 @@ class ExecutionModel:
     def brake_travel(self, v: Array) -> Array:
         """Nominal displacement of a brake from v."""
         return v * brake_time(v, self.brake_accel) / 2.0
+
+
+# Compiled forms of the per-joint arithmetic above: the same operations in the same order
+# on each joint (numpy's elementwise maximum, minimum and clip, NaN propagating), so the
+# results are numpy's bit for bit, without its per-call overhead on 6-vectors.
+
+
+@numba.njit(cache=True, inline="always")
+def _mx(a: float, b: float) -> float:
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def _mn(a: float, b: float) -> float:
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def _clip1(x: float, lo: float, hi: float) -> float:
+    m = lo if x < lo else x
+    return hi if m > hi else m
+
+
+@numba.njit(cache=True, nogil=True)
+def _budget(qp: Array, v: Array, nv: Array, dv: Array, k: float) -> tuple[Array, Array]:
+    """``ExecutionModel.budget`` (pid): lo = max(max(−v, (−v + κ·qp)/(1 + κ)), qp − dv),
+    hi = min(min(v, (v + κ·qp)/(1 + κ)), qp + dv), qp clipped to [−v, v]."""
+    n = qp.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for j in range(n):
+        x = _clip1(qp[j], nv[j], v[j])
+        lo[j] = _mx(_mx(nv[j], (nv[j] + k * x) / (1.0 + k)), x - dv[j])
+        hi[j] = _mn(_mn(v[j], (v[j] + k * x) / (1.0 + k)), x + dv[j])
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _shape(qdot: Array, qp: Array, lo: Array, hi: Array) -> tuple[Array, float]:
+    """``ExecutionModel.shape`` within the budget [lo, hi]: base = clip(qp), d = q̇ − base,
+    s = clip(min(min_{d_j > 0} (hi_j − base_j)/d_j, min_{d_j < 0} (lo_j − base_j)/d_j, 1), 0, 1)."""
+    n = qp.shape[0]
+    base = np.empty(n)
+    d = np.empty(n)
+    s_hi = np.inf
+    s_lo = np.inf
+    for j in range(n):
+        base[j] = _clip1(qp[j], lo[j], hi[j])
+        d[j] = qdot[j] - base[j]
+    for j in range(n):
+        x = (hi[j] - base[j]) / d[j] if d[j] > 0 else np.inf
+        s_hi = x if (x < s_hi or x != x) else s_hi
+        y = (lo[j] - base[j]) / d[j] if d[j] < 0 else np.inf
+        s_lo = y if (y < s_lo or y != y) else s_lo
+    s = s_hi
+    if s_lo < s:
+        s = s_lo
+    if 1.0 < s:
+        s = 1.0
+    s = 0.0 if s < 0.0 else s
+    s = 1.0 if s > 1.0 else s
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = base[j] + s * d[j]
+    return out, s
+
+
+@numba.njit(cache=True, nogil=True)
+def _stoppable(q: Array, lo_q: Array, hi_q: Array, lo: Array, hi: Array, ramp: Array, Hk: Array, dt: float) -> tuple[Array, Array]:
+    """``ExecutionModel.stoppable`` (pid): B(d) = min_k (max(d, 0)/dt + ramp_k)/(H + k) toward
+    each bound, the command bounds clipped by it into [lo, hi]."""
+    n = q.shape[0]
+    out_lo = np.empty(n)
+    out_hi = np.empty(n)
+    for j in range(n):
+        a = _mx(q[j] - lo_q[j], 0.0) / dt
+        b = _mx(hi_q[j] - q[j], 0.0) / dt
+        v_lo = np.inf
+        v_hi = np.inf
+        for k in range(ramp.shape[0]):
+            x = (a + ramp[k, j]) / Hk[k, 0]
+            v_lo = x if (x < v_lo or x != x) else v_lo
+            y = (b + ramp[k, j]) / Hk[k, 0]
+            v_hi = y if (y < v_hi or y != y) else v_hi
+        out_lo[j] = _mn(_mx(lo[j], -v_lo), hi[j])
+        out_hi[j] = _mx(_mn(hi[j], v_hi), lo[j])
+    return out_lo, out_hi
