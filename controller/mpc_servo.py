@@ -78,6 +78,7 @@ from __future__ import annotations
 import time
 from collections import deque
 
+import numba
 import numpy as np
 
 from controller.constraints import JointLimits
@@ -118,6 +119,28 @@ def _best_grown(q: Array, q_end: Array, lo: Array, hi: Array) -> list[Region]:
     best = np.flatnonzero(kept == kept.max())
     b = int(best[np.argmax(vol[best])])
     return [Region(lo[b], hi[b], "grown")]
+
+
+@numba.njit(cache=True, nogil=True)
+def _view_ok(uv: Array, depths: Array, err: Array, lo: Array, hi: Array, allow: Array, tol: float) -> bool:
+    """``MpcServo._in_view``'s test over the model's pixels uv (M, n, 2) and depths (M, n): for
+    every feature j whose error e_j is finite, uv + e_j within [min(lo, allow_j) − tol,
+    max(hi, allow_j) + tol] and depth > 0 at every row (NaN fails, as numpy's comparisons)."""
+    for j in range(uv.shape[1]):
+        if not (np.isfinite(err[j, 0]) and np.isfinite(err[j, 1])):
+            continue
+        for c in range(2):
+            r = allow[j, c]
+            lower = (lo[c] if (lo[c] <= r or lo[c] != lo[c]) else r) - tol
+            upper = (hi[c] if (hi[c] >= r or hi[c] != hi[c]) else r) + tol
+            for m in range(uv.shape[0]):
+                x = uv[m, j, c] + err[j, c]
+                if not (x >= lower and x <= upper):
+                    return False
+        for m in range(uv.shape[0]):
+            if not depths[m, j] > 0.0:
+                return False
+    return True
 
 
 class _FirstInput:
@@ -267,12 +290,8 @@ class MpcServo:
         q_b = q_ref + self.execution.brake_travel(cmd)
         ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
         self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
-        known = np.all(np.isfinite(err), axis=1)
-        uv = ev.uv[:, known] + err[known]
         lo, hi = self._fov_bounds()
-        r = allow[known]
-        ok = (uv >= np.minimum(lo, r) - tol) & (uv <= np.maximum(hi, r) + tol)
-        return bool(np.all(ok) and np.all(ev.depths[:, known] > 0.0))
+        return bool(_view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)))
 
     def _image_goals(self, k: int = 3) -> Array:
         """(≤ k, dof) the roadmap's admissible milestones whose model image is nearest the
