@@ -14,7 +14,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from controller.execution import ExecutionModel
+from controller.execution import H_ACC, H_VEL_MIN, STOP_SHARE, ExecutionModel
 from controller.mpc_servo import MpcServo
 from controller.task import ServoTask
 from planner.cell import load_cell
@@ -93,3 +93,68 @@ def test_bound_never_narrower_than_the_budget_allows() -> None:
     ideal = dataclasses.replace(ex, pid=False)
     lo, hi = ideal.budget(np.zeros(len(v)))
     assert all(np.array_equal(a, b) for a, b in zip(ideal.stoppable(np.zeros(len(v)), -np.ones(len(v)) * 1e-3, np.ones(len(v)), lo, hi, H), (lo, hi)))
+
+
+def _numpy_forms(ex: ExecutionModel):  # noqa: ANN202
+    """``budget``, ``shape`` and ``stoppable`` as numpy expressions (what the compiled loops replaced)."""
+    v = (1.0 - ex.velocity_margin) * ex.velocity_limit
+    k = -H_VEL_MIN
+    dv = (1.0 - ex.velocity_margin) * ex.accel * ex.dt / H_ACC
+    delta = STOP_SHARE * (1.0 - ex.velocity_margin) * ex.accel * ex.dt / H_ACC
+
+    def budget(qp):  # noqa: ANN001, ANN202
+        qp = np.clip(qp, -v, v)
+        return np.maximum(np.maximum(-v, (-v + k * qp) / (1.0 + k)), qp - dv), np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
+
+    def shape(qdot, qp):  # noqa: ANN001, ANN202
+        lo, hi = budget(qp)
+        base = np.clip(qp, lo, hi)
+        d = qdot - base
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s_hi = np.where(d > 0, (hi - base) / d, np.inf)
+            s_lo = np.where(d < 0, (lo - base) / d, np.inf)
+        s = float(np.clip(min(s_hi.min(), s_lo.min(), 1.0), 0.0, 1.0))
+        return base + s * d, s
+
+    def stoppable(q, lo_q, hi_q, lo, hi, H):  # noqa: ANN001, ANN202
+        kk = np.arange(int(np.ceil(np.max(ex.velocity_limit / delta))) + 2, dtype=float)[:, None]
+        ramp = delta * (H * kk + kk * (kk - 1.0) / 2.0)
+
+        def bound(d):  # noqa: ANN001, ANN202
+            return np.min((np.maximum(d, 0.0) / ex.dt + ramp) / (H + kk), axis=0)
+
+        v_lo, v_hi = bound(q - lo_q), bound(hi_q - q)
+        return np.minimum(np.maximum(lo, -v_lo), hi), np.maximum(np.minimum(hi, v_hi), lo)
+
+    return budget, shape, stoppable
+
+
+@pytest.mark.parametrize("cell_name", ["paper-experiment", "ur5-shelf"])
+def test_compiled_execution_arithmetic_is_numpys_bit_for_bit(cell_name: str) -> None:
+    """The servo step's budget, shaping and stopping bounds run as compiled per-joint loops;
+    they must give numpy's results to the last bit (the step's answers are compared bit for
+    bit across refactors), also at ties, zeros and velocities past the limits."""
+    ex, H = _model(cell_name)
+    budget, shape, stoppable = _numpy_forms(ex)
+    rng = np.random.default_rng(5)
+    v = ex.velocity_limit
+    n = len(v)
+
+    def same(a, b) -> bool:  # noqa: ANN001
+        return np.asarray(a, dtype=float).tobytes() == np.asarray(b, dtype=float).tobytes()
+
+    for i in range(3000):
+        qp = rng.uniform(-1.5 * v, 1.5 * v)
+        if i % 3 == 1:
+            qp[rng.integers(0, n)] = 0.0
+        if i % 3 == 2:
+            qp = np.round(qp, 2)
+        qdot = qp.copy() if i % 7 == 0 else rng.uniform(-2 * v, 2 * v)
+        lo, hi = budget(qp)
+        assert all(same(a, b) for a, b in zip(ex.budget(qp), (lo, hi)))
+        cmd, s = ex.shape(qdot, qp)
+        cmd0, s0 = shape(qdot, qp)
+        assert same(cmd, cmd0) and same(s, s0)
+        q = rng.uniform(-1.0, 1.0, n)
+        lo_q, hi_q = q - rng.uniform(0, 0.05, n) * (rng.random(n) < 0.8), q + rng.uniform(0, 0.05, n)
+        assert all(same(a, b) for a, b in zip(ex.stoppable(q, lo_q, hi_q, lo, hi, H), stoppable(q, lo_q, hi_q, lo, hi, H)))
