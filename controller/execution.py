@@ -35,6 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from planner.cell import Cell, ExecutionSpec
@@ -200,15 +201,37 @@ class ExecutionModel:
         From the module docstring: |v_1 + κ·(v_1 − v_0)| <= v with κ = −H_VEL_MIN, i.e.
         (−v + κ·qp)/(1 + κ) <= v_1 <= (v + κ·qp)/(1 + κ), and |v_1 − qp| <= (1 − margin)·a·dt / H_ACC.
         qp itself is inside whenever |qp| <= v, so the bounds are never empty then."""
-        v = (1.0 - self.velocity_margin) * self.velocity_limit
+        v, nv, dv = self._consts()[:3]
         if not self.pid:
             return -v, v
-        k = -H_VEL_MIN
-        qp = np.clip(qp, -v, v)
+        return _budget(np.asarray(qp, dtype=float), v, nv, dv, -H_VEL_MIN)
+
+    def _consts(self) -> tuple[Array, Array, Array, Array, Array]:
+        """What ``budget``, ``stoppable`` and the brake compute from the fields alone:
+        (v, −v, the largest velocity change dv, the stopping step δ, the brake's deceleration),
+        kept while the fields they come from are the same objects."""
+        key = (self.velocity_limit, self.accel, self.velocity_margin, self.dt)
+        cached = self.__dict__.get("_const_cache")
+        if cached is not None and all(a is b for a, b in zip(cached[0], key)):
+            return cached[1]
+        v = (1.0 - self.velocity_margin) * self.velocity_limit
         dv = (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        lo = np.maximum(np.maximum(-v, (-v + k * qp) / (1.0 + k)), qp - dv)
-        hi = np.minimum(np.minimum(v, (v + k * qp) / (1.0 + k)), qp + dv)
-        return lo, hi
+        delta = STOP_SHARE * (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
+        consts = (v, -v, dv, delta, brake_accel(self.accel, self.velocity_margin))
+        self.__dict__["_const_cache"] = (key, consts)
+        self.__dict__.pop("_ramp_cache", None)
+        return consts
+
+    def _ramp(self, H: int) -> tuple[Array, Array]:
+        """``stoppable``'s (ramp δ·(H·k + k(k−1)/2), H + k) over k = 0, 1, …, (K, 1), for horizon H."""
+        delta = self._consts()[3]
+        cached = self.__dict__.get("_ramp_cache")
+        if cached is not None and cached[0] == H and cached[1] is delta:
+            return cached[2]
+        k = np.arange(int(np.ceil(np.max(self.velocity_limit / delta))) + 2, dtype=float)[:, None]
+        ramp = (delta * (H * k + k * (k - 1.0) / 2.0), H + k)
+        self.__dict__["_ramp_cache"] = (H, delta, ramp)
+        return ramp
 
     def stoppable(self, q: Array, lo_q: Array, hi_q: Array, lo: Array, hi: Array, horizon: int) -> tuple[Array, Array]:
         """The command bounds (lo, hi) tightened so that, from q, the arm can keep a
@@ -229,29 +252,15 @@ class ExecutionModel:
         loop (``ideal``) any command can stop at once: (lo, hi) unchanged."""
         if not self.pid:
             return lo, hi
-        q = np.asarray(q, dtype=float)
-        H = max(int(horizon), 1)
-        delta = STOP_SHARE * (1.0 - self.velocity_margin) * self.accel * self.dt / H_ACC
-        k = np.arange(int(np.ceil(np.max(self.velocity_limit / delta))) + 2, dtype=float)[:, None]
-        ramp = delta * (H * k + k * (k - 1.0) / 2.0)
-
-        def bound(d: Array) -> Array:
-            return np.min((np.maximum(d, 0.0) / self.dt + ramp) / (H + k), axis=0)
-
-        v_lo, v_hi = bound(q - lo_q), bound(hi_q - q)
-        return np.minimum(np.maximum(lo, -v_lo), hi), np.maximum(np.minimum(hi, v_hi), lo)
+        ramp, Hk = self._ramp(max(int(horizon), 1))
+        f = lambda x: np.asarray(x, dtype=float)  # noqa: E731
+        return _stoppable(f(q), f(lo_q), f(hi_q), f(lo), f(hi), ramp, Hk, float(self.dt))
 
     def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
         """The command within ``budget``: qp + s·(q̇ − qp) with the largest s in [0, 1]
         (a blend from the velocity in force, so the direction changes smoothly), and s."""
         lo, hi = self.budget(qp)
-        base = np.clip(qp, lo, hi)
-        d = qdot - base
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s_hi = np.where(d > 0, (hi - base) / d, np.inf)
-            s_lo = np.where(d < 0, (lo - base) / d, np.inf)
-        s = float(np.clip(min(s_hi.min(), s_lo.min(), 1.0), 0.0, 1.0))
-        return base + s * d, s
+        return _shape(np.asarray(qdot, dtype=float), np.asarray(qp, dtype=float), lo, hi)
 
     def inflation(self, qp: Array, qdot: Array) -> Array:
         """Per-joint half-width added around the nominal polyline: encoder error, tracking
@@ -263,8 +272,95 @@ class ExecutionModel:
 
     @property
     def brake_accel(self) -> Array:
-        return brake_accel(self.accel, self.velocity_margin)
+        return self._consts()[4]
 
     def brake_travel(self, v: Array) -> Array:
         """Nominal displacement of a brake from v."""
         return v * brake_time(v, self.brake_accel) / 2.0
+
+
+# Compiled forms of the per-joint arithmetic above: the same operations in the same order
+# on each joint (numpy's elementwise maximum, minimum and clip, NaN propagating), so the
+# results are numpy's bit for bit, without its per-call overhead on 6-vectors.
+
+
+@numba.njit(cache=True, inline="always")
+def _mx(a: float, b: float) -> float:
+    return a if (a >= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def _mn(a: float, b: float) -> float:
+    return a if (a <= b or a != a) else b
+
+
+@numba.njit(cache=True, inline="always")
+def _clip1(x: float, lo: float, hi: float) -> float:
+    m = lo if x < lo else x
+    return hi if m > hi else m
+
+
+@numba.njit(cache=True, nogil=True)
+def _budget(qp: Array, v: Array, nv: Array, dv: Array, k: float) -> tuple[Array, Array]:
+    """``ExecutionModel.budget`` (pid): lo = max(max(−v, (−v + κ·qp)/(1 + κ)), qp − dv),
+    hi = min(min(v, (v + κ·qp)/(1 + κ)), qp + dv), qp clipped to [−v, v]."""
+    n = qp.shape[0]
+    lo = np.empty(n)
+    hi = np.empty(n)
+    for j in range(n):
+        x = _clip1(qp[j], nv[j], v[j])
+        lo[j] = _mx(_mx(nv[j], (nv[j] + k * x) / (1.0 + k)), x - dv[j])
+        hi[j] = _mn(_mn(v[j], (v[j] + k * x) / (1.0 + k)), x + dv[j])
+    return lo, hi
+
+
+@numba.njit(cache=True, nogil=True)
+def _shape(qdot: Array, qp: Array, lo: Array, hi: Array) -> tuple[Array, float]:
+    """``ExecutionModel.shape`` within the budget [lo, hi]: base = clip(qp), d = q̇ − base,
+    s = clip(min(min_{d_j > 0} (hi_j − base_j)/d_j, min_{d_j < 0} (lo_j − base_j)/d_j, 1), 0, 1)."""
+    n = qp.shape[0]
+    base = np.empty(n)
+    d = np.empty(n)
+    s_hi = np.inf
+    s_lo = np.inf
+    for j in range(n):
+        base[j] = _clip1(qp[j], lo[j], hi[j])
+        d[j] = qdot[j] - base[j]
+    for j in range(n):
+        x = (hi[j] - base[j]) / d[j] if d[j] > 0 else np.inf
+        s_hi = x if (x < s_hi or x != x) else s_hi
+        y = (lo[j] - base[j]) / d[j] if d[j] < 0 else np.inf
+        s_lo = y if (y < s_lo or y != y) else s_lo
+    s = s_hi
+    if s_lo < s:
+        s = s_lo
+    if 1.0 < s:
+        s = 1.0
+    s = 0.0 if s < 0.0 else s
+    s = 1.0 if s > 1.0 else s
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = base[j] + s * d[j]
+    return out, s
+
+
+@numba.njit(cache=True, nogil=True)
+def _stoppable(q: Array, lo_q: Array, hi_q: Array, lo: Array, hi: Array, ramp: Array, Hk: Array, dt: float) -> tuple[Array, Array]:
+    """``ExecutionModel.stoppable`` (pid): B(d) = min_k (max(d, 0)/dt + ramp_k)/(H + k) toward
+    each bound, the command bounds clipped by it into [lo, hi]."""
+    n = q.shape[0]
+    out_lo = np.empty(n)
+    out_hi = np.empty(n)
+    for j in range(n):
+        a = _mx(q[j] - lo_q[j], 0.0) / dt
+        b = _mx(hi_q[j] - q[j], 0.0) / dt
+        v_lo = np.inf
+        v_hi = np.inf
+        for k in range(ramp.shape[0]):
+            x = (a + ramp[k, j]) / Hk[k, 0]
+            v_lo = x if (x < v_lo or x != x) else v_lo
+            y = (b + ramp[k, j]) / Hk[k, 0]
+            v_hi = y if (y < v_hi or y != y) else v_hi
+        out_lo[j] = _mn(_mx(lo[j], -v_lo), hi[j])
+        out_hi[j] = _mx(_mn(hi[j], v_hi), lo[j])
+    return out_lo, out_hi

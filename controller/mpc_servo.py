@@ -83,10 +83,12 @@ import math
 import time
 from collections import deque
 
+import numba
 import numpy as np
 
 from controller.constraints import JointLimits
 from controller.execution import ExecutionModel, Nominal
+from controller.image_model import ImageEval
 from controller.mpc import Mpc, MpcResult, MpcSettings
 from controller.step import StepResult
 from controller.task import ServoTask
@@ -96,6 +98,7 @@ from planner.regions import Region, Regions
 from planner.transforms import Array
 
 VIEW_TOLERANCE_PX = 1.0  # what the MPC's executed command may exceed its field-of-view bounds by (the SQP's linearisation)
+_QUARTERS = np.linspace(0.25, 1.0, 4)[:, None]  # where ``_in_view`` checks each segment
 
 def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
     """Largest t in [0, 1] with q + t·(q_end − q) inside [lo, hi] (q inside)."""
@@ -121,6 +124,28 @@ def _best_grown(q: Array, q_end: Array, lo: Array, hi: Array) -> list[Region]:
     best = np.flatnonzero(kept == kept.max())
     b = int(best[np.argmax(vol[best])])
     return [Region(lo[b], hi[b], "grown")]
+
+
+@numba.njit(cache=True, nogil=True)
+def _view_ok(uv: Array, depths: Array, err: Array, lo: Array, hi: Array, allow: Array, tol: float) -> bool:
+    """``MpcServo._in_view``'s test over the model's pixels uv (M, n, 2) and depths (M, n): for
+    every feature j whose error e_j is finite, uv + e_j within [min(lo, allow_j) − tol,
+    max(hi, allow_j) + tol] and depth > 0 at every row (NaN fails, as numpy's comparisons)."""
+    for j in range(uv.shape[1]):
+        if not (np.isfinite(err[j, 0]) and np.isfinite(err[j, 1])):
+            continue
+        for c in range(2):
+            r = allow[j, c]
+            lower = (lo[c] if (lo[c] <= r or lo[c] != lo[c]) else r) - tol
+            upper = (hi[c] if (hi[c] >= r or hi[c] != hi[c]) else r) + tol
+            for m in range(uv.shape[0]):
+                x = uv[m, j, c] + err[j, c]
+                if not (x >= lower and x <= upper):
+                    return False
+        for m in range(uv.shape[0]):
+            if not depths[m, j] > 0.0:
+                return False
+    return True
 
 
 class _FirstInput:
@@ -222,7 +247,7 @@ class MpcServo:
         inside = self.task.camera.in_image(uv, self.mpc.s.fov_margin_px + 10.0) & (P[..., 2] > 0.05)
         return np.all(inside, axis=1)
 
-    def _image_state(self, q_e: Array, feats: Array, tracked: Array) -> tuple[Array, Array, Array]:
+    def _image_state(self, q_e: Array, feats: Array, tracked: Array, model: Array | None = None) -> tuple[Array, Array, Array]:
         """The image as far as it is known at q_e: (model error e (n, 2), image estimate
         ŝ(q_e) (n, 2), field-of-view relaxation r (n, 2)), and the state behind them updated.
 
@@ -236,8 +261,10 @@ class MpcServo:
         moves outward while the coordinate stays in the band), elsewhere ŝ_j(q_e). Relaxing
         to the present value instead lets the model's one-step error (the model's image
         Jacobian is not the camera's) walk a feature out step by step: each step is "no
-        worse than now" in the model and a few pixels worse in the camera."""
-        model = self.task.model.evaluate_batch(q_e[None]).uv[0]
+        worse than now" in the model and a few pixels worse in the camera. ``model``: s_model(q_e)
+        (n, 2), if the caller has it."""
+        if model is None:
+            model = self.task.model.evaluate_batch(q_e[None]).uv[0]
         if self._model_error is None or self._model_error.shape != model.shape:
             self._model_error = np.full_like(model, np.nan)
             self._ceiling = np.full_like(model, np.nan)
@@ -258,9 +285,12 @@ class MpcServo:
 
     def _fov_bounds(self) -> tuple[Array, Array]:
         """(lower, upper) pixel bounds (2,) of the image less ``fov_margin_px``."""
-        umin, umax, vmin, vmax = self.task.camera.bounds
-        m = self.mpc.s.fov_margin_px
-        return np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m])
+        key = (self.task.camera.bounds, self.mpc.s.fov_margin_px)
+        cached = getattr(self, "_fov_cache", None)
+        if cached is None or cached[0] != key:
+            (umin, umax, vmin, vmax), m = key
+            cached = self._fov_cache = (key, np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m]))
+        return cached[1], cached[2]
 
     def _in_view(self, q_e: Array, cmd: Array, err: Array, allow: Array, tol: float) -> bool:
         """Every feature's image estimate ŝ_j = s_model,j + e_j (``_image_state``) inside the
@@ -271,15 +301,10 @@ class MpcServo:
         own bounds are the ceilings; a command that stands still always passes)."""
         q_ref = q_e + self.dt * cmd
         q_b = q_ref + self.execution.brake_travel(cmd)
-        t = np.linspace(0.25, 1.0, 4)[:, None]
-        ev = self.task.model.evaluate_batch(np.vstack([q_e + t * (q_ref - q_e), q_ref + t * (q_b - q_ref)]))
+        ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
         self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
-        known = np.all(np.isfinite(err), axis=1)
-        uv = ev.uv[:, known] + err[known]
         lo, hi = self._fov_bounds()
-        r = allow[known]
-        ok = (uv >= np.minimum(lo, r) - tol) & (uv <= np.maximum(hi, r) + tol)
-        return bool(np.all(ok) and np.all(ev.depths[:, known] > 0.0))
+        return bool(_view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)))
 
     def _image_goals(self, k: int = 3) -> Array:
         """(≤ k, dof) the roadmap's admissible milestones whose model image is nearest the
@@ -683,13 +708,17 @@ class MpcServo:
         if error < task.cell.mpc.converged_px:
             return self._stop(q, t_e, "converged", f"mean error {error:.2f} px", error)
         feats = features
+        at_e: ImageEval | None = None  # the image model at q_e, evaluated once for the step
         t_feat = t - ex.feature_latency if features_t is None else features_t
         if t_feat != t_e:
             q_f = q + self.nominal.displacement(t_read, t_feat, dof)
             if np.any(q_f != q_e):
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
-        err, est, relax = self._image_state(q_e, feats, tracked)
+                at_e = ImageEval(ev.uv[:1], ev.jacobian[:1], ev.depths[:1])
+        if at_e is None:
+            at_e = task.model.evaluate_batch(q_e[None])
+        err, est, relax = self._image_state(q_e, feats, tracked, at_e.uv[0])
         desired, goal_kind = self._subgoal(q_e, error, feats)
         if goal_kind.startswith("corridor"):
             followed = self._follow(q, pre, q_e, qp, t_e, err, relax, error, timings, t0, goal_kind)
@@ -700,7 +729,7 @@ class MpcServo:
         self.mpc.joint = JointLimits(lo_q, hi_q, self.mpc.s.Nc)
         # and the first input is one the arm can still brake from before those bounds (a short horizon cannot see it)
         budget = [_FirstInput(*ex.stoppable(q_e, lo_q, hi_q, *ex.budget(qp), self.mpc.H), self.mpc.s.Nc)]
-        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget, held=err, fov_current=relax)
+        free = self.mpc.solve(q_e, feats, None, desired, self._warm, extra=budget, held=err, fov_current=relax, at_q0=at_e)
         timings["solve_free_ms"] = free.solve_ms
         if free.status == "infeasible":
             return self._stop(q, t_e, "infeasible", "no input satisfies joint, velocity and field-of-view limits", error, cost=free.cost)
@@ -713,7 +742,7 @@ class MpcServo:
             queries += n
             if region is None:
                 return self._stop(q, t_e, "no_region", "q has no certified box (no clearance)", error)
-            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget, held=err, fov_current=relax)
+            res = self.mpc.solve(q_e, feats, (region.lo, region.hi), desired, self._warm, extra=budget, held=err, fov_current=relax, at_q0=at_e)
             timings["solve_region_ms"] = res.solve_ms
             if res.status == "infeasible":
                 return self._stop(q, t_e, "infeasible", f"no input keeps the prediction inside the {region.source} box", error, cost=res.cost)
