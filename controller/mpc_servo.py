@@ -82,6 +82,7 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
+from typing import Any
 
 import numba
 import numpy as np
@@ -239,6 +240,14 @@ class MpcServo:
     def corridor(self) -> Corridor | None:
         """The corridor being followed (None: servoing straight to the final image)."""
         return self._corridor
+
+    def corridor_state(self) -> dict[str, Any] | None:
+        """The corridor being followed as plain data (its boxes and waypoints, the box in use,
+        the progress along it [rad], the planning events so far); None when there is none."""
+        c = self._corridor
+        if c is None:
+            return None
+        return {**c.describe(), "box_in_use": self._corridor_box, "progress_rad": float(self._progress), "events": list(self.corridor_events)}
 
     def _admissible(self, Q: Array) -> Array:
         """(M,) bool: every feature in the image by ``fov_margin_px`` + 10 px, depth > 5 cm (this task's model)."""

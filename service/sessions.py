@@ -685,8 +685,5 @@ def _corridor_summary(servo: Any) -> dict[str, Any] | None:
 
 def _corridor_state(servo: Any) -> dict[str, Any] | None:
     """The corridor being followed (boxes, waypoints, the box in use), None when none is."""
-    c = getattr(servo, "corridor", None)
-    if c is None:
-        return None
-    return {**c.describe(), "box_in_use": getattr(servo, "_corridor_box", None), "progress_rad": float(getattr(servo, "_progress", 0.0)),
-            "events": list(getattr(servo, "corridor_events", []))}
+    state = getattr(servo, "corridor_state", None)  # a servo without corridors has none
+    return None if state is None else state()
