@@ -27,9 +27,9 @@ def bench_mpc(ctx: BenchContext, quick: bool) -> list[Figure]:
     states: list[tuple[np.ndarray, np.ndarray]] = []
 
     class Recorder(MpcServo):
-        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+        def step(self, q, features, t=0.0, features_t=None):  # noqa: ANN001, ANN201
             states.append((np.array(q), np.array(features)))
-            return super().step(q, features, t)
+            return super().step(q, features, t, features_t)
 
     run_episode(Recorder(task), Plant.from_cell(cell, world=task.world, noise_px=0.3, seed=1), max_steps=150 if quick else 700)
     dcc = Dcc(task.world)

@@ -42,9 +42,9 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         def reset(self) -> None:
             self.inner.reset()
 
-        def step(self, q, features, t=0.0):  # noqa: ANN001, ANN201
+        def step(self, q, features, t=0.0, features_t=None):  # noqa: ANN001, ANN201
             c0, t0 = time.thread_time(), time.perf_counter()
-            r = self.inner.step(q, features, t)
+            r = self.inner.step(q, features, t, features_t)
             ms = (time.perf_counter() - t0) * 1e3
             if self.key == "local":
                 local_cpu.append((time.thread_time() - c0) * 1e3)
