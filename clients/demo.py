@@ -50,7 +50,8 @@ def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 250
             return 1
         console.print(f"service up at {url} (log {log})")
         client = ServoClient(url)
-        roadmap_id = next((r["id"] for r in client.roadmaps() if r.get("cell_hash") == cell.content_hash()), None)
+        # the id is the file's stem; a roadmap of the same cell certified by an older code is in the same cache directory
+        roadmap_id = next((r["id"] for r in client.roadmaps() if r["id"] == rm_path.stem), None)
         if roadmap_id is None:
             console.print("[red]the service did not load the roadmap[/]")
             return 1
@@ -83,7 +84,8 @@ def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 250
     table.add_row("steps", f"{res['steps']} ({res['time_s']:.1f} s simulated, {wall:.1f} s wall, {1e3 * wall / max(res['steps'], 1):.1f} ms per REST step)")
     table.add_row("final pixel error", f"{res['final_error_px']:.2f} px (true, noise-free)")
     table.add_row("smallest clearance", f"{1e3 * res['min_clearance_m']:.1f} mm (dense exact distances along the executed motion; margin {1e3 * cell.collision.margin:.0f} mm)")
-    table.add_row("violations", f"joint {v['joint']}, velocity {v['velocity']}, field of view {v['fov']}, collision {v['collision']}")
+    table.add_row("violations", f"joint {v['joint']}, velocity {v['velocity']}, field of view {v['fov']}, collision {v['collision']}, "
+                  f"certificate {v['certificate']} (of {res['certificate']['certified_answers']} answers audited)")
     table.add_row("roadmap", f"{rm_path}")
     if rec_path is not None:
         table.add_row("recording", f"{rec_path}")
