@@ -235,14 +235,14 @@ class _AlwaysStop:
     def reset(self) -> None:
         pass
 
-    def step(self, q: np.ndarray, features: np.ndarray, t: float = 0.0) -> StepResult:
+    def step(self, q: np.ndarray, features: np.ndarray, t: float = 0.0, features_t: float | None = None) -> StepResult:
         return StepResult.stop(q, "infeasible", "test", self.task.image_error(features))
 
 
 class _Liar(_AlwaysStop):
     name = "liar"
 
-    def step(self, q: np.ndarray, features: np.ndarray, t: float = 0.0) -> StepResult:
+    def step(self, q: np.ndarray, features: np.ndarray, t: float = 0.0, features_t: float | None = None) -> StepResult:
         return StepResult.stop(q, "converged", "", 0.0)
 
 

@@ -4,8 +4,10 @@
 answer the servo gave: a realistic-plant episode on paper-experiment to convergence
 (seed 1; planning in the certified path and in DCC bisection boxes) and 150 steps on
 paper-experiment with a box across the path (clearance and bisection boxes, covers of
-several boxes, a certified retreat from inside the margin), recorded with the code before
-the speed work of issue 15 (commit 8213d24). A fresh servo replays the inputs in order
+several boxes, a certified retreat from inside the margin). Regenerated in the fifth round
+for its intended changes of behaviour (a run of stops continues the brake in force, the
+measured tracking tolerance, the four-capsule cover of the robot's boxes); the speed work
+on the step since is checked against it. A fresh servo replays the inputs in order
 (its warm start and its record of the commanded motion follow from its own answers, so
 they are reproduced too). Statuses,
 reasons, region sources, box counts and shortenings must be equal; q̇, q_ref, the

@@ -52,9 +52,9 @@ def test_stream_episode_converges_with_the_same_answers_as_rest(url: str, cell: 
         sid = c.create_session("paper-experiment", q0=cell.q0)
 
         class Recording(RemoteServo):
-            def step(self, q: Any, features: Any, t: float = 0.0):  # noqa: ANN202
-                inputs.append((np.array(q, dtype=float), np.array(features, dtype=float), float(t)))
-                ans = c.step(sid, q, features, t)
+            def step(self, q: Any, features: Any, t: float = 0.0, features_t: float | None = None):  # noqa: ANN202
+                inputs.append((np.array(q, dtype=float), np.array(features, dtype=float), float(t), features_t))
+                ans = c.step(sid, q, features, t, features_t)
                 answers.append(ans)
                 from clients.client import step_result_from_json
 
@@ -71,8 +71,8 @@ def test_stream_episode_converges_with_the_same_answers_as_rest(url: str, cell: 
 
         sid2 = c.create_session("paper-experiment", q0=cell.q0)
         with c.stream(sid2) as s:
-            for (q, f, t), rest in zip(inputs, answers, strict=True):
-                got = s.step(q, f, t)
+            for (q, f, t, ft), rest in zip(inputs, answers, strict=True):
+                got = s.step(q, f, t, ft)
                 assert _answer_key(got) == _answer_key(rest)
         assert c.state(sid2)["steps"] == len(answers)
         assert c.state(sid2)["last"]["status"] == "converged"
