@@ -93,7 +93,12 @@ def _serve_process(port: int, roadmaps: Path, recordings: Path, env_extra: dict[
     cmd = [str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--roadmaps", str(roadmaps), "--recordings", str(recordings),
            "--watchdog", "30", "--log-level", "warning"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    _wait_up(f"http://127.0.0.1:{port}", proc)
+    try:
+        _wait_up(f"http://127.0.0.1:{port}", proc)
+    except AssertionError:
+        proc.kill()  # never leave a service that did not come up running past the test
+        proc.wait(10)
+        raise
     return proc
 
 

@@ -21,7 +21,7 @@ import httpx
 import pytest
 
 from clients.client import ServiceError, ServoClient
-from clients.local_service import free_port, wait_healthy
+from clients.local_service import free_port, stop_service, wait_healthy
 from controller.task import ServoTask
 from planner.cell import Cell, load_cell
 from service.settings import Settings, SettingsError, check_bind
@@ -234,7 +234,9 @@ def _serve(tmp: Path, *args: str, env_extra: dict[str, str] | None = None) -> tu
     proc = subprocess.Popen([str(exe), "serve", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning", *args],
                             env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     url = f"http://127.0.0.1:{port}"
-    assert wait_healthy(url, proc), (tmp / f"serve-{port}.log").read_text()[-3000:]
+    if not wait_healthy(url, proc):
+        stop_service(proc)  # never leave a service that did not come up running past the test
+        raise AssertionError((tmp / f"serve-{port}.log").read_text()[-3000:])
     return proc, url
 
 

@@ -31,9 +31,11 @@ def sharded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     proc = subprocess.Popen([str(exe), "serve", "--port", str(port), "--workers", "2", "--watchdog", "1.0", "--roadmaps", str(tmp / "roadmaps"),
                              "--recordings", str(tmp / "rec")], stdout=open(tmp / "log", "w"), stderr=subprocess.STDOUT, start_new_session=True, env=env)
     url = f"http://127.0.0.1:{port}"
-    assert wait_healthy(url, proc), (tmp / "log").read_text()
-    yield url, tmp
-    stop_service(proc)
+    try:
+        assert wait_healthy(url, proc), (tmp / "log").read_text()
+        yield url, tmp
+    finally:  # also when it never came up: a service left running outlives the test session
+        stop_service(proc)
     assert proc.returncode == 0, (tmp / "log").read_text()[-3000:]
 
 
