@@ -30,7 +30,7 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-from planner.collision import _channels, _segments
+from planner.collision import _clearance_channels, _segments
 from planner.dcc import Dcc
 from planner.transforms import Array
 
@@ -38,23 +38,22 @@ _jit = numba.njit(cache=True, nogil=True)
 
 
 @_jit
-def _eta_into(q: Array, W: tuple, delta: Array, eps: float, out: Array) -> None:
-    """out = η per channel at q: (d − δ_c) − ε, bodies then body pairs (``Dcc.eta_channels``)."""
+def _eta_into(q: Array, W: tuple, margins: Array, eps: float, out: Array) -> None:
+    """out = η per channel at q, bodies then body pairs: ``Dcc.eta_channels``, the same compiled
+    ``_clearance_channels`` (each channel less its own margin, δ or δ_s) less ε."""
     P0, P1 = _segments(q, W[0], W[1], W[2], W[3], W[4])
-    per_body, pairs = _channels(P0, P1, W[5], W[3], W[6], W[7], W[8], W[9], W[10], W[11], W[12], W[13], W[14], W[15], W[16], W[17])
-    n = per_body.shape[0]
-    for c in range(n):
-        out[c] = per_body[c] - delta[c] - eps
-    for c in range(pairs.shape[0]):
-        out[n + c] = pairs[c] - delta[n + c] - eps
+    c = _clearance_channels(P0, P1, W[5], W[3], W[6], W[7], W[8], W[9], W[10], W[11], W[12], W[13], W[14], W[15], W[16], W[17],
+                            margins[0], margins[1])
+    for k in range(c.shape[0]):
+        out[k] = c[k] - eps
 
 
 @_jit
-def eta_many(Q: Array, W: tuple, delta: Array, eps: float) -> Array:
+def eta_many(Q: Array, W: tuple, margins: Array, eps: float, channels: int) -> Array:
     """η per channel (M, channels) of every row of Q."""
-    out = np.empty((Q.shape[0], delta.shape[0]))
+    out = np.empty((Q.shape[0], channels))
     for m in range(Q.shape[0]):
-        _eta_into(Q[m], W, delta, eps, out[m])
+        _eta_into(Q[m], W, margins, eps, out[m])
     return out
 
 
@@ -125,7 +124,7 @@ def _violation(lk: Array, e0: Array, e1: Array) -> float:
 
 
 @_jit
-def _check_edges(Q: Array, eta: Array, pairs: Array, lam: Array, min_motion: float, W: tuple, delta: Array, eps: float):  # noqa: ANN202
+def _check_edges(Q: Array, eta: Array, pairs: Array, lam: Array, min_motion: float, W: tuple, margins: Array, eps: float):  # noqa: ANN202
     """(free (C,), queries (C,), pieces per free edge (C,), t0 (P,), t1 (P,), slack (P, K)):
     the certified pieces of the free edges, edge by edge, each edge's in order of t0, with
     slack = (η(t0) + η(t1)) − ℓ per channel."""
@@ -194,7 +193,7 @@ def _check_edges(Q: Array, eta: Array, pairs: Array, lam: Array, min_motion: flo
                 q[j] = Q[a, j] + tm * dq[j]
             if n_pts >= pts.shape[0]:
                 pts = _grow2(pts, n_pts + 1)
-            _eta_into(q, W, delta, eps, pts[n_pts])
+            _eta_into(q, W, margins, eps, pts[n_pts])
             queries[e] += 1
             hit = False
             for c in range(K):
@@ -256,7 +255,7 @@ def _consts(dcc: Dcc) -> tuple[tuple, Array, float] | None:
     got = getattr(dcc, "_batch_consts", False)
     if got is False:
         W = _world_consts(dcc)
-        got = None if W is None else (W, np.full(dcc.Rx.shape[1], float(dcc.margin)), float(dcc.world.distance_tolerance))
+        got = None if W is None else (W, np.array([dcc.margin, dcc.self_margin], dtype=float), float(dcc.world.distance_tolerance))
         dcc._batch_consts = got
     return got
 
@@ -268,9 +267,9 @@ def batch_ready(dcc: Dcc, Q: Array, eta: Array) -> bool:
     got = _consts(dcc)
     if got is None or eta.ndim != 2 or eta.shape != (len(Q), dcc.Rx.shape[1]) or not len(Q):
         return False
-    W, delta, eps = got
+    W, margins, eps = got
     rows = np.unique(np.linspace(0, len(Q) - 1, min(4, len(Q))).astype(np.int64))
-    return bool(np.array_equal(eta_many(Q[rows], W, delta, eps), eta[rows]))
+    return bool(np.array_equal(eta_many(Q[rows], W, margins, eps, dcc.Rx.shape[1]), eta[rows]))
 
 
 def eta_rows(dcc: Dcc, Q: Array) -> Array:
@@ -279,8 +278,8 @@ def eta_rows(dcc: Dcc, Q: Array) -> Array:
     Q = np.ascontiguousarray(Q, dtype=float).reshape(len(Q), -1)
     got = _consts(dcc)
     if got is not None and len(Q):
-        W, delta, eps = got
-        out = eta_many(Q, W, delta, eps)
+        W, margins, eps = got
+        out = eta_many(Q, W, margins, eps, dcc.Rx.shape[1])
         if np.array_equal(out[0], dcc.eta_channels(Q[0])):
             return out
     return np.array([dcc.eta_channels(q) for q in Q]).reshape(len(Q), -1)
@@ -302,10 +301,10 @@ def check_edges(dcc: Dcc, Q: Array, eta: Array, pairs: Array) -> tuple[Array, Ar
         return np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64), np.zeros((0, dof)), np.zeros((0, dof)), 0
     if not batch_ready(dcc, Q, eta):
         return _check_one_by_one(dcc, Q, eta, pairs)
-    W, delta, eps = _consts(dcc)
+    W, margins, eps = _consts(dcc)
     DQ = Q[pairs[:, 1]] - Q[pairs[:, 0]]
     lam = np.array([dcc.motion_channels(dq) for dq in DQ]).reshape(len(pairs), -1)
-    free, queries, count, t0, t1, slack = _check_edges(Q, eta, pairs, lam, dcc.min_motion, W, delta, eps)
+    free, queries, count, t0, t1, slack = _check_edges(Q, eta, pairs, lam, dcc.min_motion, W, margins, eps)
     edge = np.repeat(np.arange(len(pairs)), count)
     qa, dq = Q[pairs[edge, 0]], DQ[edge]
     A = qa + t0[:, None] * dq

@@ -40,7 +40,7 @@ class Regions:
     """Region queries against a roadmap (optional), a store of grown boxes (optional) and DCC.
 
     ``grown``: boxes certified online are added to it (``grow``) and found again
-    (``grown_containing``); it must hold this DCC's scene certificate
+    (``grown_covering``, or the store's own ``containing``); it must hold this DCC's scene certificate
     (``planner.grown_regions.scene_certificate``), else ValueError. None: nothing is kept."""
 
     def __init__(self, dcc: Dcc, roadmap: Roadmap | None = None, grown: GrownRegions | None = None) -> None:
@@ -73,13 +73,6 @@ class Regions:
         assert rm is not None
         lo, hi, edge = rm.boxes_lo, rm.boxes_hi, rm.box_edge
         return [Region(lo[b], hi[b], "roadmap", b, int(edge[b])) for b in found.tolist()]
-
-    def grown_containing(self, q: Array) -> list[Region]:
-        """The grown boxes that contain q, most recently used first (none without a store)."""
-        if self.grown is None:
-            return []
-        lo, hi = self.grown.containing(q)
-        return [Region(a, b, "grown") for a, b in zip(lo, hi)]
 
     def grown_covering(self, a: Array, b: Array) -> Region | None:
         """If the grown boxes cover the segment a → b: the one holding a that reaches farthest along it; else None."""
