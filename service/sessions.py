@@ -257,7 +257,7 @@ class SessionManager:
             if self.recording_enabled and self._default_recorder:  # an injected factory's recorders are its own (the tests count them)
                 assert self.recorder_factory is not None
                 with tempfile.TemporaryDirectory(prefix="servoplan-warm-up-") as tmp:  # not in the recordings directory
-                    recorder = self.recorder_factory(Path(tmp) / "warm-up.rrd", ServoTask.from_cell(cell), "warm-up")
+                    recorder = self.recorder_factory(Path(tmp) / "warm-up.rrd", task, "warm-up")
                     try:
                         recorder.log_steps(rows)
                     finally:
@@ -394,10 +394,9 @@ class SessionManager:
         }
 
     # -------------------------------------------------------------------- step
-    def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
+    def step(self, sid: str, req: StepRequest) -> dict[str, Any]:
         """Validate, step the session's controller, answer. The step's recording is queued at
-        once (``service.record_worker``: O(1), the writer is not woken); ``defer`` (a list for
-        work to run after the answer is sent) is kept for the callers' interface and stays empty."""
+        once (``service.record_worker``: O(1), the writer is not woken)."""
         out = self._step(sid, req, wait=True)
         assert out is not None
         return out
@@ -415,10 +414,11 @@ class SessionManager:
     def _step(self, sid: str, req: StepRequest, wait: bool) -> dict[str, Any] | None:
         t_in = time.perf_counter()
         s = self._lookup(sid)
-        if not wait and (s.roadmap_id is not None or not s.step_cpu_ms <= INLINE_MAX_MS):
+        short = s.roadmap_id is None and s.step_cpu_ms <= INLINE_MAX_MS  # known to take little CPU: fit for the event loop
+        if not wait and not short:
             return None
         # the CPU clock is read only when the step's CPU is not known to be short (see step_cpu_ms)
-        measure_cpu = wait and s.roadmap_id is None and not s.step_cpu_ms <= INLINE_MAX_MS
+        measure_cpu = wait and not short
         cpu_in = time.thread_time() if measure_cpu else 0.0
         task = s.task
         q = self._check_q(task, req.q, "q")

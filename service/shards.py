@@ -35,7 +35,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
 from service.logs import log_event
@@ -82,14 +82,13 @@ def _worker_main(conn: Any, settings: Settings) -> None:
                 manager.close_all("shutdown")
                 conn.send(("ok", None, 0, _halted_total(metrics)))
                 break
-            later: list[Callable[[], None]] = []
             try:
                 if op == "create":
                     s = manager.create(SessionCreate.model_validate(args[0]))
                     out: Any = manager.created_body(s)
                 elif op == "step":
                     req = args[1] if isinstance(args[1], StepRequest) else StepRequest.model_validate(args[1])
-                    out = manager.step(args[0], req, defer=later)
+                    out = manager.step(args[0], req)
                 elif op == "state":
                     out = manager.state(args[0])
                 elif op == "delete":
@@ -107,8 +106,6 @@ def _worker_main(conn: Any, settings: Settings) -> None:
             except Exception as exc:  # noqa: BLE001
                 reply = ("err", to_wire(InternalError(f"{type(exc).__name__}: {exc}")))
             conn.send((*reply, manager.live_count(), _halted_total(metrics)))
-            for fn in later:
-                fn()
         now = time.monotonic()
         if now - last_sweep >= settings.sweep_s:
             manager.sweep()
@@ -276,7 +273,7 @@ class ShardedSessions:
     def created_body(self, s: _Created) -> dict[str, Any]:
         return s.body
 
-    def step(self, sid: str, req: StepRequest, defer: list[Callable[[], None]] | None = None) -> dict[str, Any]:
+    def step(self, sid: str, req: StepRequest) -> dict[str, Any]:
         t0 = time.perf_counter()
         out = self._call(self._worker_of(sid), "step", sid, req, sid=sid)
         self.metrics.observe_step(out.get("status", ""), out.get("reason", ""), time.perf_counter() - t0, out.get("timings_ms") or {})

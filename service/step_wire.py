@@ -26,7 +26,7 @@ from planner.cell import MAX_DOF
 from service.schemas import MAX_POINTS, MAX_T, StepRequest
 
 BIG = 1e18  # below 2**63: orjson and json.loads agree on every number smaller than this
-_FIELDS = frozenset(("q", "features", "t", "features_t"))
+_FIELDS = frozenset(StepRequest.model_fields)
 _isfinite = math.isfinite
 
 

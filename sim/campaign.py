@@ -46,7 +46,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from planner.cell import CameraSpec, Cell, Pose
-from sim.campaign_tables import VIOLATION_COLUMNS
+from sim.episode import VIOLATION_COLUMNS
 
 if TYPE_CHECKING:
     from planner.roadmap import Mapper

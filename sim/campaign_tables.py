@@ -6,11 +6,12 @@ from __future__ import annotations
 
 from typing import Any
 
-VIOLATION_COLUMNS = ("joint", "velocity", "fov", "collision", "certificate")
+from sim.certificate_audit import CERTIFICATE
+from sim.episode import VIOLATION_COLUMNS
 
 
-def _num(x: Any, fmt: str, unit: str = "") -> str:
-    return "–" if x is None else f"{x:{fmt}}{unit}"
+def _num(x: Any, fmt: str) -> str:
+    return "–" if x is None else f"{x:{fmt}}"
 
 
 def _endings(reasons: dict[str, int]) -> str:
@@ -24,7 +25,7 @@ def safety_row(cell: str, name: str, s: dict[str, Any]) -> str:
     limits, the median steps (time) over the successes, and how the episodes ended."""
     v = s["violations"]
     certified = s.get("certified_answers")
-    kinds = [str(v[k]) if k in v and (k != "certificate" or certified) else "–" for k in VIOLATION_COLUMNS]
+    kinds = [str(v[k]) if k in v and (k != CERTIFICATE or certified) else "–" for k in VIOLATION_COLUMNS]
     clear = "–" if s.get("min_clearance_m") is None else f"{1000 * s['min_clearance_m']:.1f} mm"
     steps = "–" if s.get("median_steps_to_converge") is None else f"{s['median_steps_to_converge']:.0f} ({s['median_time_to_converge_s']:.1f} s)"
     return (f"| {cell} | {name} | {s['successes']}/{s['episodes']} | {' / '.join(kinds)} | {clear} | {_num(s.get('max_velocity_ratio'), '.3f')} | "

@@ -30,6 +30,7 @@ from numpy.typing import ArrayLike
 from planner.transforms import Array
 
 EPS_T = 1e-9  # s: sample times are sums of 1 ms steps
+CERTIFICATE = "certificate"  # the violation kind the audit adds to the plant's
 
 
 @dataclass(frozen=True)
@@ -63,15 +64,13 @@ class CertificateAudit:
         self._answers.append((float(t), lo, hi, float(valid_until) if valid_until is not None else float(t)))
 
     def executed(self, times: ArrayLike, Q: ArrayLike) -> None:
-        """The samples (times (m,), Q (m, dof)) the plant executed after the last answer."""
+        """The samples (times (m,), Q (m, dof), increasing times) the plant executed after the last answer."""
         self._times.append(np.asarray(times, dtype=float).ravel())
         self._samples.append(np.asarray(Q, dtype=float))
 
     def result(self) -> AuditResult:
-        T = np.concatenate(self._times)
+        T = np.concatenate(self._times)  # in time order: t0, then each step's samples
         Q = np.vstack(self._samples)
-        order = np.argsort(T, kind="stable")
-        T, Q = T[order], Q[order]
         certified = breached = outside = 0
         worst = 0.0
         n = len(self._answers)
@@ -81,9 +80,9 @@ class CertificateAudit:
             certified += 1
             end = valid_until
             j = i + 1
-            if j < n and self._answers[j][1] is None:
-                while j < n and self._answers[j][1] is None:
-                    j += 1
+            while j < n and self._answers[j][1] is None:
+                j += 1
+            if j > i + 1:  # stops followed: the arm brakes in these boxes until the next answer with boxes
                 end = self._answers[j][0] if j < n else float(T[-1])
             a = int(np.searchsorted(T, t - self.q_latency - EPS_T, side="left"))
             b = int(np.searchsorted(T, end + EPS_T, side="right"))

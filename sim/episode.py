@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 
 from controller.step import MOVING, StepResult
-from sim.certificate_audit import CertificateAudit
-from sim.plant import Plant
+from sim.certificate_audit import CERTIFICATE, CertificateAudit
+from sim.plant import VIOLATION_KINDS, Plant
 
 CONTROLLERS = ("mpc", "ibvs")
+VIOLATION_COLUMNS = (*VIOLATION_KINDS, CERTIFICATE)  # an episode's violation kinds: the plant's, then the audit's
 DEFAULT_MAX_TIME_S = 180.0  # simulated time when max_steps is not given
 
 
@@ -140,7 +141,7 @@ def run_episode(
         audit.executed(*plant.last_path[:2])
     out = plant.summary(converged)
     cert = audit.result()
-    out["violations"]["certificate"] = cert.breached
+    out["violations"][CERTIFICATE] = cert.breached
     out["certificate"] = {"certified_answers": cert.certified, "breached_answers": cert.breached,
                           "samples_outside": cert.samples_outside, "worst_excursion_rad": cert.worst_excursion_rad}
     out["reason"] = reason

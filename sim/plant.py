@@ -374,12 +374,15 @@ class Plant:
             self._frame_cache[k] = frame
         return frame
 
+    def _current_frame(self) -> _Frame:
+        """The frame ``measure`` returns now: by the camera clock, or ``delay_steps`` periods old."""
+        if self.frame_rate is not None:
+            return self._clock_frame()
+        return self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]
+
     def measure(self) -> tuple[Array, Array, float]:
         """(q (dof,), features (n, 2) with NaN rows for untracked points, t): see the module docstring."""
-        if self.frame_rate is not None:
-            frame = self._clock_frame()
-        else:
-            frame = self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]
+        frame = self._current_frame()
         q = self.q_at(self.t - self.q_latency) if self.q_latency > 0 else self.q.copy()
         if self.q_noise > 0:
             q = q + self.rng.uniform(-self.q_noise, self.q_noise, q.shape)
@@ -388,9 +391,7 @@ class Plant:
     @property
     def frame_time(self) -> float:
         """Capture time of the frame ``measure`` returns now."""
-        if self.frame_rate is not None:
-            return self._clock_frame().t
-        return (self._frames[0] if len(self._frames) <= self.delay_steps else self._frames[-1 - self.delay_steps]).t
+        return self._current_frame().t
 
     # ---------------------------------------------------------------- execution
     def apply(self, qdot: ArrayLike, dt: float | None = None, q_ref: ArrayLike | None = None) -> StepTruth:
@@ -490,7 +491,7 @@ class Plant:
         kp, kd, ki = self.kp, self.kd, self.ki
         Q = np.empty((n, q.size))
         V = np.empty((n, q.size))
-        worst = self.max_tracking_error
+        E = np.zeros((n, q.size))  # the inner loop's error r − q at each tick
         for i in range(n):
             tau = self.t + i * h
             if self._pending is not None and tau >= self._pending[0] - 1e-9 and self._install(q, v, tau):
@@ -500,8 +501,7 @@ class Plant:
                 q, v = r.copy(), rd.copy()
             else:
                 r, rd, rdd = self._reference(tau)
-                e = r - q
-                worst = np.maximum(worst, np.abs(e))
+                e = E[i] = r - q
                 u = rdd + kp * e + kd * (rd - v) + ki * integ
                 a = np.minimum(np.maximum(u, -amax), amax)
                 integ = np.where(np.abs(u) < amax, integ + h * e, integ)  # anti-windup
@@ -515,7 +515,7 @@ class Plant:
                 q = q + h * v
             Q[i], V[i] = q, v
         self._pid_integral = integ
-        self.max_tracking_error = worst
+        self.max_tracking_error = np.maximum(self.max_tracking_error, np.abs(E).max(axis=0))
         return Q, V
 
     # ---------------------------------------------------------------- ground truth
