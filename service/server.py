@@ -151,6 +151,10 @@ def config(app: Any, settings: Settings, log_level: str = "warning", **kw: Any) 
         timeout_keep_alive=KEEP_ALIVE_S,
         limit_concurrency=MAX_CONNECTIONS,
         timeout_graceful_shutdown=10,
+        # uvicorn's sans-I/O WebSocket protocol (websockets' framing driven straight from the
+        # transport's callbacks): about a third of the service CPU per stream frame of the default
+        # implementation, which runs the asyncio websockets protocol with its own tasks and queues
+        ws="websockets-sansio",
         # a step stream's frames are small JSON (0.5 kB in, 6 kB out) at 30-100 Hz: zlib on every
         # frame at both ends cost more CPU than the bytes it saves (clients.client.StepStream)
         ws_per_message_deflate=False,
