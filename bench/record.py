@@ -146,6 +146,11 @@ def _rest(figs: list[dict[str, Any]]) -> str:
             f"recording on {_num(rp50['value'])} / {_num(rp99['value'])})")
 
 
+def _floor(figs: list[dict[str, Any]]) -> str:
+    rf, sf, ro, so = figs
+    return f"floor {_num(rf['value'])} / {_num(sf['value'])} ms; ours {_num(ro['value'])} / {_num(so['value'])} ms"
+
+
 def _load_rows(section: str, label: str, n: int) -> Row:
     return Row(label, tuple((section, x) for x in (
         f"p99 step latency, {n} sessions at 30 Hz", f"p50 step latency, {n} sessions at 30 Hz", "deadlines missed (> 33 ms)", "errors", "throughput")), _load)
@@ -164,6 +169,9 @@ def _rows(sizes: tuple[int, ...], n_load: int = 24) -> list[Row]:
              ("rest", "REST step p50, recording on"), ("rest", "REST step p99, recording on")), _rest),
         Row("REST / WebSocket stream overhead over the in-process step (p50); what recording adds (p50)",
             (("rest", "REST overhead p50"), ("rest", "stream overhead p50"), ("rest", "recording adds p50"))),
+        Row("  of which the machine's transport floor (the same frames, gaps and step times against a bare server), and servoplan's code above it: REST / stream (p50)",
+            (("rest", "REST transport floor p50"), ("rest", "stream transport floor p50"), ("rest", "REST overhead over the floor p50"), ("rest", "stream overhead over the floor p50")),
+            _floor, judged=False),
         _load_rows("load", f"{n_load} sessions at 30 Hz ({30 * n_load} steps/s) on the stream, one service process, recording off", n_load),
         Row("Largest number of 30 Hz sessions that holds (0 late, 0 errors): recording off / on",
             (("load", "largest 30 Hz session count that holds"), ("load", "same, recording on")), judged=False),

@@ -6,26 +6,32 @@ import tempfile
 import time
 from pathlib import Path
 
+from typing import Any
+
 import numpy as np
+import pydantic_core
 
 from bench.section import BenchContext, Figure, pct, process_cpu_s, ratio, section
 from bench.serving import start_local_service
+from bench.transport_floor import Exchange, paired_excess, replay
 
 
 @section("rest", "REST and WebSocket step end to end, one session, against the in-process step")
 def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     """The same episode stepped over HTTP (a real uvicorn on 127.0.0.1, recording off) and
     in-process; latency measured at the client, per step."""
-    from clients.client import RemoteServo, ServoClient
+    from clients.client import RemoteServo, ServoClient, _step_body
     from clients.local_service import stop_service
     from controller.mpc_servo import MpcServo
     from controller.task import ServoTask
+    from service.sessions import SessionManager
     from sim.episode import run_episode
     from sim.plant import Plant
 
     cell = ctx.cell()
     steps = 150 if quick else 600
-    times: dict[str, list[float]] = {"local": [], "rest": [], "stream": [], "rest-rec": []}
+    times: dict[str, list[float]] = {"local": [], "rest": [], "stream": [], "stream-health": [], "rest-rec": []}
+    exchanges: list[Any] = []  # the stream episode's steps, replayed for the transport floor
     # per remote step: client-side latency minus the controller's own step time inside the
     # service (timings_ms.total_ms), i.e. everything that is not the algorithm
     overhead: dict[str, list[float]] = {"rest": [], "stream": [], "rest-rec": []}
@@ -38,20 +44,26 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     class Timed:
         def __init__(self, inner, key: str) -> None:  # noqa: ANN001
             self.inner, self.key, self.name = inner, key, "mpc"
+            self.returned: float | None = None
 
         def reset(self) -> None:
             self.inner.reset()
 
         def step(self, q, features, t=0.0, features_t=None):  # noqa: ANN001, ANN201
             c0, t0 = time.thread_time(), time.perf_counter()
+            gap = 0.0 if self.returned is None else t0 - self.returned
             r = self.inner.step(q, features, t, features_t)
-            ms = (time.perf_counter() - t0) * 1e3
+            self.returned = time.perf_counter()
+            ms = (self.returned - t0) * 1e3
             if self.key == "local":
                 local_cpu.append((time.thread_time() - c0) * 1e3)
             times[self.key].append(ms)
             inner_ms = r.timings.get("total_ms")
             if self.key in overhead and inner_ms is not None:
                 overhead[self.key].append(ms - float(inner_ms))
+                if self.key == "stream":
+                    answer = pydantic_core.to_json(SessionManager.step_body(r, len(exchanges), float(r.timings.get("service_ms", 0.0))))
+                    exchanges.append(Exchange(_step_body(q, features, t, features_t), answer, float(inner_ms) / 1e3, gap))
             return r
 
     health: list[float] = []
@@ -61,7 +73,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmpd:
         tmp = Path(tmpd)
         (tmp / "roadmaps").mkdir()
-        for record, runs in ((False, (("rest", False), ("stream", True))), (True, (("rest-rec", False),))):
+        for record, runs in ((False, (("rest", False), ("stream", True), ("stream-health", True))), (True, (("rest-rec", False),))):
             ctx.status(f"rest: starting the service ({'recording' if record else 'no recording'})")
             proc, url = start_local_service(tmp, record)
             try:
@@ -70,7 +82,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                     ctx.status(f"rest: episode over {'the WebSocket stream' if stream else 'HTTP'}")
                     remote = RemoteServo(client, cell.name, stream=stream)
                     remote.reset()  # the session is created outside the CPU window
-                    probe = _HealthProbe(url) if key == "stream" else None
+                    probe = _HealthProbe(url) if key == "stream-health" else None  # its own episode: the overheads are measured without it
                     c0, n0 = process_cpu_s(proc.pid), len(times[key])
                     run_episode(Timed(remote, key), Plant.from_cell(cell, world=task.world), max_steps=steps, reset=False)
                     cpu_ms[key] = (process_cpu_s(proc.pid) - c0) * 1e3 / max(1, len(times[key]) - n0)
@@ -80,11 +92,15 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 client.close()
             finally:
                 stop_service(proc)
+        ctx.status("rest: the transport floor (the stream episode replayed against a bare server)")
+        floor = replay(exchanges, tmp)
     rest, local, stream_t, rec = times["rest"], times["local"], times["stream"], times["rest-rec"]
     o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
     nan = float("nan")
     mean_local_cpu = float(np.mean(local_cpu)) if local_cpu else nan
     cpu_note = "CPU time of the service process's threads over the episode (scheduler ns), per step, minus this thread's CPU per in-process step"
+    floor_note = (f"{len(floor['stream'])} steps: the stream episode's request and answer frames, its gaps and its step times replayed against a bare ASGI "
+                  "app under the service's uvicorn build (bench.transport_floor); latency minus the replayed step time: sockets, wake-ups, framing, decoding")
     paired = "client latency minus the controller's step time inside the service (timings_ms.total_ms), per step"
     return [
         Figure("in-process step p50", pct(local, 50), "ms", detail=f"{len(local)} steps of paper-experiment, MpcServo.step called directly (the baseline)"),
@@ -98,6 +114,12 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("stream step p99", pct(stream_t, 99), "ms"),
         Figure("stream overhead p50", pct(o_stream, 50), "ms", 0.3, detail=paired),
         Figure("stream / in-process p50", ratio(pct(stream_t, 50), pct(local, 50)), "×"),
+        Figure("stream transport floor p50", pct(floor["stream"], 50), "ms", detail=floor_note),
+        Figure("stream overhead over the floor p50", pct(paired_excess(o_stream, floor["stream"]), 50), "ms",
+               detail="per step, stream overhead minus the floor of the same step: the part that is servoplan's code (service and client)"),
+        Figure("REST transport floor p50", pct(floor["rest"], 50), "ms", detail="the same replay over POST, urllib3 keep-alive, as ServoClient.step"),
+        Figure("REST overhead over the floor p50", pct(paired_excess(o_rest, floor["rest"]), 50), "ms",
+               detail="per step, REST overhead minus the REST floor of the stream episode's step with the same index (the two episodes are the same steps)"),
         Figure("REST step p50, recording on", pct(rec, 50), "ms", detail="same, with the session recorded to .rrd"),
         Figure("REST step p99, recording on", pct(rec, 99), "ms"),
         Figure("recording adds p50", pct(o_rec, 50) - pct(o_rest, 50), "ms", 0.3, detail="REST overhead p50 with recording minus without"),

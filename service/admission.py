@@ -1,4 +1,4 @@
-"""Per-session admission of steps, and the thread pools the routes run in.
+"""Per-session admission of steps, the thread pools the routes run in, and ``run_step``: one admitted step.
 
 A step is CPU-bound work in a thread. Left to FastAPI's one shared pool, 60 concurrent
 steps of one session each took a pool slot and waited there on that session's lock, and
@@ -12,6 +12,11 @@ Two rules make that impossible:
   (cell parsing, IK, building the collision world: the costly call) runs in a pool of
   ``CREATE_THREADS``; everything else in FastAPI's default pool, sized ``OTHER_THREADS``.
 
+``run_step`` is the one way a step is run, for the REST route, its fast lane
+(``service.step_lane``) and the stream (``service.stream``): admitted, then on the event
+loop when ``SessionManager.try_step`` takes it (short, no roadmap, the session's lock free:
+no thread hop), else in the step pool; answered as the JSON bytes of the answer body.
+
 The cost of one admitted step is bounded by the MPC settings' bounds (horizons, iteration
 cap: ``service.schemas`` / ``planner.cell``), so a session's thread is freed in bounded time.
 """
@@ -20,11 +25,14 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
+from typing import Any
 
 import anyio
 import anyio.to_thread
+import pydantic_core
 
 from service.errors import SessionBusy
+from service.schemas import StepRequest
 
 CREATE_THREADS = 2
 OTHER_THREADS = 16
@@ -58,3 +66,22 @@ class Pools:
         self.steps = anyio.CapacityLimiter(max_sessions)
         self.create = anyio.CapacityLimiter(CREATE_THREADS)
         anyio.to_thread.current_default_thread_limiter().total_tokens = OTHER_THREADS
+
+
+def _step_json(manager: Any, sid: str, req: StepRequest) -> bytes:
+    return pydantic_core.to_json(manager.step(sid, req))
+
+
+async def run_step(state: Any, sid: str, req: StepRequest) -> bytes:
+    """One step of session ``sid``, admitted (``StepAdmission``), as the JSON bytes of its
+    answer (``SessionManager.step_body``; non-finite floats cannot occur there, they are
+    null). ``state``: the app's state (``sessions``, ``admission``, ``pools``). A
+    ``--workers N`` manager has no ``try_step``: every step is a call to a worker process, in
+    the step pool. Raises the manager's ``DomainError``s and ``SessionBusy``."""
+    manager = state.sessions
+    try_step = getattr(manager, "try_step", None)
+    with state.admission.one_at_a_time(sid):
+        body = try_step(sid, req) if try_step is not None else None
+        if body is not None:
+            return pydantic_core.to_json(body)
+        return await anyio.to_thread.run_sync(_step_json, manager, sid, req, limiter=state.pools.steps)

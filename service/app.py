@@ -45,7 +45,8 @@ from service.routes import sessions as sessions_routes
 from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
-from service.step_lane import StepLane, replay_body
+from service.asgi import replay_body
+from service.step_lane import StepLane
 from service.stream import router as stream_router
 
 

@@ -13,25 +13,21 @@ answers (``service.http_errors.answer``, counted in the metrics). Every other re
 including every invalid step, goes on to the app unchanged, so its answer and message
 are FastAPI's as before, and the route stays what OpenAPI documents.
 
-The step runs on the event loop when ``SessionManager.try_step`` takes it (short, no
-roadmap, the session's lock free; see there), else in the step pool, after the same
-one-step-per-session admission as the route (``service.admission``).
+The step is run by ``service.admission.run_step``, as for the route and the stream.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import anyio.to_thread
-import pydantic_core
-from starlette.types import ASGIApp, Message, Receive, Scope, Send
-
 from fastapi.responses import JSONResponse
+from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.admission import run_step
+from service.asgi import StepJSONResponse, replay_body
 from service.auth import route_path
 from service.errors import DomainError
 from service.http_errors import answer
-from service.routes.sessions import StepJSONResponse
 from service.step_wire import plain_step
 
 _PREFIX = "/v1/sessions/"
@@ -46,16 +42,12 @@ def _content_type(scope: Scope) -> bytes | None:
     return None
 
 
-def _step_json(manager: Any, sid: str, req: Any) -> bytes:
-    return pydantic_core.to_json(manager.step(sid, req))
-
-
 class StepLane:
     """ASGI middleware: the plainly valid REST steps, answered directly (module docstring)."""
 
     def __init__(self, app: ASGIApp, state: Any, on_reject: Any) -> None:
         self.app = app
-        self.state = state  # the app's state: sessions, admission, pools (the pools exist once the lifespan ran)
+        self.state = state  # the app's state, for run_step (its pools exist once the lifespan ran)
         self.on_reject = on_reject
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -80,31 +72,11 @@ class StepLane:
         if req is None:
             await self.app(scope, replay_body(body, receive), send)
             return
-        state = self.state
-        manager = state.sessions
-        try_step = getattr(manager, "try_step", None)  # None: --workers N, every step is a call to a worker process
         try:
-            with state.admission.one_at_a_time(sid):
-                out = try_step(sid, req) if try_step is not None else None
-                content = pydantic_core.to_json(out) if out is not None else await anyio.to_thread.run_sync(
-                    _step_json, manager, sid, req, limiter=state.pools.steps)
-            response: Any = StepJSONResponse(content)
+            response: Any = StepJSONResponse(await run_step(self.state, sid, req))
         except DomainError as exc:
             status, err, headers = answer(exc)
             self.on_reject(status)
             response = JSONResponse(err, status_code=status, headers=headers or None)
         await response(scope, receive, send)
 
-
-def replay_body(body: bytes, receive: Receive) -> Receive:
-    """``receive`` with the body already read given back first."""
-    sent = False
-
-    async def again() -> Message:
-        nonlocal sent
-        if not sent:
-            sent = True
-            return {"type": "http.request", "body": body, "more_body": False}
-        return await receive()
-
-    return again

@@ -24,8 +24,8 @@ Protocol
 
 Per frame: a plainly valid frame is decoded by ``service.step_wire.plain_step`` (orjson,
 checks by hand), any other by ``json.loads`` and pydantic for the exact message; the step
-runs on the event loop when ``SessionManager.try_step`` takes it (short, no roadmap, the
-lock free), else in the step pool; no permessage-deflate (``service.server``).
+is run by ``service.admission.run_step``, as for REST; no permessage-deflate, uvicorn's
+sans-I/O WebSocket protocol (``service.server``).
 """
 
 from __future__ import annotations
@@ -34,11 +34,11 @@ import asyncio
 import json
 from typing import Any
 
-import anyio
-import pydantic_core
+import anyio.to_thread
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from pydantic import ValidationError
 
+from service.admission import run_step
 from service.auth import check_token
 from service.errors import DomainError
 from service.http_errors import answer
@@ -67,13 +67,6 @@ def _validation_frame(err: ValidationError) -> dict[str, Any]:
     return {"error": "validation", "status": 422, "message": message, "detail": detail}
 
 
-def _step_text(manager: Any, sid: str, req: StepRequest) -> str:
-    """The step and its answer frame in a thread of the step pool (not on the event loop):
-    ``pydantic_core.to_json`` of the answer dict, as the REST route (``StepJSONResponse``);
-    non-finite floats cannot occur (``step_body`` maps them to null)."""
-    return pydantic_core.to_json(manager.step(sid, req)).decode()
-
-
 @router.websocket("/v1/sessions/{session_id}/stream")
 async def stream(ws: WebSocket, session_id: str) -> None:
     """Step a session over one WebSocket (see the module docstring for the protocol)."""
@@ -93,11 +86,9 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         status, _, _ = answer(exc)
         await ws.close(CLOSE_UNKNOWN if status in (404, 410) else CLOSE_POLICY, _reason(exc.message))
         return
-    admission = app.state.admission
-    pools = app.state.pools
+    state = app.state
     limit = settings.body_limit
     watchdog_s = settings.watchdog_s
-    try_step = getattr(manager, "try_step", None)  # None: --workers N, every step is a call to a worker process
     receive = ws.receive
     while True:
         try:
@@ -132,12 +123,7 @@ async def stream(ws: WebSocket, session_id: str) -> None:
                 await ws.send_text(json.dumps(_validation_frame(err)))
                 continue
         try:
-            with admission.one_at_a_time(session_id):
-                body = try_step(session_id, req) if try_step is not None else None  # short: on the loop, no thread hop
-                if body is not None:
-                    out = pydantic_core.to_json(body).decode()
-                else:
-                    out = await anyio.to_thread.run_sync(_step_text, manager, session_id, req, limiter=pools.steps)
+            out = (await run_step(state, session_id, req)).decode()
         except DomainError as exc:
             status, err_body, _ = answer(exc)
             app.state.metrics.rejected.labels(str(status)).inc()

@@ -287,3 +287,45 @@ def test_bench_table_check_fails_on_a_stale_readme(tmp_path: Path) -> None:
     # a narrow terminal: the error names the file on one line, never wrapped inside the path
     out = _servoplan("bench-table", str(ROOT / RECORD), "--readme", str(readme), timeout=60, columns=40)
     assert out.returncode == 2 and f"{readme}: " in out.stderr and "bench:begin" in out.stderr, out.stderr
+
+
+# ------------------------------------------------------------------ transport floor
+
+
+def test_transport_floor_answers_each_recorded_step_and_replays_its_pattern(tmp_path: Path) -> None:
+    """The floor server (a real uvicorn of the service's build) answers the k-th request,
+    over the WebSocket and over POST /floor/k, with the k-th recorded answer after spinning
+    the k-th step time; ``replay`` gives one finite latency per step and transport, and the
+    spun step time is not part of it (a 20 ms step does not show as 20 ms of floor)."""
+    import orjson
+
+    from bench.transport_floor import Exchange, paired_excess, replay
+
+    answers = [orjson.dumps({"step": k, "qdot": [0.1 * k] * 6}) for k in range(5)]
+    exchanges = [Exchange(orjson.dumps({"q": [0.0] * 6, "t": k}), answers[k], 0.02 if k == 2 else 0.001, 0.001) for k in range(5)]
+    floor = replay(exchanges, tmp_path)
+    assert set(floor) == {"stream", "rest"}
+    for values in floor.values():
+        assert len(values) == 5 and all(math.isfinite(v) for v in values)
+        assert values[2] < 15.0  # the 20 ms spin is subtracted
+    assert list(paired_excess([1.0, 2.0, 3.0], floor["stream"][:2])) == [1.0 - floor["stream"][0], 2.0 - floor["stream"][1]]
+
+
+def test_transport_floor_server_answers_with_the_recorded_frames() -> None:
+    """The bare app itself: the k-th POST gets the k-th recorded answer, bytes as recorded."""
+    import asyncio
+
+    from bench.transport_floor import Exchange, floor_app
+
+    exchanges = [Exchange(b"{}", b'{"k":%d}' % k, 0.0, 0.0) for k in range(3)]
+    app = floor_app(exchanges)
+    sent: list[dict] = []
+
+    async def receive() -> dict:
+        return {"type": "http.request", "body": b"{}", "more_body": False}
+
+    async def send(msg: dict) -> None:
+        sent.append(msg)
+
+    asyncio.run(app({"type": "http", "path": "/floor/4", "method": "POST"}, receive, send))
+    assert sent[0]["status"] == 200 and sent[1]["body"] == b'{"k":1}'
