@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import time
 from collections.abc import AsyncIterator
@@ -99,6 +100,20 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+def freeze_heap() -> int:
+    """Collect once, then move every object alive after start-up (modules, FastAPI's routes,
+    the cells, roadmaps, numba's dispatchers: about 200,000 here) out of the garbage
+    collector's reach (``gc.freeze``); returns how many. Python's full collection otherwise
+    walks all of them whenever the long-lived objects grow by a quarter: 80-150 ms measured
+    in a service process, with the event loop (and every session's step) stopped, which is
+    three to four 30 Hz periods. After the freeze a full collection walks only what came
+    later (about 120 objects per session). Objects alive at start-up are never collected
+    (they live as long as the service anyway)."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def create_app(settings: Settings | None = None, recorder_factory: RecorderFactory | None | str = "default") -> FastAPI:
     settings = settings or Settings.from_env()
     metrics = Metrics()
@@ -126,7 +141,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             await asyncio.to_thread(manager.wait_ready)  # each worker warmed itself up (service.shards)
         else:
             warm_up_ms = round(await asyncio.to_thread(manager.warm_up), 1)  # the first session's first step is not 30-100 ms late
-        log_event("service.started", version=version(), warm_up_ms=warm_up_ms, roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), cells=len(cells), cells_skipped=len(cells.skipped), auth=bool(settings.token),
+        frozen = freeze_heap()
+        log_event("service.started", version=version(), warm_up_ms=warm_up_ms, gc_frozen=frozen, roadmaps=len(roadmaps), skipped=len(roadmaps.skipped), cells=len(cells), cells_skipped=len(cells.skipped), auth=bool(settings.token),
                   recordings=str(settings.recordings_dir) if manager.recording_enabled else None, max_sessions=settings.max_sessions, watchdog_s=settings.watchdog_s)
 
         async def watchdog() -> None:

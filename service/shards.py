@@ -30,6 +30,7 @@ Isolation, the guarantees:
 from __future__ import annotations
 
 import collections
+import gc
 import multiprocessing as mp
 import threading
 import time
@@ -71,6 +72,8 @@ def _worker_main(conn: Any, settings: Settings) -> None:
     metrics = Metrics()
     manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
     _warm_up(manager)
+    gc.collect()
+    gc.freeze()  # the start-up heap out of the collector's reach, as in the HTTP process (service.app.freeze_heap)
     last_sweep = time.monotonic()
     while True:
         if conn.poll(settings.sweep_s):

@@ -1,5 +1,8 @@
 """The service warms the step up before it serves: a fresh process's first session loads no compiled function on its steps.
 
+It also freezes its start-up heap, so that Python's full collection does not stop the
+event loop for 80-150 ms (checked in the same fresh interpreter).
+
 Numba reads a jitted function's machine code from its cache and links it on the function's
 first call in a process: 30-100 ms, more than a 30 Hz period, so without a warm-up the
 first step a fresh service answers is late (bench ``load``: one session at 30 Hz missed its
@@ -20,7 +23,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 _CHILD = r"""
-import json, sys
+import gc, json, sys
 import numpy as np
 from numba.core.dispatcher import Dispatcher
 
@@ -43,6 +46,7 @@ cell = load_cell("paper-experiment")
 task = ServoTask.from_cell(cell)
 with running() as url, ServoClient(url) as client:
     at_start = compiled()
+    frozen, unfrozen = gc.get_freeze_count(), len(gc.get_objects())
     sid = client.create_session(cell.name)
     state = client.state(sid)
     created = compiled()  # a create may load more (IK): it is not on a controller's clock
@@ -55,7 +59,7 @@ with running() as url, ServoClient(url) as client:
             answers.append(a["status"])
             q = q + state["dt"] * np.asarray(a["qdot"], dtype=float)
     after = compiled()
-print(json.dumps({"at_start": at_start, "created": created, "after_steps": after, "answers": answers}))
+print(json.dumps({"at_start": at_start, "created": created, "after_steps": after, "answers": answers, "frozen": frozen, "unfrozen": unfrozen}))
 """
 
 
@@ -71,3 +75,12 @@ def test_first_session_loads_no_compiled_function_on_its_steps() -> None:
     assert got["answers"] == ["moving"] * 3, got
     assert got["at_start"] > 0, "the warm-up loaded none of the step's compiled functions"
     assert got["after_steps"] == got["created"], f"the first session's steps loaded {got['after_steps'] - got['created']} compiled functions: the service was not warm"
+
+
+def test_the_start_up_heap_is_out_of_the_collectors_reach() -> None:
+    """After start-up the service froze its heap (``service.app.freeze_heap``): a full
+    collection walks only what came after (a session's few objects), not the ~200,000 of
+    start-up, which took 80-150 ms with the event loop stopped."""
+    got = _run()
+    assert got["frozen"] > 50_000, got
+    assert got["unfrozen"] < got["frozen"] / 10, got
