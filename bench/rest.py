@@ -93,14 +93,15 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
             finally:
                 stop_service(proc)
         ctx.status("rest: the transport floor (the stream episode replayed against a bare server)")
-        floor = replay(exchanges, tmp)
+        floor = replay(exchanges, tmp, cell.name)
     rest, local, stream_t, rec = times["rest"], times["local"], times["stream"], times["rest-rec"]
     o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
     nan = float("nan")
     mean_local_cpu = float(np.mean(local_cpu)) if local_cpu else nan
     cpu_note = "CPU time of the service process's threads over the episode (scheduler ns), per step, minus this thread's CPU per in-process step"
-    floor_note = (f"{len(floor['stream'])} steps: the stream episode's request and answer frames, its gaps and its step times replayed against a bare ASGI "
-                  "app under the service's uvicorn build (bench.transport_floor); latency minus the replayed step time: sockets, wake-ups, framing, decoding")
+    floor_note = (f"{len(floor['stream'])} steps: the stream episode's request and answer frames and its gaps replayed against a bare ASGI app under the "
+                  "service's uvicorn build that runs the controller's step on each request (bench.transport_floor); latency minus that step: sockets, "
+                  "wake-ups, framing, decoding, the caches the step leaves")
     paired = "client latency minus the controller's step time inside the service (timings_ms.total_ms), per step"
     return [
         Figure("in-process step p50", pct(local, 50), "ms", detail=f"{len(local)} steps of paper-experiment, MpcServo.step called directly (the baseline)"),
