@@ -172,6 +172,8 @@ def _rows(sizes: tuple[int, ...], n_load: int = 24) -> list[Row]:
         Row("  of which the machine's transport floor (the same frames, gaps and step times against a bare server), and servoplan's code above it: REST / stream (p50)",
             (("rest", "REST transport floor p50"), ("rest", "stream transport floor p50"), ("rest", "REST overhead over the floor p50"), ("rest", "stream overhead over the floor p50")),
             _floor, judged=False),
+        Row("A full garbage collection in a started service (the event loop's pause): heap not frozen / after the start-up freeze",
+            (("rest", "full garbage collection in a started service, heap not frozen"), ("rest", "same, after the service's start-up freeze")), judged=False),
         _load_rows("load", f"{n_load} sessions at 30 Hz ({30 * n_load} steps/s) on the stream, one service process, recording off", n_load),
         Row("Largest number of 30 Hz sessions that holds (0 late, 0 errors): recording off / on",
             (("load", "largest 30 Hz session count that holds"), ("load", "same, recording on")), judged=False),

@@ -94,6 +94,8 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 stop_service(proc)
         ctx.status("rest: the transport floor (the stream episode replayed against a bare server)")
         floor = replay(exchanges, tmp, cell.name)
+    ctx.status("rest: a full garbage collection in a started service process, before and after its start-up freeze")
+    gc_ms = _gc_pause()
     rest, local, stream_t, rec = times["rest"], times["local"], times["stream"], times["rest-rec"]
     o_rest, o_stream, o_rec = overhead["rest"], overhead["stream"], overhead["rest-rec"]
     nan = float("nan")
@@ -130,11 +132,42 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
         Figure("/healthz p99 while a session streams", pct(health, 99), "ms",
                detail=f"{len(health)} GET /healthz every 20 ms from another process during the stream episode: short steps run on the event loop "
                "(service.sessions.SessionManager.try_step), and other requests wait at most for one of them"),
+        Figure("full garbage collection in a started service, heap not frozen", gc_ms[0], "ms",
+               detail=f"gc.collect() in a fresh process after create_app and the warm-up, {gc_ms[2]:,.0f} objects tracked: the event loop's pause "
+               "whenever Python's generation-2 threshold is reached, without service.app.freeze_heap"),
+        Figure("same, after the service's start-up freeze", gc_ms[1], "ms", detail="service.app.freeze_heap, then gc.collect(): what the service pays now"),
         Figure("recording: service CPU per step it adds", cpu_ms.get("rest-rec", nan) - cpu_ms.get("rest", nan), "ms",
                detail="service CPU per REST step with recording minus without: the recorder thread's batches included"),
     ]
 
 
+
+
+_GC = """
+import gc, json, time
+from service.app import create_app, freeze_heap
+from service.settings import Settings
+app = create_app(Settings())
+app.state.sessions.warm_up()
+n = len(gc.get_objects())
+t0 = time.perf_counter(); gc.collect(); before = (time.perf_counter() - t0) * 1e3
+freeze_heap()
+t0 = time.perf_counter(); gc.collect(); after = (time.perf_counter() - t0) * 1e3
+print(json.dumps([before, after, n]))
+"""
+
+
+def _gc_pause() -> list[float]:
+    """A full collection's time [ms] in a fresh process set up as the service (``_GC``):
+    unfrozen, then after ``freeze_heap``; and the objects tracked."""
+    import json
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-c", _GC], capture_output=True, text=True, timeout=300)
+    if r.returncode != 0:
+        raise RuntimeError(f"the garbage-collection probe failed: {r.stderr[-2000:]}")
+    return [float(x) for x in json.loads(r.stdout.strip().splitlines()[-1])]
 
 
 _PROBE = """
