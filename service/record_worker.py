@@ -67,7 +67,7 @@ class RecorderWorker:
         self._thread.start()
 
     # ------------------------------------------------------------ producer side
-    def log_step(self, step_index: int, t: float, q: Any, features: Any, result: Any) -> bool:
+    def log_step(self, step_index: int, t: float, q: Any, features: Any, result: Any, features_t: float | None = None) -> bool:
         """Queue one step's row; False (and counted) when the queue is full or closed."""
         with self._lock:
             if self._closed:
@@ -76,7 +76,7 @@ class RecorderWorker:
                 self.dropped += 1
                 first = self.dropped == 1
             else:
-                self._items.append(("step", (step_index, t, q, features, result)))
+                self._items.append(("step", (step_index, t, q, features, result, features_t)))
                 self._steps_queued += 1
                 return True
         if self._on_drop is not None:

@@ -41,7 +41,8 @@ from controller.task import ServoTask
 from planner.transforms import Array
 
 APP_ID = "servoplan"
-StepRow = tuple[int, float, Array, Array, StepResult]  # (step index, t, q, features, result)
+#: (step index, t, q, features, result) or, with the image's capture time, (..., features_t)
+StepRow = tuple[int, float, Array, Array, StepResult] | tuple[int, float, Array, Array, StepResult, float | None]
 
 
 def _quat_xyzw(R: Array) -> Array:
@@ -177,18 +178,21 @@ class SessionRecorder:
         rec.log("log", rr.TextLog(f"session {self.session_id}: cell {cell.name}, {task.robot.dof} joints, {task.n_points} points", level="INFO"), static=False)
 
     # -------------------------------------------------------------------- steps
-    def log_step(self, step_index: int, t: float, q: Array, features: Array, result: StepResult) -> None:
+    def log_step(self, step_index: int, t: float, q: Array, features: Array, result: StepResult, features_t: float | None = None) -> None:
         """One step: ``log_steps`` of a batch of one."""
-        self.log_steps([(step_index, t, q, features, result)])
+        self.log_steps([(step_index, t, q, features, result, features_t)])
 
     def log_steps(self, steps: Sequence[StepRow]) -> None:
-        """A batch of consecutive steps ``(step_index, t, q, features, result)``, in step order,
+        """A batch of consecutive steps ``(step_index, t, q, features, result[, features_t])``, in step order,
         written column-wise: one ``rr.send_columns`` per entity for the whole batch (rerun's
         cost is per call, not per row: a batch of 50 steps costs about what one step did).
 
         Every step gets the same rows on timelines ``step`` and ``t`` as with one ``rr.log``
         per entity and step: features, lost features (at their last known place),
-        predictions, robot, camera, joints, velocities, box, servo series, status changes,
+        predictions, robot, camera, joints, velocities, box, servo series, the image's capture
+        time ``inputs/features_t`` on the steps that gave one (the input the servo extrapolated
+        the features from, so the recording holds every input of a step; outside the plotted
+        views: it is an absolute time), status changes,
         the corridor (box in use, progress, new corridors, planning events); joint and
         velocity limits every 25th step. The stream's time is left at the last step
         (``log_event`` after a batch is stamped with it)."""
@@ -288,6 +292,9 @@ class SessionRecorder:
         }
         for name, values in series.items():
             send(f"series/servo/{name}", every, rr.Scalars.columns(scalars=values))
+        captured = [len(s) > 5 and s[5] is not None for s in steps]
+        if any(captured):
+            send("inputs/features_t", at(captured), rr.Scalars.columns(scalars=[float(s[5]) for s in steps if len(s) > 5 and s[5] is not None]))
 
         # the corridor (roadmap sessions): the box in use and the progress at each step following
         # it; a newly planned one's waypoints as tool positions in 3-D and joint values in the log

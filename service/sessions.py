@@ -76,6 +76,9 @@ from service.settings import Settings
 
 log = logging.getLogger("servoplan.service")
 
+#: ``factory(path, task, session_id)``: a recorder with ``log_step(step_index, t, q, features,
+#: result, features_t)`` (``features_t`` None when the step gave none), optionally
+#: ``log_steps(rows)`` of such rows, ``log_event(text, level)``, ``flush()`` and ``close()``
 RecorderFactory = Callable[[Path, ServoTask, str], Any]
 
 #: a step runs on the caller's thread (``try_step``: the event loop, no thread hop) only when
@@ -465,7 +468,7 @@ class SessionManager:
             index = s.steps
             s.steps += 1
             if s.recorder is not None:  # queued (a deque append, no wake-up): written in batches by the session's recorder thread
-                s.unrecorded.append((index, t, q, feats, result))
+                s.unrecorded.append((index, t, q, feats, result, req.features_t))
                 self._hand_to_recorder(s)
             s.last = {"step": index, "t": t, "status": result.status, "reason": result.reason, "error_px": _num(result.error_px)}
             key = (result.status, result.reason)

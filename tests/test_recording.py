@@ -346,3 +346,43 @@ def test_a_roadmap_session_records_its_corridor(tmp_path: Path) -> None:
     assert recorded == [(k, float(b)) for k, b in boxes]
     texts = [str(x) for k, v in got.items() if k.startswith("/log:") and "text" in k.lower() for x in v]
     assert any(f"corridor of {len(corridor.waypoints)} waypoints" in x for x in texts), texts[:5]
+
+
+def test_a_step_s_image_capture_time_is_recorded(tmp_path: Path) -> None:
+    """Through a real service: the steps that send ``features_t`` have it in the recording
+    (``inputs/features_t``, on those steps only, the exact value); the others have none."""
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from serving import running
+
+    from clients.client import ServoClient
+
+    cell = load_cell("paper-experiment")
+    task = ServoTask.from_cell(cell)
+    sent: dict[int, float] = {}
+    with running(recordings_dir=tmp_path / "rec", recorder_factory="default", watchdog_s=60) as url, ServoClient(url) as c:
+        sid = c.create_session("paper-experiment")
+        q = cell.q0.copy()
+        for k in range(12):
+            t = 0.1 * k
+            features_t = t - 0.0333 * (k % 3) if k % 2 == 0 else None
+            if features_t is not None:
+                sent[k] = features_t
+            ans = c.step(sid, q, task.model.features(q), t, features_t)
+            q = np.asarray(ans["q_ref"])
+        c.delete(sid)
+    path = tmp_path / "rec" / f"{sid}.rrd"
+    got: dict[int, float] = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        chunks = RrdReader(path).stream().to_chunks()
+    for chunk in chunks:
+        if chunk.entity_path == "/inputs/features_t" and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            scalars = [c for c in batch.schema.names if "Scalars" in c or "scalars" in c]
+            for step, value in zip(batch.column("step").to_pylist(), batch.column(scalars[0]).to_pylist()):
+                got[int(step)] = float(value[0] if isinstance(value, list) else value)
+    assert got == sent

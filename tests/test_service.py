@@ -564,7 +564,7 @@ class FakeRecorder:
         self._fh = open(path, "w")
         FakeRecorder.instances.append(self)
 
-    def log_step(self, step_index: int, t: float, q: np.ndarray, features: np.ndarray, result: Any) -> None:
+    def log_step(self, step_index: int, t: float, q: np.ndarray, features: np.ndarray, result: Any, features_t: float | None = None) -> None:
         assert not self.closed
         self.steps.append(step_index)
         self._fh.write(f"step {step_index} {result.status}\n")
