@@ -256,10 +256,11 @@ class ExecutionModel:
         f = lambda x: np.asarray(x, dtype=float)  # noqa: E731
         return _stoppable(f(q), f(lo_q), f(hi_q), f(lo), f(hi), ramp, Hk, float(self.dt))
 
-    def shape(self, qdot: Array, qp: Array) -> tuple[Array, float]:
-        """The command within ``budget``: qp + s·(q̇ − qp) with the largest s in [0, 1]
-        (a blend from the velocity in force, so the direction changes smoothly), and s."""
-        lo, hi = self.budget(qp)
+    def shape(self, qdot: Array, qp: Array, budget: tuple[Array, Array] | None = None) -> tuple[Array, float]:
+        """The command within ``budget`` (``budget(qp)`` unless given): qp + s·(q̇ − qp) with the
+        largest s in [0, 1] (a blend from the velocity in force, so the direction changes
+        smoothly), and s."""
+        lo, hi = self.budget(qp) if budget is None else budget
         return _shape(np.asarray(qdot, dtype=float), np.asarray(qp, dtype=float), lo, hi)
 
     def inflation(self, qp: Array, qdot: Array) -> Array:

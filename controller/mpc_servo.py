@@ -301,19 +301,19 @@ class MpcServo:
             cached = self._fov_cache = (key, np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m]))
         return cached[1], cached[2]
 
-    def _in_view(self, q_e: Array, cmd: Array, err: Array, allow: Array, tol: float) -> bool:
+    def _in_view(self, q_e: Array, q_ref: Array, q_b: Array, err: Array, allow: Array, tol: float) -> tuple[Array, Array] | None:
         """Every feature's image estimate ŝ_j = s_model,j + e_j (``_image_state``) inside the
         image less the margin, or no farther out than ``allow``_j, with ``tol`` [px] to spare,
         and in front of the camera, at 4 points of each segment of the motion q_e → q_ref →
-        q_ref + brake travel (the executed motion this command can cause). ``allow``: the
+        q_b = q_ref + brake travel (the executed motion this command can cause). ``allow``: the
         ceilings r (a corridor step) or the present estimate ŝ(q_e) (the MPC's command, whose
-        own bounds are the ceilings; a command that stands still always passes)."""
-        q_ref = q_e + self.dt * cmd
-        q_b = q_ref + self.execution.brake_travel(cmd)
+        own bounds are the ceilings; a command that stands still always passes). In view: the
+        model's (pixels (n, 2), depths (n,)) at q_ref; else None."""
         ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
-        self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
         lo, hi = self._fov_bounds()
-        return bool(_view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)))
+        if not _view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)):
+            return None
+        return ev.uv[3], ev.depths[3]  # t = 1 of the first segment: q_ref
 
     def _image_goals(self, k: int = 3) -> Array:
         """(≤ k, dof) the roadmap's admissible milestones whose model image is nearest the
@@ -361,11 +361,11 @@ class MpcServo:
         self._errors.clear()
         return self._corridor
 
-    def _subgoal(self, q: Array, error: float, features: Array) -> tuple[Array, str]:
+    def _subgoal(self, q: Array, error: float, features: Array, model: Array) -> tuple[Array, str]:
         """The image goal: the final one, or the features at the corridor point q_c ``lookahead``
         ahead of q, as this camera would see them: s_model(q_c) + (features − s_model(q)) (the
         present model error carried over, so the goal leads to q_c, not to where the model's
-        image of q_c would be seen)."""
+        image of q_c would be seen). ``model``: s_model(q) (n, 2)."""
         if self._plan_pending:
             self.plan(q)
         c = self._corridor
@@ -394,9 +394,8 @@ class MpcServo:
                 target = self._progress + self.lookahead
                 if target < c.length:
                     seg = int(np.searchsorted(c.cumulative, target, side="right") - 1)
-                    ev = self.task.model.evaluate_batch(np.vstack([c.point_at(target), q]))
-                    bias = np.nan_to_num(features - ev.uv[1])
-                    return ev.uv[0] + bias, f"corridor:{seg}"
+                    ahead = self.task.model.evaluate_batch(c.point_at(target)[None]).uv[0]
+                    return ahead + np.nan_to_num(features - model), f"corridor:{seg}"
                 self._corridor = None
                 self.corridor_events.append("final image goal at the last box")
                 self._errors.clear()
@@ -410,7 +409,7 @@ class MpcServo:
         if stalled and self.regions.roadmap is not None and self._replans < self.max_replans:
             self._replans += 1
             if self.plan(q, "stalled") is not None:
-                return self._subgoal(q, error, features)
+                return self._subgoal(q, error, features, model)
         return self.task.desired, "final"
 
     def _choose_region(self, q: Array, free: MpcResult) -> tuple[Region | None, int]:
@@ -486,11 +485,12 @@ class MpcServo:
         return StepResult.stop(q, reason, detail, error, **kw)  # type: ignore[arg-type]
 
     def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
-                 lambdas: tuple[float, ...], limits: bool | str,
-                 view: tuple[Array, Array, float] | None = None) -> tuple[Array, BoxCover, float, int] | None:
-        """The largest shortening λ·q̇ (shaped to the budget) whose execution cover is certified,
-        inside the joint limits when ``limits``, and keeping every feature in view when
-        ``view`` = (model error, relaxation, tolerance), see ``_in_view``: (q̇, cover, λ, queries).
+                 lambdas: tuple[float, ...], limits: bool | str, view: tuple[Array, Array, float] | None = None,
+                 budget: tuple[Array, Array] | None = None) -> tuple[Array, BoxCover, float, int, tuple[Array, Array] | None] | None:
+        """The largest shortening λ·q̇ (shaped to the budget, ``ExecutionModel.budget(qp)`` unless
+        given) whose execution cover is certified, inside the joint limits when ``limits``, and
+        keeping every feature in view when ``view`` = (model error, relaxation, tolerance), see
+        ``_in_view``: (q̇, cover, λ, queries, the model at q_ref from ``_in_view`` or None without ``view``).
         ``limits="now"`` (a margin retreat): inside them except where the cover's own box around
         the measured q (q ± the inflation w) already reaches past a limit, and there no farther
         out than q ∓ w: the retreat never takes a joint farther out than where the arm may be now."""
@@ -498,10 +498,12 @@ class MpcServo:
         robot = self.task.robot
         queries = 0
         self._view_blocked = False
+        budget = ex.budget(qp) if budget is None else budget
         for lam in lambdas:
-            cmd, _ = ex.shape(lam * qdot, qp)
+            cmd, _ = ex.shape(lam * qdot, qp, budget)
             q_ref = q_e + self.dt * cmd
-            pts = np.vstack(pre + [q_ref, q_ref + ex.brake_travel(cmd)])
+            q_b = q_ref + ex.brake_travel(cmd)
+            pts = np.vstack(pre + [q_ref, q_b])
             w = ex.inflation(qp, cmd)
             cover = self.dcc.certify_polyline(pts, w, self.max_boxes, floor)
             queries += cover.queries
@@ -512,10 +514,13 @@ class MpcServo:
                 lo, hi = np.minimum(lo, q - w), np.maximum(hi, q + w)
             if limits and (np.any(cover.boxes_lo < lo) or np.any(cover.boxes_hi > hi)):
                 continue
-            if view is not None and not self._in_view(q_e, cmd, *view):
-                self._view_blocked = True
-                continue
-            return cmd, cover, lam, queries
+            at_ref = None
+            if view is not None:
+                at_ref = self._in_view(q_e, q_ref, q_b, *view)
+                if at_ref is None:
+                    self._view_blocked = True
+                    continue
+            return cmd, cover, lam, queries, at_ref
         return None
 
     def _answer(self, status: str, reason: str, q_e: Array, cmd: Array, cover: BoxCover, t_e: float, error: float,
@@ -600,7 +605,7 @@ class MpcServo:
             got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False if outside else "now")
             if got is None:
                 continue
-            cmd, cover, _, n = got
+            cmd, cover, _, n, _ = got
             queries += n
             q_ref = q_e + self.dt * cmd
             if outside:
@@ -658,11 +663,11 @@ class MpcServo:
         if not np.any(v):
             return None
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0))
+        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0), budget=(blo, bhi))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
         if got is None:
             return None
-        cmd, cover, lam, n = got
+        cmd, cover, lam, n, _ = got
         self._warm = None
         region = Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
@@ -728,7 +733,7 @@ class MpcServo:
         if at_e is None:
             at_e = task.model.evaluate_batch(q_e[None])
         err, est, relax = self._image_state(q_e, feats, tracked, at_e.uv[0])
-        desired, goal_kind = self._subgoal(q_e, error, feats)
+        desired, goal_kind = self._subgoal(q_e, error, feats, at_e.uv[0])
         if goal_kind.startswith("corridor"):
             followed = self._follow(q, pre, q_e, qp, t_e, err, relax, error, timings, t0, goal_kind)
             if followed is not None:
@@ -766,9 +771,8 @@ class MpcServo:
             if float(np.min(eta_q)) < float(np.max(self.dcc.motion(2.0 * ex.inflation(qp, res.qdot)))) + self.recovery_tolerance:
                 return self._recover(q, pre, q_e, qp, t_e, error, eta_q, False, timings, t0)  # too near the margin to certify any motion
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
-        cmd, cover, lam, n = got
+        cmd, cover, lam, n, (uv_ref, z_ref) = got  # the model at q_ref, from the view check of this very command
         queries += n
-        uv_ref, z_ref = self._model_at_ref  # the model at q_ref, from the view check of this very command
         d = 0.0 if res.disturbance is None else res.disturbance
         inside = task.camera.in_image(uv_ref + d, 0.0, Z=z_ref)  # the bounds themselves
         if not np.all(inside[tracked]):  # a feature measured outside the image is not one this command may keep there

@@ -277,10 +277,14 @@ class CollisionWorld:
 
         (δ, δ_s: the world's ``margin`` and ``self_margin`` unless given). With δ_s = δ it is
         ``distance_channels`` minus δ, bit for bit (rounding is monotone)."""
-        q = np.asarray(q, dtype=float)
-        P0, P1 = self.segments(q)
         dm = self.margin if margin is None else float(margin)
         ds = self.self_margin if self_margin is None else float(self_margin)
+        r = self.robot
+        if r._simple:  # posing and distances in one compiled call
+            return _posed_clearance_channels(np.ascontiguousarray(q, dtype=float), r.joint_origins, r._sin_coeff, r._vers_coeff, self._shape_body,
+                                             self._ends, self._rad, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
+                                             *self._channel_consts(), dm, ds)
+        P0, P1 = self.segments(np.asarray(q, dtype=float))
         return _clearance_channels(P0, P1, self._rad, self._shape_body, self.n_bodies, self._kind, self._oR, self._ot, self._opar, self._orad,
                                    *self._channel_consts(), dm, ds)
 
@@ -408,6 +412,15 @@ def _clearance_channels(P0: Array, P1: Array, rad: Array, body: Array, n_bodies:
     out[:n_bodies] = per_body
     out[n_bodies:] = pairs - self_margin
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _posed_clearance_channels(q: Array, origin: Array, sin_coeff: Array, vers_coeff: Array, body: Array, ends: Array, rad: Array,
+                              n_bodies: int, kind: Array, oR: Array, ot: Array, opar: Array, orad: Array, ba: Array, bb: Array,
+                              bbody: Array, ma: Array, mb: Array, group_start: Array, margin: float, self_margin: float) -> Array:
+    """``_clearance_channels(*_segments(q, ...), ...)``: one call from q to the channels."""
+    P0, P1 = _segments(q, origin, sin_coeff, vers_coeff, body, ends)
+    return _clearance_channels(P0, P1, rad, body, n_bodies, kind, oR, ot, opar, orad, ba, bb, bbody, ma, mb, group_start, margin, self_margin)
 
 
 @numba.njit(cache=True, nogil=True)
