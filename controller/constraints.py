@@ -69,8 +69,8 @@ def _steps(B: Array) -> Array:
 def _box_on_path(it: Iterate, lo: Array, hi: Array, single_input: bool) -> tuple[tuple[Array, Array] | None, tuple[Array, Array, Array] | None]:
     if single_input:
         steps = _steps(it.B)
-        lb = np.max((lo - it.q0) / steps, axis=0)
-        ub = np.min((hi - it.q0) / steps, axis=0)
+        lb = ((lo - it.q0) / steps).max(axis=0)
+        ub = ((hi - it.q0) / steps).min(axis=0)
         return (lb, ub), None
     A = it.B.reshape(-1, it.B.shape[-1])
     qv = it.q.reshape(-1)
@@ -161,19 +161,18 @@ class FieldOfView:
         if cached is not None and cached[2] == key:
             self._cached = (mask, it.uv.shape, key, cached[3])
             return cached[3]
-        keep = np.repeat(mask, 2)
+        keep = mask.repeat(2)
         if not keep.any():
             out: tuple[Array | None, Array, Array] = (None, np.zeros(0), np.zeros(0))
         else:
-            lo = np.broadcast_to(self.lo, it.uv.shape)
-            hi = np.broadcast_to(self.hi, it.uv.shape)
-            if self.current is not None:
-                cur = np.where(np.isfinite(self.current), self.current, self.lo)
-                lo = np.minimum(lo, cur[None])
-                cur = np.where(np.isfinite(self.current), self.current, self.hi)
-                hi = np.maximum(hi, cur[None])
-            H = it.uv.shape[0]
-            out = (keep, lo.reshape(H, -1)[:, keep], hi.reshape(H, -1)[:, keep])
+            H, n = it.uv.shape[:2]
+            if self.current is not None:  # the same bounds at every predicted step: per feature (n, 2), then repeated
+                finite = np.isfinite(self.current)
+                lo = np.minimum(self.lo, np.where(finite, self.current, self.lo))
+                hi = np.maximum(self.hi, np.where(finite, self.current, self.hi))
+            else:
+                lo, hi = np.tile(self.lo, (n, 1)), np.tile(self.hi, (n, 1))
+            out = (keep, lo.reshape(-1)[keep][None].repeat(H, axis=0), hi.reshape(-1)[keep][None].repeat(H, axis=0))
         self._cached = (mask, it.uv.shape, key, out)
         return out
 
@@ -187,4 +186,4 @@ class FieldOfView:
         if rows is None:
             return 0.0
         _, lo, hi = rows
-        return float(max(np.max(lo, initial=0.0), np.max(-hi, initial=0.0), 0.0))
+        return float(max(lo.max(initial=0.0), (-hi).max(initial=0.0), 0.0))

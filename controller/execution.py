@@ -71,7 +71,10 @@ def brake_accel(accel: Array, velocity_margin: float) -> Array:
 
 def brake_fraction(sigma: Array | float) -> tuple[Array, Array]:
     """(∫_0^σ (1 − s), 1 − s(σ)) for σ in [0, 1]: the brake's travelled share of v0·T_b and its velocity share."""
-    s = np.clip(sigma, 0.0, 1.0)
+    if type(sigma) is float:  # one σ: np.clip's numbers (NaN and −0 kept) without its per-call cost
+        s = 0.0 if sigma < 0.0 else 1.0 if sigma > 1.0 else sigma
+    else:
+        s = np.clip(sigma, 0.0, 1.0)
     return s - (2.5 * s**4 - 3.0 * s**5 + s**6), 1.0 - (10.0 * s**3 - 15.0 * s**4 + 6.0 * s**5)
 
 
@@ -107,9 +110,11 @@ class Nominal:
     accel: Array
     pieces: list[_Piece] = field(default_factory=list)
     keep: int = 24
+    _states: dict[float, tuple[Array, Array] | None] = field(default_factory=dict, init=False, repr=False, compare=False)  # ``state`` by t, while the pieces stay
 
     def reset(self) -> None:
         self.pieces.clear()
+        self._states.clear()
 
     def _piece(self, t: float) -> _Piece | None:
         for p in reversed(self.pieces):
@@ -118,8 +123,13 @@ class Nominal:
         return None
 
     def state(self, t: float) -> tuple[Array, Array] | None:
-        p = self._piece(t)
-        return None if p is None else p.at(t)
+        """(position, velocity) at t, None before the first piece; kept until the pieces change
+        (a step asks for the same few times again and again). The arrays are not to be written to."""
+        s = self._states.get(t, False)
+        if s is False:
+            p = self._piece(t)
+            s = self._states[t] = None if p is None else p.at(t)
+        return s
 
     def displacement(self, t0: float, t1: float, dof: int) -> Array:
         a, b = self.state(t0), self.state(t1)
@@ -138,6 +148,7 @@ class Nominal:
     def move(self, t_e: float, q_e: Array, qdot: Array, dt: float) -> None:
         self._cut(t_e)
         self.pieces.append(_Piece("line", t_e, q_e.copy(), qdot.copy()))
+        self._states.clear()
         self._brake(t_e + dt)
 
     def stop(self, t_e: float) -> None:
@@ -157,9 +168,11 @@ class Nominal:
         T = brake_time(v, self.accel)
         self.pieces.append(_Piece("brake", t, q, v.copy(), T) if T > 0 else _Piece("hold", t, q, np.zeros_like(v)))
         self.pieces.append(_Piece("hold", t + T, q + v * T / 2.0, np.zeros_like(v)))
+        self._states.clear()
 
     def _cut(self, t: float) -> None:
         self.pieces = [p for p in self.pieces if p.t0 < t - 1e-12][-self.keep :]
+        self._states.clear()
 
 
 @dataclass
@@ -276,8 +289,12 @@ class ExecutionModel:
         return self._consts()[4]
 
     def brake_travel(self, v: Array) -> Array:
-        """Nominal displacement of a brake from v."""
-        return v * brake_time(v, self.brake_accel) / 2.0
+        """Nominal displacement of a brake from v: v·T_b / 2 (``brake_time``)."""
+        v = np.asarray(v, dtype=float)
+        accel = self.brake_accel
+        if v.ndim != 1 or accel.shape != v.shape:
+            return v * brake_time(v, accel) / 2.0
+        return _brake_travel(v, accel, BRAKE_S1)
 
 
 # Compiled forms of the per-joint arithmetic above: the same operations in the same order
@@ -299,6 +316,26 @@ def _mn(a: float, b: float) -> float:
 def _clip1(x: float, lo: float, hi: float) -> float:
     m = lo if x < lo else x
     return hi if m > hi else m
+
+
+@numba.njit(cache=True, nogil=True)
+def _brake_travel(v: Array, accel: Array, s1: float) -> Array:
+    """``ExecutionModel.brake_travel`` of one velocity: T = s1·max_j |v_j| / a_j (NaN
+    propagating, as numpy's max) if any v_j is nonzero, else 0; v·T / 2."""
+    n = v.shape[0]
+    moving = False
+    m = 0.0
+    for j in range(n):
+        if v[j] != 0.0:
+            moving = True
+        x = abs(v[j]) / accel[j]
+        if j == 0 or (m == m and (x > m or x != x)):
+            m = x
+    T = s1 * m if moving else 0.0
+    out = np.empty(n)
+    for j in range(n):
+        out[j] = v[j] * T / 2.0
+    return out
 
 
 @numba.njit(cache=True, nogil=True)

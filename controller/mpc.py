@@ -33,6 +33,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import daqp
+import numba
 import numpy as np
 
 from controller.constraints import Constraint, FieldOfView, Iterate, JointLimits, RegionLimits, VelocityLimits
@@ -160,12 +161,12 @@ class Mpc:
         q0 = np.asarray(q0, dtype=float)
         measured = np.asarray(measured, dtype=float)
         desired = task.desired if desired is None else desired
-        tracked = np.all(np.isfinite(measured), axis=1)
+        tracked = np.isfinite(measured).all(axis=1)
         ev0 = task.model.evaluate_batch(q0[None]) if at_q0 is None else at_q0
         d = np.where(tracked[:, None], measured - ev0.uv[0], 0.0)
         seen = None
         if held is not None:
-            known = ~tracked & np.all(np.isfinite(held), axis=1)
+            known = ~tracked & np.isfinite(held).all(axis=1)
             if known.any():
                 d = np.where(known[:, None], held, d)
                 seen = tracked | known
@@ -199,10 +200,19 @@ class Mpc:
 
     def _bounds(self, pieces: list[Constraint], it: Iterate, found: list | None = None) -> tuple[Array, Array]:
         """The intersection of the pieces' simple bounds (``found``: their ``bounds(it)``, if already asked)."""
-        lb, ub = np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
+        lb = ub = None
         for b in found if found is not None else (p.bounds(it) for p in pieces):
-            if b is not None:
-                lb, ub = np.maximum(lb, b[0]), np.minimum(ub, b[1])
+            if b is None:
+                continue
+            if lb is None:  # max(−inf, x) = x, min(inf, x) = x, NaN included
+                lo, hi = np.asarray(b[0], dtype=float), np.asarray(b[1], dtype=float)
+                if lo.shape == hi.shape == (self.nu,):
+                    lb, ub = lo.copy(), hi.copy()
+                    continue
+                lb, ub = np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
+            lb, ub = np.maximum(lb, b[0]), np.minimum(ub, b[1])
+        if lb is None:
+            return np.full(self.nu, -np.inf), np.full(self.nu, np.inf)
         return lb, ub
 
     def _piece_rows(self, pieces: list[Constraint], it: Iterate) -> list:
@@ -314,9 +324,9 @@ class Mpc:
                 bounds: tuple[Array, Array] | None = None) -> MpcResult:
         """The answer at the final iterate; ``found``: the pieces' simple bounds (they depend on q0
         only), ``bounds``: their intersection (``_bounds``), if already computed."""
-        q_pred = np.vstack([it.q0[None], it.q])
+        q_pred = np.concatenate([it.q0[None], it.q])
         uv_pred = np.concatenate([first[0][None], it.uv])
-        depth_pred = np.vstack([first[1][None], it.depth])
+        depth_pred = np.concatenate([first[1][None], it.depth])
         excess = 0.0
         act = list(active or [])
         if pieces is not None:
@@ -325,10 +335,10 @@ class Mpc:
                     excess = p.excess(r)
             found = found if found is not None else [p.bounds(it) for p in pieces]
             lb, ub = self._bounds(pieces, it, found) if bounds is None else bounds
-            tight = (np.abs(it.u - lb) < 1e-9) | (np.abs(it.u - ub) < 1e-9)
+            tight = _at_bound(it.u, lb, ub)
             if tight.any():
                 for p, b in zip(pieces, found):
-                    if b is not None and (tight & ((np.abs(it.u - b[0]) < 1e-9) | (np.abs(it.u - b[1]) < 1e-9))).any():
+                    if b is not None and (tight & _at_bound(it.u, b[0], b[1])).any():
                         act.append(p.name)
             A, lo, hi, owners = self._rows(pieces, it)
             start = 0
@@ -350,3 +360,20 @@ class Mpc:
             solve_ms=(time.perf_counter() - t0) * 1e3,
             disturbance=d,
         )
+
+
+def _at_bound(u: Array, lo: Array, hi: Array, tol: float = 1e-9) -> Array:
+    """(|u − lo| < tol) | (|u − hi| < tol): where u is at one of the bounds."""
+    lo, hi = np.asarray(lo, dtype=float), np.asarray(hi, dtype=float)
+    if u.ndim == 1 and lo.shape == u.shape and hi.shape == u.shape:
+        return _near(u, lo, hi, tol)
+    return (np.abs(u - lo) < tol) | (np.abs(u - hi) < tol)
+
+
+@numba.njit(cache=True, nogil=True)
+def _near(u: Array, lo: Array, hi: Array, tol: float) -> Array:
+    """``_at_bound`` for vectors of one length, compiled."""
+    out = np.empty(u.shape[0], dtype=np.bool_)
+    for i in range(u.shape[0]):
+        out[i] = abs(u[i] - lo[i]) < tol or abs(u[i] - hi[i]) < tol
+    return out

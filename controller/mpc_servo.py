@@ -149,12 +149,65 @@ def _view_ok(uv: Array, depths: Array, err: Array, lo: Array, hi: Array, allow: 
     return True
 
 
+@numba.njit(cache=True, nogil=True)
+def _view_points(q_e: Array, q_ref: Array, q_b: Array, quarters: Array) -> Array:
+    """The configurations ``_in_view`` checks, (2K, dof): q_e + f_i·(q_ref − q_e), then
+    q_ref + f_i·(q_b − q_ref), for the K fractions f (K, 1)."""
+    K, n = quarters.shape[0], q_e.shape[0]
+    out = np.empty((2 * K, n))
+    for i in range(K):
+        f = quarters[i, 0]
+        for j in range(n):
+            out[i, j] = q_e[j] + f * (q_ref[j] - q_e[j])
+            out[K + i, j] = q_ref[j] + f * (q_b[j] - q_ref[j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _update_rows(model_error: Array, feats: Array, model: Array, tracked: Array) -> None:
+    """``model_error[tracked] = feats[tracked] − model[tracked]``, in place."""
+    for j in range(feats.shape[0]):
+        if tracked[j]:
+            for c in range(feats.shape[1]):
+                model_error[j, c] = feats[j, c] - model[j, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _estimate(feats: Array, model: Array, err: Array, tracked: Array, prev: Array, lo: Array, hi: Array) -> tuple[Array, Array, Array]:
+    """``MpcServo._image_state``'s elementwise part, numpy's operations in numpy's order: the
+    estimate ŝ = s (tracked) or s_model + e; the ceiling, for a coordinate above hi
+    min(ŝ, the previous ceiling if it was above hi, else inf), below lo max(ŝ, the previous
+    ceiling if it was below lo, else −inf), else NaN; the relaxation: the ceiling where
+    finite, else ŝ."""
+    n, k = feats.shape
+    est = np.empty((n, k))
+    ceil = np.empty((n, k))
+    relax = np.empty((n, k))
+    for j in range(n):
+        for c in range(k):
+            e = feats[j, c] if tracked[j] else model[j, c] + err[j, c]
+            x = np.nan
+            if e > hi[c]:
+                p = prev[j, c] if prev[j, c] > hi[c] else np.inf
+                x = e if (e <= p or e != e) else p
+            if e < lo[c]:
+                p = prev[j, c] if prev[j, c] < lo[c] else -np.inf
+                x = e if (e >= p or e != e) else p
+            est[j, c] = e
+            ceil[j, c] = x
+            relax[j, c] = x if np.isfinite(x) else e
+    return est, ceil, relax
+
+
 class _FirstInput:
     """Bounds on the first (executed) input: the execution budget (``ExecutionModel.budget``)."""
 
     name = "execution"
 
     def __init__(self, lo: Array, hi: Array, nc: int) -> None:
+        if nc == 1:
+            self.lb, self.ub = lo, hi
+            return
         pad = np.full(len(lo) * (nc - 1), np.inf)
         self.lb, self.ub = np.concatenate([lo, -pad]), np.concatenate([hi, pad])
 
@@ -277,20 +330,15 @@ class MpcServo:
         if self._model_error is None or self._model_error.shape != model.shape:
             self._model_error = np.full_like(model, np.nan)
             self._ceiling = np.full_like(model, np.nan)
-        self._model_error[tracked] = feats[tracked] - model[tracked]
+        feats = np.asarray(feats, dtype=float)
+        _update_rows(self._model_error, feats, model, tracked)
         err = self._model_error.copy()
-        known = np.all(np.isfinite(err), axis=1)
+        known = np.isfinite(err).all(axis=1)
         if known.any() and not known.all():
             err[~known] = err[known].mean(axis=0)
-        est = np.where(tracked[:, None], feats, model + err)
         lo, hi = self._fov_bounds()
-        prev = self._ceiling
-        with np.errstate(invalid="ignore"):
-            above, below = est > hi, est < lo
-            ceil = np.where(above, np.minimum(est, np.where(prev > hi, prev, np.inf)), np.nan)
-            ceil = np.where(below, np.maximum(est, np.where(prev < lo, prev, -np.inf)), ceil)
-        self._ceiling = ceil
-        return err, est, np.where(np.isfinite(ceil), ceil, est)
+        est, self._ceiling, relax = _estimate(feats, model, err, tracked, self._ceiling, lo, hi)
+        return err, est, relax
 
     def _fov_bounds(self) -> tuple[Array, Array]:
         """(lower, upper) pixel bounds (2,) of the image less ``fov_margin_px``."""
@@ -309,7 +357,7 @@ class MpcServo:
         ceilings r (a corridor step) or the present estimate ŝ(q_e) (the MPC's command, whose
         own bounds are the ceilings; a command that stands still always passes). In view: the
         model's (pixels (n, 2), depths (n,)) at q_ref; else None."""
-        ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
+        ev = self.task.model.evaluate_batch(_view_points(q_e, q_ref, q_b, _QUARTERS))
         lo, hi = self._fov_bounds()
         if not _view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)):
             return None
@@ -474,7 +522,7 @@ class MpcServo:
             if not res.free:
                 return None, queries
             if first is None:
-                inside = np.flatnonzero(np.all((res.boxes_lo <= q_pred[0]) & (q_pred[0] <= res.boxes_hi), axis=1))
+                inside = np.flatnonzero(((res.boxes_lo <= q_pred[0]) & (q_pred[0] <= res.boxes_hi)).all(axis=1))
                 first = Region(res.boxes_lo[inside[0]], res.boxes_hi[inside[0]], "certified-path") if len(inside) else None
         return first, queries
 
@@ -512,7 +560,7 @@ class MpcServo:
             lo, hi = robot.lower, robot.upper
             if limits == "now":
                 lo, hi = np.minimum(lo, q - w), np.maximum(hi, q + w)
-            if limits and (np.any(cover.boxes_lo < lo) or np.any(cover.boxes_hi > hi)):
+            if limits and ((cover.boxes_lo < lo).any() or (cover.boxes_hi > hi).any()):
                 continue
             at_ref = None
             if view is not None:
@@ -702,7 +750,7 @@ class MpcServo:
         ex = self.execution
         q = np.asarray(q, dtype=float)
         features = np.asarray(features, dtype=float)
-        tracked = np.all(np.isfinite(features), axis=1)
+        tracked = np.isfinite(features).all(axis=1)
         error = task.image_error(features)
         timings: dict[str, float] = {}
         t_read, t_e = t - ex.q_latency, t + ex.command_latency
@@ -711,11 +759,11 @@ class MpcServo:
         pre = [q] + [q + self.nominal.displacement(t_read, c, dof) for c in self.nominal.corners(t_read, t_e)]
         q_e = q + self.nominal.displacement(t_read, t_e, dof)
         pre.append(q_e)
-        over = float(np.max(np.maximum(robot.lower - q, q - robot.upper)))
+        over = float(np.maximum(robot.lower - q, q - robot.upper).max())
         if over > self.recovery_limit:
             return self._stop(q, t_e, "out_of_limits", f"measured joints {over:.3g} rad outside the joint limits (recovery up to {self.recovery_limit:g} rad)", error)
         eta_q = self.dcc.eta(q)
-        if over > 0.0 or np.any(eta_q <= 0.0):  # recovery needs no features
+        if over > 0.0 or (eta_q <= 0.0).any():  # recovery needs no features
             return self._recover(q, pre, q_e, qp, t_e, error, eta_q, over > 0.0, timings, t0)
         if tracked.sum() < self.min_features:
             return self._stop(q, t_e, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
@@ -726,7 +774,7 @@ class MpcServo:
         t_feat = t - ex.feature_latency if features_t is None else features_t
         if t_feat != t_e:
             q_f = q + self.nominal.displacement(t_read, t_feat, dof)
-            if np.any(q_f != q_e):
+            if (q_f != q_e).any():
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
                 at_e = ImageEval(ev.uv[:1], ev.jacobian[:1], ev.depths[:1])
@@ -775,7 +823,7 @@ class MpcServo:
         queries += n
         d = 0.0 if res.disturbance is None else res.disturbance
         inside = task.camera.in_image(uv_ref + d, 0.0, Z=z_ref)  # the bounds themselves
-        if not np.all(inside[tracked]):  # a feature measured outside the image is not one this command may keep there
+        if not inside[tracked].all():  # a feature measured outside the image is not one this command may keep there
             return self._stop(q, t_e, "infeasible", "the command would leave a tracked feature outside the image", error)
         self._warm = res.u
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3

@@ -44,6 +44,7 @@ import json
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from planner.bounds import motion_bounds, paper_radii
@@ -161,10 +162,9 @@ class Dcc:
         channel folded into its later body by the minimum."""
         channels = np.asarray(channels, dtype=float)
         n = channels.shape[-1] - len(self._pair_body)
+        if channels.ndim == 1:
+            return _fold(channels, n, self._pair_body)
         e = channels[..., :n].copy()
-        if e.ndim == 1:
-            np.minimum.at(e, self._pair_body, channels[n:])
-            return e
         for i, b in enumerate(self._pair_body):
             e[..., b] = np.minimum(e[..., b], channels[..., n + i])
         return e
@@ -339,15 +339,19 @@ class Dcc:
         """e_j = c / r_j with the largest c such that 2·Σ_j Rx[j, c]·e_j <= slack_c for every channel."""
         return self._grow_many(np.asarray(slack, dtype=float)[None, :])[0]
 
-    def _grow_many(self, slack: Array) -> Array:
-        """``_grow`` of every row of ``slack`` (P, channels) at once: (P, dof)."""
+    def _grow_consts_(self) -> tuple[Array, Array, Array]:
+        """(w = 1 / r (0 where r = 0), the channels a growth loads, their load 2·Σ_j Rx[j, c]·w_j)."""
         consts = getattr(self, "_grow_consts", None)
         if consts is None:
             w = np.where(self.r > 0, 1.0 / np.maximum(self.r, 1e-12), 0.0)
             load = 2.0 * (w @ self.Rx)
             pos = np.flatnonzero(load > 0)  # channels a growth loads; the others never bind
             consts = self._grow_consts = (w, pos, load[pos])
-        w, pos, load = consts
+        return consts
+
+    def _grow_many(self, slack: Array) -> Array:
+        """``_grow`` of every row of ``slack`` (P, channels) at once: (P, dof)."""
+        w, pos, load = self._grow_consts_()
         cmin = (slack[:, pos] / load).min(axis=1) if len(pos) else np.full(len(slack), np.inf)
         cmin = np.where(np.isfinite(cmin), cmin, 0.0)
         return np.maximum(cmin, 0.0)[:, None] * w * (1.0 - 1e-9)
@@ -369,14 +373,13 @@ class Dcc:
             done = sorted(done, key=lambda d: d[0])
         res.pieces = [(float(d[0]), float(d[1])) for d in done]
         t = np.array(res.pieces)
-        a = qa + t[:, :1] * dq
-        b = qa + t[:, 1:] * dq
-        lo, hi = np.minimum(a, b), np.maximum(a, b)
         if self.inflate:
             d = done[0]
-            grow = self._grow_many((d[2] + d[3] - d[4])[None] if len(done) == 1 else np.array([d[2] + d[3] - d[4] for d in done]))
-            lo, hi = lo - grow, hi + grow
-        res.boxes_lo, res.boxes_hi = self._clip(lo, hi)
+            slack = (d[2] + d[3] - d[4])[None] if len(done) == 1 else np.array([d[2] + d[3] - d[4] for d in done])
+        else:
+            slack = np.zeros((len(done), 0))
+        w, pos, load = self._grow_consts_()
+        res.boxes_lo, res.boxes_hi = _piece_boxes(qa, dq, t, slack, w, pos, load, self.robot.lower, self.robot.upper, bool(self.inflate))
 
     def _fail(self, qa: Array, dq: Array, done: list, q0: int, reason: str, t_fail: float, certified_to: float) -> DccResult:
         res = self._result(False, done, q0, reason, t_fail, certified_to)
@@ -395,3 +398,50 @@ class Dcc:
                 break
             end = max(end, t1)
         return end
+
+
+@numba.njit(cache=True, nogil=True)
+def _fold(channels: Array, n: int, pair_body: Array) -> Array:
+    """``Dcc.fold`` of one configuration's channels: e = channels[:n], then, pair by pair in
+    order, e[b] = minimum(e[b], channel) (``np.minimum.at``'s order and NaN propagation)."""
+    e = channels[:n].copy()
+    for i in range(pair_body.shape[0]):
+        b = pair_body[i]
+        x = e[b]
+        y = channels[n + i]
+        e[b] = x if (x <= y or x != x) else y
+    return e
+
+
+@numba.njit(cache=True, nogil=True)
+def _piece_boxes(qa: Array, dq: Array, t: Array, slack: Array, w: Array, pos: Array, load: Array, lower: Array, upper: Array,
+                 inflate: bool) -> tuple[Array, Array]:
+    """``Dcc._boxes``' arithmetic in one compiled call, numpy's operations in numpy's order on
+    each element: piece p's ends a, b = qa + t[p, 0|1]·dq, its box [min(a, b), max(a, b)],
+    grown (``inflate``) by ``Dcc._grow_many`` of its slack row, clipped to [lower, upper]."""
+    P, n = t.shape[0], qa.shape[0]
+    lo = np.empty((P, n))
+    hi = np.empty((P, n))
+    for p in range(P):
+        c = 0.0
+        if inflate:
+            c = np.inf
+            for i in range(pos.shape[0]):
+                x = slack[p, pos[i]] / load[i]
+                if i == 0 or x < c or x != x:
+                    c = x
+            if not np.isfinite(c):
+                c = 0.0
+            c = c if (c >= 0.0 or c != c) else 0.0
+        for j in range(n):
+            a = qa[j] + t[p, 0] * dq[j]
+            b = qa[j] + t[p, 1] * dq[j]
+            lo_j = a if (a <= b or a != a) else b
+            hi_j = a if (a >= b or a != a) else b
+            if inflate:
+                g = c * w[j] * (1.0 - 1e-9)
+                lo_j = lo_j - g
+                hi_j = hi_j + g
+            lo[p, j] = lo_j if (lo_j >= lower[j] or lo_j != lo_j) else lower[j]
+            hi[p, j] = hi_j if (hi_j <= upper[j] or hi_j != hi_j) else upper[j]
+    return lo, hi

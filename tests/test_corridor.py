@@ -166,7 +166,7 @@ def _edge_state(cell_name: str) -> tuple[ServoTask, MpcServo, np.ndarray, int, n
     lo, hi = Dcc(task.world).box_at(q)
     servo = MpcServo(task, Regions(Dcc(task.world), None))
     servo._corridor = Corridor(lo[None], hi[None], np.zeros(1, dtype=np.int64), np.array([q, q + dq]))
-    servo._subgoal = lambda q, error, feats: (task.desired, "corridor:0")  # type: ignore[method-assign]
+    servo._subgoal = lambda q, error, feats, model: (task.desired, "corridor:0")  # type: ignore[method-assign]
     umax = task.camera.bounds[1] - servo.mpc.s.fov_margin_px
     err = np.zeros_like(task.model.features(q))
     err[j, 0] = umax - 1.0 - task.model.features(q)[j, 0]
