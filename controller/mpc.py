@@ -241,7 +241,10 @@ class Mpc:
 
     def _merit(self, it: Iterate, desired: Array, pieces: list[Constraint]) -> float:
         _, lo, hi, _ = self._rows(pieces, it)
-        excess = float(np.maximum(lo, 0.0).sum() + np.maximum(-hi, 0.0).sum()) if len(lo) else 0.0
+        if not len(lo) or (lo.ndim == 1 and hi.shape == lo.shape and not _exceeds(lo, hi)):
+            excess = 0.0  # every term max(·, 0) is ±0: the sum adds ±0 to the cost, which is >= +0
+        else:
+            excess = float(np.maximum(lo, 0.0).sum() + np.maximum(-hi, 0.0).sum())
         cost = self.cost(it, desired)
         self._last_cost = (it, desired, cost)  # ``_result`` asks for the accepted iterate's again
         return cost + self.s.merit_weight * excess
@@ -377,3 +380,12 @@ def _near(u: Array, lo: Array, hi: Array, tol: float) -> Array:
     for i in range(u.shape[0]):
         out[i] = abs(u[i] - lo[i]) < tol or abs(u[i] - hi[i]) < tol
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _exceeds(lo: Array, hi: Array) -> bool:
+    """Any row violated by the step δ = 0 (lo_i > 0 or hi_i < 0), or NaN in either."""
+    for i in range(lo.shape[0]):
+        if not (lo[i] <= 0.0 and hi[i] >= 0.0):
+            return True
+    return False

@@ -150,6 +150,20 @@ def _view_ok(uv: Array, depths: Array, err: Array, lo: Array, hi: Array, allow: 
 
 
 @numba.njit(cache=True, nogil=True)
+def _first_containing(lo: Array, hi: Array, q: Array) -> int:
+    """The first row b with lo[b] <= q <= hi[b] (every joint), −1 if none."""
+    for b in range(lo.shape[0]):
+        inside = True
+        for j in range(q.shape[0]):
+            if not (lo[b, j] <= q[j] and q[j] <= hi[b, j]):
+                inside = False
+                break
+        if inside:
+            return b
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
 def _view_points(q_e: Array, q_ref: Array, q_b: Array, quarters: Array) -> Array:
     """The configurations ``_in_view`` checks, (2K, dof): q_e + f_i·(q_ref − q_e), then
     q_ref + f_i·(q_b − q_ref), for the K fractions f (K, 1)."""
@@ -522,8 +536,8 @@ class MpcServo:
             if not res.free:
                 return None, queries
             if first is None:
-                inside = np.flatnonzero(((res.boxes_lo <= q_pred[0]) & (q_pred[0] <= res.boxes_hi)).all(axis=1))
-                first = Region(res.boxes_lo[inside[0]], res.boxes_hi[inside[0]], "certified-path") if len(inside) else None
+                i = _first_containing(res.boxes_lo, res.boxes_hi, np.asarray(q_pred[0], dtype=float))
+                first = Region(res.boxes_lo[i], res.boxes_hi[i], "certified-path") if i >= 0 else None
         return first, queries
 
     def _stop(self, q: Array, t_e: float, reason: str, detail: str, error: float, **kw: object) -> StepResult:

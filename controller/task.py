@@ -63,4 +63,5 @@ class ServoTask:
             return float("nan")
         else:
             d = features[ok] - self.desired[ok]
-        return float(np.sqrt((d * d).sum(axis=1)).mean())  # np.linalg.norm(d, axis=1), without its dispatch
+        dist = np.sqrt((d * d).sum(axis=1))  # np.linalg.norm(d, axis=1), without its dispatch
+        return float(dist.sum() / dist.shape[0])  # dist.mean(): the same sum and division, without its wrapper

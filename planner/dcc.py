@@ -288,7 +288,8 @@ class Dcc:
         """
         lo = np.asarray(lo, dtype=float)
         hi = np.asarray(hi, dtype=float)
-        if not (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all()):
+        ok = _finite_ordered(lo, hi) if lo.ndim == 1 and lo.shape == hi.shape else (np.isfinite(lo).all() and np.isfinite(hi).all() and (lo <= hi).all())
+        if not ok:
             raise ValueError("certify_box: lo and hi must be finite with lo <= hi")
         slack = self.eta((lo + hi) / 2.0) - self.motion((hi - lo) / 2.0)
         if floor is not None:
@@ -398,6 +399,15 @@ class Dcc:
                 break
             end = max(end, t1)
         return end
+
+
+@numba.njit(cache=True, nogil=True)
+def _finite_ordered(lo: Array, hi: Array) -> bool:
+    """Every lo_j and hi_j finite and lo_j <= hi_j."""
+    for j in range(lo.shape[0]):
+        if not (np.isfinite(lo[j]) and np.isfinite(hi[j]) and lo[j] <= hi[j]):
+            return False
+    return True
 
 
 @numba.njit(cache=True, nogil=True)
