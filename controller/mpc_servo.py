@@ -149,12 +149,79 @@ def _view_ok(uv: Array, depths: Array, err: Array, lo: Array, hi: Array, allow: 
     return True
 
 
+@numba.njit(cache=True, nogil=True)
+def _first_containing(lo: Array, hi: Array, q: Array) -> int:
+    """The first row b with lo[b] <= q <= hi[b] (every joint), −1 if none."""
+    for b in range(lo.shape[0]):
+        inside = True
+        for j in range(q.shape[0]):
+            if not (lo[b, j] <= q[j] and q[j] <= hi[b, j]):
+                inside = False
+                break
+        if inside:
+            return b
+    return -1
+
+
+@numba.njit(cache=True, nogil=True)
+def _view_points(q_e: Array, q_ref: Array, q_b: Array, quarters: Array) -> Array:
+    """The configurations ``_in_view`` checks, (2K, dof): q_e + f_i·(q_ref − q_e), then
+    q_ref + f_i·(q_b − q_ref), for the K fractions f (K, 1)."""
+    K, n = quarters.shape[0], q_e.shape[0]
+    out = np.empty((2 * K, n))
+    for i in range(K):
+        f = quarters[i, 0]
+        for j in range(n):
+            out[i, j] = q_e[j] + f * (q_ref[j] - q_e[j])
+            out[K + i, j] = q_ref[j] + f * (q_b[j] - q_ref[j])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _update_rows(model_error: Array, feats: Array, model: Array, tracked: Array) -> None:
+    """``model_error[tracked] = feats[tracked] − model[tracked]``, in place."""
+    for j in range(feats.shape[0]):
+        if tracked[j]:
+            for c in range(feats.shape[1]):
+                model_error[j, c] = feats[j, c] - model[j, c]
+
+
+@numba.njit(cache=True, nogil=True)
+def _estimate(feats: Array, model: Array, err: Array, tracked: Array, prev: Array, lo: Array, hi: Array) -> tuple[Array, Array, Array]:
+    """``MpcServo._image_state``'s elementwise part, numpy's operations in numpy's order: the
+    estimate ŝ = s (tracked) or s_model + e; the ceiling, for a coordinate above hi
+    min(ŝ, the previous ceiling if it was above hi, else inf), below lo max(ŝ, the previous
+    ceiling if it was below lo, else −inf), else NaN; the relaxation: the ceiling where
+    finite, else ŝ."""
+    n, k = feats.shape
+    est = np.empty((n, k))
+    ceil = np.empty((n, k))
+    relax = np.empty((n, k))
+    for j in range(n):
+        for c in range(k):
+            e = feats[j, c] if tracked[j] else model[j, c] + err[j, c]
+            x = np.nan
+            if e > hi[c]:
+                p = prev[j, c] if prev[j, c] > hi[c] else np.inf
+                x = e if (e <= p or e != e) else p
+            if e < lo[c]:
+                p = prev[j, c] if prev[j, c] < lo[c] else -np.inf
+                x = e if (e >= p or e != e) else p
+            est[j, c] = e
+            ceil[j, c] = x
+            relax[j, c] = x if np.isfinite(x) else e
+    return est, ceil, relax
+
+
 class _FirstInput:
     """Bounds on the first (executed) input: the execution budget (``ExecutionModel.budget``)."""
 
     name = "execution"
 
     def __init__(self, lo: Array, hi: Array, nc: int) -> None:
+        if nc == 1:
+            self.lb, self.ub = lo, hi
+            return
         pad = np.full(len(lo) * (nc - 1), np.inf)
         self.lb, self.ub = np.concatenate([lo, -pad]), np.concatenate([hi, pad])
 
@@ -277,20 +344,15 @@ class MpcServo:
         if self._model_error is None or self._model_error.shape != model.shape:
             self._model_error = np.full_like(model, np.nan)
             self._ceiling = np.full_like(model, np.nan)
-        self._model_error[tracked] = feats[tracked] - model[tracked]
+        feats = np.asarray(feats, dtype=float)
+        _update_rows(self._model_error, feats, model, tracked)
         err = self._model_error.copy()
-        known = np.all(np.isfinite(err), axis=1)
+        known = np.isfinite(err).all(axis=1)
         if known.any() and not known.all():
             err[~known] = err[known].mean(axis=0)
-        est = np.where(tracked[:, None], feats, model + err)
         lo, hi = self._fov_bounds()
-        prev = self._ceiling
-        with np.errstate(invalid="ignore"):
-            above, below = est > hi, est < lo
-            ceil = np.where(above, np.minimum(est, np.where(prev > hi, prev, np.inf)), np.nan)
-            ceil = np.where(below, np.maximum(est, np.where(prev < lo, prev, -np.inf)), ceil)
-        self._ceiling = ceil
-        return err, est, np.where(np.isfinite(ceil), ceil, est)
+        est, self._ceiling, relax = _estimate(feats, model, err, tracked, self._ceiling, lo, hi)
+        return err, est, relax
 
     def _fov_bounds(self) -> tuple[Array, Array]:
         """(lower, upper) pixel bounds (2,) of the image less ``fov_margin_px``."""
@@ -301,19 +363,19 @@ class MpcServo:
             cached = self._fov_cache = (key, np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m]))
         return cached[1], cached[2]
 
-    def _in_view(self, q_e: Array, cmd: Array, err: Array, allow: Array, tol: float) -> bool:
+    def _in_view(self, q_e: Array, q_ref: Array, q_b: Array, err: Array, allow: Array, tol: float) -> tuple[Array, Array] | None:
         """Every feature's image estimate ŝ_j = s_model,j + e_j (``_image_state``) inside the
         image less the margin, or no farther out than ``allow``_j, with ``tol`` [px] to spare,
         and in front of the camera, at 4 points of each segment of the motion q_e → q_ref →
-        q_ref + brake travel (the executed motion this command can cause). ``allow``: the
+        q_b = q_ref + brake travel (the executed motion this command can cause). ``allow``: the
         ceilings r (a corridor step) or the present estimate ŝ(q_e) (the MPC's command, whose
-        own bounds are the ceilings; a command that stands still always passes)."""
-        q_ref = q_e + self.dt * cmd
-        q_b = q_ref + self.execution.brake_travel(cmd)
-        ev = self.task.model.evaluate_batch(np.vstack([q_e + _QUARTERS * (q_ref - q_e), q_ref + _QUARTERS * (q_b - q_ref)]))
-        self._model_at_ref = (ev.uv[3], ev.depths[3])  # t = 1 of the first segment: q_ref
+        own bounds are the ceilings; a command that stands still always passes). In view: the
+        model's (pixels (n, 2), depths (n,)) at q_ref; else None."""
+        ev = self.task.model.evaluate_batch(_view_points(q_e, q_ref, q_b, _QUARTERS))
         lo, hi = self._fov_bounds()
-        return bool(_view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)))
+        if not _view_ok(ev.uv, ev.depths, np.asarray(err, dtype=float), lo, hi, np.asarray(allow, dtype=float), float(tol)):
+            return None
+        return ev.uv[3], ev.depths[3]  # t = 1 of the first segment: q_ref
 
     def _image_goals(self, k: int = 3) -> Array:
         """(≤ k, dof) the roadmap's admissible milestones whose model image is nearest the
@@ -361,11 +423,11 @@ class MpcServo:
         self._errors.clear()
         return self._corridor
 
-    def _subgoal(self, q: Array, error: float, features: Array) -> tuple[Array, str]:
+    def _subgoal(self, q: Array, error: float, features: Array, model: Array) -> tuple[Array, str]:
         """The image goal: the final one, or the features at the corridor point q_c ``lookahead``
         ahead of q, as this camera would see them: s_model(q_c) + (features − s_model(q)) (the
         present model error carried over, so the goal leads to q_c, not to where the model's
-        image of q_c would be seen)."""
+        image of q_c would be seen). ``model``: s_model(q) (n, 2)."""
         if self._plan_pending:
             self.plan(q)
         c = self._corridor
@@ -394,9 +456,8 @@ class MpcServo:
                 target = self._progress + self.lookahead
                 if target < c.length:
                     seg = int(np.searchsorted(c.cumulative, target, side="right") - 1)
-                    ev = self.task.model.evaluate_batch(np.vstack([c.point_at(target), q]))
-                    bias = np.nan_to_num(features - ev.uv[1])
-                    return ev.uv[0] + bias, f"corridor:{seg}"
+                    ahead = self.task.model.evaluate_batch(c.point_at(target)[None]).uv[0]
+                    return ahead + np.nan_to_num(features - model), f"corridor:{seg}"
                 self._corridor = None
                 self.corridor_events.append("final image goal at the last box")
                 self._errors.clear()
@@ -410,7 +471,7 @@ class MpcServo:
         if stalled and self.regions.roadmap is not None and self._replans < self.max_replans:
             self._replans += 1
             if self.plan(q, "stalled") is not None:
-                return self._subgoal(q, error, features)
+                return self._subgoal(q, error, features, model)
         return self.task.desired, "final"
 
     def _choose_region(self, q: Array, free: MpcResult) -> tuple[Region | None, int]:
@@ -475,8 +536,8 @@ class MpcServo:
             if not res.free:
                 return None, queries
             if first is None:
-                inside = np.flatnonzero(np.all((res.boxes_lo <= q_pred[0]) & (q_pred[0] <= res.boxes_hi), axis=1))
-                first = Region(res.boxes_lo[inside[0]], res.boxes_hi[inside[0]], "certified-path") if len(inside) else None
+                i = _first_containing(res.boxes_lo, res.boxes_hi, np.asarray(q_pred[0], dtype=float))
+                first = Region(res.boxes_lo[i], res.boxes_hi[i], "certified-path") if i >= 0 else None
         return first, queries
 
     def _stop(self, q: Array, t_e: float, reason: str, detail: str, error: float, **kw: object) -> StepResult:
@@ -486,11 +547,12 @@ class MpcServo:
         return StepResult.stop(q, reason, detail, error, **kw)  # type: ignore[arg-type]
 
     def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
-                 lambdas: tuple[float, ...], limits: bool | str,
-                 view: tuple[Array, Array, float] | None = None) -> tuple[Array, BoxCover, float, int] | None:
-        """The largest shortening λ·q̇ (shaped to the budget) whose execution cover is certified,
-        inside the joint limits when ``limits``, and keeping every feature in view when
-        ``view`` = (model error, relaxation, tolerance), see ``_in_view``: (q̇, cover, λ, queries).
+                 lambdas: tuple[float, ...], limits: bool | str, view: tuple[Array, Array, float] | None = None,
+                 budget: tuple[Array, Array] | None = None) -> tuple[Array, BoxCover, float, int, tuple[Array, Array] | None] | None:
+        """The largest shortening λ·q̇ (shaped to the budget, ``ExecutionModel.budget(qp)`` unless
+        given) whose execution cover is certified, inside the joint limits when ``limits``, and
+        keeping every feature in view when ``view`` = (model error, relaxation, tolerance), see
+        ``_in_view``: (q̇, cover, λ, queries, the model at q_ref from ``_in_view`` or None without ``view``).
         ``limits="now"`` (a margin retreat): inside them except where the cover's own box around
         the measured q (q ± the inflation w) already reaches past a limit, and there no farther
         out than q ∓ w: the retreat never takes a joint farther out than where the arm may be now."""
@@ -498,10 +560,12 @@ class MpcServo:
         robot = self.task.robot
         queries = 0
         self._view_blocked = False
+        budget = ex.budget(qp) if budget is None else budget
         for lam in lambdas:
-            cmd, _ = ex.shape(lam * qdot, qp)
+            cmd, _ = ex.shape(lam * qdot, qp, budget)
             q_ref = q_e + self.dt * cmd
-            pts = np.vstack(pre + [q_ref, q_ref + ex.brake_travel(cmd)])
+            q_b = q_ref + ex.brake_travel(cmd)
+            pts = np.vstack(pre + [q_ref, q_b])
             w = ex.inflation(qp, cmd)
             cover = self.dcc.certify_polyline(pts, w, self.max_boxes, floor)
             queries += cover.queries
@@ -510,12 +574,15 @@ class MpcServo:
             lo, hi = robot.lower, robot.upper
             if limits == "now":
                 lo, hi = np.minimum(lo, q - w), np.maximum(hi, q + w)
-            if limits and (np.any(cover.boxes_lo < lo) or np.any(cover.boxes_hi > hi)):
+            if limits and ((cover.boxes_lo < lo).any() or (cover.boxes_hi > hi).any()):
                 continue
-            if view is not None and not self._in_view(q_e, cmd, *view):
-                self._view_blocked = True
-                continue
-            return cmd, cover, lam, queries
+            at_ref = None
+            if view is not None:
+                at_ref = self._in_view(q_e, q_ref, q_b, *view)
+                if at_ref is None:
+                    self._view_blocked = True
+                    continue
+            return cmd, cover, lam, queries, at_ref
         return None
 
     def _answer(self, status: str, reason: str, q_e: Array, cmd: Array, cover: BoxCover, t_e: float, error: float,
@@ -600,7 +667,7 @@ class MpcServo:
             got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False if outside else "now")
             if got is None:
                 continue
-            cmd, cover, _, n = got
+            cmd, cover, _, n, _ = got
             queries += n
             q_ref = q_e + self.dt * cmd
             if outside:
@@ -658,11 +725,11 @@ class MpcServo:
         if not np.any(v):
             return None
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0))
+        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0), budget=(blo, bhi))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
         if got is None:
             return None
-        cmd, cover, lam, n = got
+        cmd, cover, lam, n, _ = got
         self._warm = None
         region = Region(c.boxes_lo[b], c.boxes_hi[b], "corridor", box=b)
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
@@ -697,7 +764,7 @@ class MpcServo:
         ex = self.execution
         q = np.asarray(q, dtype=float)
         features = np.asarray(features, dtype=float)
-        tracked = np.all(np.isfinite(features), axis=1)
+        tracked = np.isfinite(features).all(axis=1)
         error = task.image_error(features)
         timings: dict[str, float] = {}
         t_read, t_e = t - ex.q_latency, t + ex.command_latency
@@ -706,11 +773,11 @@ class MpcServo:
         pre = [q] + [q + self.nominal.displacement(t_read, c, dof) for c in self.nominal.corners(t_read, t_e)]
         q_e = q + self.nominal.displacement(t_read, t_e, dof)
         pre.append(q_e)
-        over = float(np.max(np.maximum(robot.lower - q, q - robot.upper)))
+        over = float(np.maximum(robot.lower - q, q - robot.upper).max())
         if over > self.recovery_limit:
             return self._stop(q, t_e, "out_of_limits", f"measured joints {over:.3g} rad outside the joint limits (recovery up to {self.recovery_limit:g} rad)", error)
         eta_q = self.dcc.eta(q)
-        if over > 0.0 or np.any(eta_q <= 0.0):  # recovery needs no features
+        if over > 0.0 or (eta_q <= 0.0).any():  # recovery needs no features
             return self._recover(q, pre, q_e, qp, t_e, error, eta_q, over > 0.0, timings, t0)
         if tracked.sum() < self.min_features:
             return self._stop(q, t_e, "lost_features", f"{int(tracked.sum())} features tracked, need {self.min_features}", error)
@@ -721,14 +788,14 @@ class MpcServo:
         t_feat = t - ex.feature_latency if features_t is None else features_t
         if t_feat != t_e:
             q_f = q + self.nominal.displacement(t_read, t_feat, dof)
-            if np.any(q_f != q_e):
+            if (q_f != q_e).any():
                 ev = task.model.evaluate_batch(np.vstack([q_e, q_f]))
                 feats = features + (ev.uv[0] - ev.uv[1])
                 at_e = ImageEval(ev.uv[:1], ev.jacobian[:1], ev.depths[:1])
         if at_e is None:
             at_e = task.model.evaluate_batch(q_e[None])
         err, est, relax = self._image_state(q_e, feats, tracked, at_e.uv[0])
-        desired, goal_kind = self._subgoal(q_e, error, feats)
+        desired, goal_kind = self._subgoal(q_e, error, feats, at_e.uv[0])
         if goal_kind.startswith("corridor"):
             followed = self._follow(q, pre, q_e, qp, t_e, err, relax, error, timings, t0, goal_kind)
             if followed is not None:
@@ -766,12 +833,11 @@ class MpcServo:
             if float(np.min(eta_q)) < float(np.max(self.dcc.motion(2.0 * ex.inflation(qp, res.qdot)))) + self.recovery_tolerance:
                 return self._recover(q, pre, q_e, qp, t_e, error, eta_q, False, timings, t0)  # too near the margin to certify any motion
             return self._stop(q, t_e, "not_certified", "DCC could not certify the executed motion (latency, tracking, brake)", error)
-        cmd, cover, lam, n = got
+        cmd, cover, lam, n, (uv_ref, z_ref) = got  # the model at q_ref, from the view check of this very command
         queries += n
-        uv_ref, z_ref = self._model_at_ref  # the model at q_ref, from the view check of this very command
         d = 0.0 if res.disturbance is None else res.disturbance
         inside = task.camera.in_image(uv_ref + d, 0.0, Z=z_ref)  # the bounds themselves
-        if not np.all(inside[tracked]):  # a feature measured outside the image is not one this command may keep there
+        if not inside[tracked].all():  # a feature measured outside the image is not one this command may keep there
             return self._stop(q, t_e, "infeasible", "the command would leave a tracked feature outside the image", error)
         self._warm = res.u
         timings["total_ms"] = (time.perf_counter() - t0) * 1e3
