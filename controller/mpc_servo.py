@@ -746,6 +746,7 @@ class MpcServo:
         ``extra`` also carries ``corridor_new`` (the waypoints (W, dof) of the corridor being
         followed when it was planned since the last answer, at creation or in this step) and
         ``corridor_events`` (the planning events since the last answer)."""
+        t0 = time.perf_counter()
         if features_t is not None and not (math.isfinite(features_t) and features_t <= t):
             raise ValueError(f"features_t must be finite and at most t ({t}), got {features_t}")
         r = self._step(q, features, t, features_t)
@@ -755,6 +756,8 @@ class MpcServo:
         if len(self.corridor_events) > n_events:
             r.extra["corridor_events"] = list(self.corridor_events[n_events:])
         self._reported = (len(self.planned), len(self.corridor_events))
+        if "total_ms" in r.timings:  # the whole step: the model of the motion in force and the answer built after _step's own clock
+            r.timings["total_ms"] = (time.perf_counter() - t0) * 1e3
         return r
 
     def _step(self, q: Array, features: Array, t: float, features_t: float | None = None) -> StepResult:
