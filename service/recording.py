@@ -60,6 +60,15 @@ def _quat_xyzw(R: Array) -> Array:
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
 
 
+def _stacked(strips: list[Array]) -> Array | list[Array]:
+    """Strips of one length as one (n, length, dim) array: rerun converts that in one call,
+    a list strip by strip (a quarter of a batch's CPU went there); strips of several
+    lengths stay a list."""
+    if strips and all(a.shape == strips[0].shape for a in strips):
+        return np.stack(strips)
+    return strips
+
+
 def log_obstacles(rec: rr.RecordingStream, obstacles: list, path: str = "world/obstacles") -> None:
     """A cell's obstacles as static 3-D shapes (boxes, spheres, cylinders, capsules)."""
     colour = [150, 120, 90]
@@ -239,7 +248,7 @@ class SessionRecorder:
              rr.Points2D.columns(colors=[[250, 160, 0]] * N, radii=[5.0] * N))
         if any(has_pred):
             k = len(strips_n)
-            send("image/prediction", at(has_pred), rr.LineStrips2D.columns(strips=strips).partition(strips_n),
+            send("image/prediction", at(has_pred), rr.LineStrips2D.columns(strips=_stacked(strips)).partition(strips_n),
                  rr.LineStrips2D.columns(colors=[[120, 120, 255]] * k, radii=[1.0] * k))
 
         # the cell: the robot's capsules posed, the camera, the predicted tool path
@@ -260,7 +269,7 @@ class SessionRecorder:
         if any(with_q):
             tools = [robot.fk(r.prediction_q)[:, :3, 3] for r in results if r.prediction_q is not None]
             k = len(tools)
-            send("world/prediction", at(with_q), rr.LineStrips3D.columns(strips=tools), rr.LineStrips3D.columns(colors=[[120, 120, 255]] * k, radii=[0.002] * k))
+            send("world/prediction", at(with_q), rr.LineStrips3D.columns(strips=_stacked(tools)), rr.LineStrips3D.columns(colors=[[120, 120, 255]] * k, radii=[0.002] * k))
 
         # series
         dof = robot.dof
