@@ -169,7 +169,7 @@ def _rows(sizes: tuple[int, ...], n_load: int = 24) -> list[Row]:
              ("rest", "REST step p50, recording on"), ("rest", "REST step p99, recording on")), _rest),
         Row("REST / WebSocket stream overhead over the in-process step (p50); what recording adds (p50)",
             (("rest", "REST overhead p50"), ("rest", "stream overhead p50"), ("rest", "recording adds p50"))),
-        Row("  of which the machine's transport floor (the same frames, gaps and step times against a bare server), and servoplan's code above it: REST / stream (p50)",
+        Row("  of which the machine's transport floor (the same frames and gaps, the real step, against a bare server), and servoplan's code above it: REST / stream (p50)",
             (("rest", "REST transport floor p50"), ("rest", "stream transport floor p50"), ("rest", "REST overhead over the floor p50"), ("rest", "stream overhead over the floor p50")),
             _floor, judged=False),
         Row("A full garbage collection in a started service (the event loop's pause): heap not frozen / after the start-up freeze",
