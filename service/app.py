@@ -32,6 +32,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 from planner.version import version
 from service import http_errors
 from service.admission import Pools, StepAdmission
+from service.asgi import replay_body
 from service.auth import TokenGate
 from service.cells import CellRegistry
 from service.live import live_router
@@ -46,7 +47,6 @@ from service.routes import sessions as sessions_routes
 from service.schemas import ErrorBody
 from service.sessions import RecorderFactory, SessionManager
 from service.settings import Settings, SettingsError, check_bind
-from service.asgi import replay_body
 from service.step_lane import StepLane
 from service.stream import router as stream_router
 
@@ -73,6 +73,9 @@ class BodyLimit:
                 if declared > self.limit:
                     await self._too_large(send)
                     return
+                # the HTTP parser hands the app exactly the declared bytes (more is the next request on the connection)
+                await self.app(scope, receive, send)
+                return
         chunks: list[bytes] = []
         size = 0
         more = True

@@ -24,7 +24,7 @@ from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.admission import run_step
-from service.asgi import StepJSONResponse, replay_body
+from service.asgi import replay_body
 from service.auth import route_path
 from service.errors import DomainError
 from service.http_errors import answer
@@ -73,10 +73,13 @@ class StepLane:
             await self.app(scope, replay_body(body, receive), send)
             return
         try:
-            response: Any = StepJSONResponse(await run_step(self.state, sid, req))
+            content = await run_step(self.state, sid, req)
         except DomainError as exc:
             status, err, headers = answer(exc)
             self.on_reject(status)
-            response = JSONResponse(err, status_code=status, headers=headers or None)
-        await response(scope, receive, send)
+            await JSONResponse(err, status_code=status, headers=headers or None)(scope, receive, send)
+            return
+        # the headers StepJSONResponse would send, without building a Response per step
+        await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", str(len(content)).encode()), (b"content-type", _JSON)]})
+        await send({"type": "http.response.body", "body": content})
 
