@@ -42,6 +42,11 @@ def _warm() -> None:
         importlib.import_module(name)
 
 
+def _nap(seconds: float) -> int:
+    time.sleep(seconds)
+    return os.getpid()
+
+
 class _Controllers:
     """The controller processes: one spawn pool, replaced by a larger one when a run needs more."""
 
@@ -55,6 +60,11 @@ class _Controllers:
 
             self.close()
             self.pool, self.size = mp.get_context("spawn").Pool(n, initializer=_warm), n
+            seen: set[int] = set()
+            for _ in range(10):  # until every process has run its initializer (a nap each, so the tasks spread), bounded
+                seen |= set(self.pool.map(_nap, [0.2] * n, chunksize=1))
+                if len(seen) >= n:
+                    break
         return self.pool
 
     def close(self) -> None:
@@ -124,8 +134,8 @@ def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: 
     proc, url = start_local_service(tmp, record, workers, env={"SERVOPLAN_MAX_SESSIONS": str(max(16, n_sessions + 4))})
     try:
         status(f"{n_sessions} cell controllers at {RATE:.0f} Hz for {duration:.0f} s ({what})")
+        pool = controllers.get(n_sessions)  # a larger pool is spawned and warm before the start is set
         start_at = time.time() + 3.0 + 0.25 * n_sessions  # every session created first (the pool's processes are warm)
-        pool = controllers.get(n_sessions)
         jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at, duration, RATE)) for i in range(n_sessions)]
         time.sleep(max(0.0, start_at - time.time()))
         cpu0 = tree_cpu_s(proc.pid)
