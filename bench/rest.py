@@ -53,8 +53,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
             c0, t0 = time.thread_time(), time.perf_counter()
             gap = 0.0 if self.returned is None else t0 - self.returned
             r = self.inner.step(q, features, t, features_t)
-            self.returned = time.perf_counter()
-            ms = (self.returned - t0) * 1e3
+            ms = (time.perf_counter() - t0) * 1e3
             if self.key == "local":
                 local_cpu.append((time.thread_time() - c0) * 1e3)
             times[self.key].append(ms)
@@ -64,6 +63,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                 if self.key == "stream":
                     answer = pydantic_core.to_json(SessionManager.step_body(r, len(exchanges), float(r.timings.get("service_ms", 0.0))))
                     exchanges.append(Exchange(_step_body(q, features, t, features_t), answer, float(inner_ms) / 1e3, gap))
+            self.returned = time.perf_counter()  # the gap to the next step is the client's own time, not this bookkeeping
             return r
 
     health: list[float] = []

@@ -1,4 +1,4 @@
-"""The transport floor: what a step's exchange costs on this machine with none of servoplan's work in it.
+"""The transport floor: what a step's exchange costs on this machine with none of the service's work in it.
 
 The ``rest`` section's overheads are a client's latency per step minus the controller's
 step time inside the service (``timings_ms.total_ms``). Part of that is ours (decoding and
@@ -96,7 +96,8 @@ class _Work:
 
 def floor_app(exchanges: list[Exchange], cell_name: str | None = None) -> Any:
     """The bare ASGI app of the floor server (module docstring); ``GET /floor/times``: the
-    durations of its stand-in steps so far [ms], per transport."""
+    durations of its stand-in steps so far [ms], per transport; ``POST /floor/restart``: a
+    fresh servo for a REST replay (a WebSocket connection gets one as it opens)."""
     import orjson
 
     work = _Work(exchanges, cell_name)
@@ -135,11 +136,11 @@ def floor_app(exchanges: list[Exchange], cell_name: str | None = None) -> Any:
                 body = b'{"status":"ok"}'
             elif path == "/floor/times":
                 body = orjson.dumps(work.times)
+            elif path == "/floor/restart":
+                work.restart()
+                body = b"{}"
             else:
-                k = int(path.rsplit("/", 1)[-1])
-                if k == 0:
-                    work.restart()
-                body = work.run(k, b"".join(chunks), "rest")
+                body = work.run(int(path.rsplit("/", 1)[-1]), b"".join(chunks), "rest")
             await send({"type": "http.response.start", "status": 200,
                         "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
             await send({"type": "http.response.body", "body": body})
@@ -188,6 +189,7 @@ def replay(exchanges: list[Exchange], tmp: Path, cell_name: str | None = None) -
         stream.close()
         pool = urllib3.connection_from_url(url, maxsize=1, block=False, retries=False)
         headers = {"Content-Type": "application/json"}
+        pool.urlopen("POST", "/floor/restart", body=b"{}", headers=headers, retries=False)  # a fresh servo, before the timed requests
         for k, ex in enumerate(exchanges):
             _spin(ex.gap_s)
             t0 = time.perf_counter()

@@ -96,6 +96,11 @@ class _Piece:
         return self.q0, np.zeros_like(self.q0)
 
 
+#: ``Nominal.state`` results kept at most (a step asks for a few times; a session that keeps
+#: stopping changes no piece, so without a bound every step would add two)
+_STATES_KEPT = 16
+
+
 @dataclass
 class Nominal:
     """The commanded motion as the cell executes it, relative to the measured q.
@@ -127,6 +132,8 @@ class Nominal:
         (a step asks for the same few times again and again). The arrays are not to be written to."""
         s = self._states.get(t, False)
         if s is False:
+            if len(self._states) >= _STATES_KEPT:  # a run of stops changes no piece: the times asked keep coming
+                self._states.clear()
             p = self._piece(t)
             s = self._states[t] = None if p is None else p.at(t)
         return s

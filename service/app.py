@@ -63,6 +63,8 @@ class BodyLimit:
         if scope["type"] != "http" or scope["method"] in ("GET", "HEAD", "DELETE", "OPTIONS"):
             await self.app(scope, receive, send)
             return
+        declared = None
+        framed = False  # a Transfer-Encoding: some HTTP parsers let it win over Content-Length
         for name, value in scope.get("headers", []):
             if name == b"content-length":
                 try:
@@ -73,9 +75,12 @@ class BodyLimit:
                 if declared > self.limit:
                     await self._too_large(send)
                     return
-                # the HTTP parser hands the app exactly the declared bytes (more is the next request on the connection)
-                await self.app(scope, receive, send)
-                return
+            elif name == b"transfer-encoding":
+                framed = True
+        if declared is not None and not framed:
+            # the HTTP parser hands the app exactly the declared bytes (more is the next request on the connection)
+            await self.app(scope, receive, send)
+            return
         chunks: list[bytes] = []
         size = 0
         more = True
@@ -164,6 +169,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             with contextlib.suppress(asyncio.CancelledError):
                 await task
             await asyncio.to_thread(manager.close_all, "shutdown")
+            gc.unfreeze()  # an app served and stopped in a longer-lived process (the tests) can be collected
             log_event("service.stopped")
 
     app = FastAPI(

@@ -46,10 +46,25 @@ MAXSIZE = 4096  # rows queued per session before steps are dropped from the reco
 _STOP = ("stop", None)
 
 
+def _takes_features_t(recorder: Any) -> bool:
+    """Whether ``recorder.log_step`` takes the sixth row element, ``features_t`` (a parameter
+    of that name, a sixth positional one, or ``*args``)."""
+    import inspect
+
+    try:
+        params = list(inspect.signature(recorder.log_step).parameters.values())
+    except (AttributeError, TypeError, ValueError):
+        return True
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL or p.name == "features_t" for p in params):
+        return True
+    return len([p for p in params if p.kind in (inspect.Parameter.POSITIONAL_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]) >= 6
+
+
 class RecorderWorker:
     def __init__(self, recorder: Any, session_id: str, path: Path, maxsize: int = MAXSIZE, period_s: float = PERIOD_S,
                  on_drop: Callable[[], None] | None = None) -> None:
         self.recorder = recorder
+        self._with_features_t = _takes_features_t(recorder)  # a recorder written before rows had the capture time gets rows of five
         self.session_id = session_id
         self.path = path
         self.maxsize = int(maxsize)
@@ -165,6 +180,8 @@ class RecorderWorker:
     def _write(self, batch: list[tuple[Any, ...]]) -> bool:
         if not batch:
             return False
+        if not self._with_features_t:
+            batch = [row[:5] for row in batch]
         many = getattr(self.recorder, "log_steps", None)
         if callable(many):
             self._call(many, batch)

@@ -77,7 +77,8 @@ from service.settings import Settings
 log = logging.getLogger("servoplan.service")
 
 #: ``factory(path, task, session_id)``: a recorder with ``log_step(step_index, t, q, features,
-#: result, features_t)`` (``features_t`` None when the step gave none), optionally
+#: result, features_t)`` (``features_t`` None when the step gave none; a ``log_step`` without
+#: that parameter gets rows of the first five, ``service.record_worker``), optionally
 #: ``log_steps(rows)`` of such rows, ``log_event(text, level)``, ``flush()`` and ``close()``
 RecorderFactory = Callable[[Path, ServoTask, str], Any]
 

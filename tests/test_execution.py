@@ -83,6 +83,21 @@ def test_a_run_of_stops_continues_one_brake():
     assert plant.violations == {"joint": 0, "velocity": 0, "fov": 0, "collision": 0}
 
 
+def test_a_session_that_keeps_stopping_keeps_a_bounded_state_cache():
+    """A converged or blind session steps on with stop answers; each step asks the model of
+    the motion in force for new times while its pieces stay the same. Its cache of states
+    stays bounded (it grew by two entries a step: 65 MB an hour for one session at 30 Hz)."""
+    task = ServoTask.from_cell(load_cell("paper-experiment"))
+    servo = MpcServo(task)
+    q = np.asarray(task.cell.q0, dtype=float)
+    servo.step(q, task.model.features(q), 0.0)  # one moving answer: a motion in force, then its brake
+    blind = np.full((task.n_points, 2), np.nan)
+    for k in range(1, 1000):
+        r = servo.step(q, blind, 0.1 * k)
+        assert r.status == "stopped"
+    assert len(servo.nominal._states) <= 16
+
+
 def test_a_too_small_tracking_tolerance_is_caught(experiment):
     """The containment test has teeth: the same episode with a tolerance of 0 leaves the boxes."""
     lying = experiment.model_copy(update={"execution": experiment.execution.model_copy(update={"tracking_tolerance_rad": 0.0})})

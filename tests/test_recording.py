@@ -289,6 +289,34 @@ def test_the_writer_batches_and_a_failed_row_still_finishes_the_file(task: Servo
     assert recorded_steps(path) == list(range(6))
 
 
+def test_a_recorder_of_five_row_elements_still_gets_every_step(tmp_path: Path) -> None:
+    """A recorder whose ``log_step`` predates the capture time (five parameters, no
+    ``log_steps``) gets rows of five and records every step; one that takes ``features_t``
+    gets it."""
+    from service.record_worker import RecorderWorker
+
+    class Five:
+        def __init__(self) -> None:
+            self.rows: list[tuple] = []
+
+        def log_step(self, step_index, t, q, features, result) -> None:  # noqa: ANN001
+            self.rows.append((step_index, t))
+
+        def close(self) -> None:
+            pass
+
+    class Six(Five):
+        def log_step(self, step_index, t, q, features, result, features_t=None) -> None:  # noqa: ANN001
+            self.rows.append((step_index, features_t))
+
+    for recorder, want in ((Five(), [(k, 0.1 * k) for k in range(4)]), (Six(), [(k, 0.1 * k - 0.03) for k in range(4)])):
+        worker = RecorderWorker(recorder, "old", tmp_path / "x.rrd", period_s=60.0)
+        for k in range(4):
+            worker.log_step(k, 0.1 * k, None, None, None, 0.1 * k - 0.03)
+        worker.close()
+        assert worker.failed is None and recorder.rows == want
+
+
 def test_a_roadmap_session_records_its_corridor(tmp_path: Path) -> None:
     """A corridor planned at creation (as the service does) is in the recording: its
     waypoints as tool positions (``world/corridor/waypoints``, equal to the forward

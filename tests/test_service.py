@@ -716,3 +716,36 @@ def test_step_answer_carries_the_execution_certificate(client: ServoClient, task
     r = step_result_from_json(ans)
     assert r.boxes is not None and r.valid_until == ans["valid_until"] and r.q_start is not None
     client.delete(sid)
+
+
+def test_body_limit_counts_a_body_whose_length_is_not_only_declared() -> None:
+    """``BodyLimit`` passes a body straight through only when Content-Length is declared
+    within the limit and no Transfer-Encoding is there (a parser that lets the encoding win
+    would deliver more than declared): a declared 10 bytes with chunked framing and 5,000
+    bytes is refused 413, and a plain declared body reaches the app."""
+    import asyncio
+
+    from service.app import BodyLimit
+
+    seen: list[bytes] = []
+
+    async def inner(scope, receive, send):  # noqa: ANN001, ANN202
+        seen.append((await receive())["body"])
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b""})
+
+    def run(headers: list[tuple[bytes, bytes]], body: bytes) -> int:
+        sent: list[dict] = []
+
+        async def receive() -> dict:
+            return {"type": "http.request", "body": body, "more_body": False}
+
+        async def send(msg: dict) -> None:
+            sent.append(msg)
+
+        asyncio.run(BodyLimit(inner, limit=100)({"type": "http", "method": "POST", "headers": headers}, receive, send))
+        return int(sent[0]["status"])
+
+    assert run([(b"content-length", b"10"), (b"transfer-encoding", b"chunked")], b"x" * 5000) == 413
+    assert run([(b"content-length", b"10")], b"x" * 10) == 200 and seen[-1] == b"x" * 10
+    assert run([(b"transfer-encoding", b"chunked")], b"x" * 5000) == 413
