@@ -134,8 +134,8 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
                "(service.sessions.SessionManager.try_step), and other requests wait at most for one of them"),
         Figure("full garbage collection in a started service, heap not frozen", gc_ms[0], "ms",
                detail=f"gc.collect() in a fresh process after create_app and the warm-up, {gc_ms[2]:,.0f} objects tracked: the event loop's pause "
-               "whenever Python's generation-2 threshold is reached, without service.app.freeze_heap"),
-        Figure("same, after the service's start-up freeze", gc_ms[1], "ms", detail="service.app.freeze_heap, then gc.collect(): what the service pays now"),
+               "whenever Python's generation-2 threshold is reached, without service.heap.freeze_heap"),
+        Figure("same, after the service's start-up freeze", gc_ms[1], "ms", detail="service.heap.freeze_heap, then gc.collect(): what the service pays now"),
         Figure("recording: service CPU per step it adds", cpu_ms.get("rest-rec", nan) - cpu_ms.get("rest", nan), "ms",
                detail="service CPU per REST step with recording minus without: the recorder thread's batches included"),
     ]
@@ -145,7 +145,8 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
 
 _GC = """
 import gc, json, time
-from service.app import create_app, freeze_heap
+from service.app import create_app
+from service.heap import freeze_heap
 from service.settings import Settings
 app = create_app(Settings())
 app.state.sessions.warm_up()

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import gc
 import json
 import time
 from collections.abc import AsyncIterator
@@ -35,6 +34,7 @@ from service.admission import Pools, StepAdmission
 from service.asgi import replay_body
 from service.auth import TokenGate
 from service.cells import CellRegistry
+from service.heap import freeze_heap, thaw_heap
 from service.live import live_router
 from service.logs import log_event
 from service.metrics import Metrics
@@ -108,20 +108,6 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-def freeze_heap() -> int:
-    """Collect once, then move every object alive after start-up (modules, FastAPI's routes,
-    the cells, roadmaps, numba's dispatchers: about 200,000 here) out of the garbage
-    collector's reach (``gc.freeze``); returns how many. Python's full collection otherwise
-    walks all of them whenever the long-lived objects grow by a quarter: 80-150 ms measured
-    in a service process, with the event loop (and every session's step) stopped, which is
-    three to four 30 Hz periods. After the freeze a full collection walks only what came
-    later (about 120 objects per session). Objects alive at start-up are never collected
-    (they live as long as the service anyway)."""
-    gc.collect()
-    gc.freeze()
-    return gc.get_freeze_count()
-
-
 def create_app(settings: Settings | None = None, recorder_factory: RecorderFactory | None | str = "default") -> FastAPI:
     settings = settings or Settings.from_env()
     metrics = Metrics()
@@ -169,7 +155,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             with contextlib.suppress(asyncio.CancelledError):
                 await task
             await asyncio.to_thread(manager.close_all, "shutdown")
-            gc.unfreeze()  # an app served and stopped in a longer-lived process (the tests) can be collected
+            thaw_heap()
             log_event("service.stopped")
 
     app = FastAPI(

@@ -301,9 +301,9 @@ class SessionRecorder:
         }
         for name, values in series.items():
             send(f"series/servo/{name}", every, rr.Scalars.columns(scalars=values))
-        captured = [len(s) > 5 and s[5] is not None for s in steps]
-        if any(captured):
-            send("inputs/features_t", at(captured), rr.Scalars.columns(scalars=[float(s[5]) for s in steps if len(s) > 5 and s[5] is not None]))
+        captured = [s[5] if len(s) > 5 else None for s in steps]
+        if any(c is not None for c in captured):
+            send("inputs/features_t", at([c is not None for c in captured]), rr.Scalars.columns(scalars=[float(c) for c in captured if c is not None]))
 
         # the corridor (roadmap sessions): the box in use and the progress at each step following
         # it; a newly planned one's waypoints as tool positions in 3-D and joint values in the log

@@ -30,7 +30,6 @@ Isolation, the guarantees:
 from __future__ import annotations
 
 import collections
-import gc
 import multiprocessing as mp
 import threading
 import time
@@ -39,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
+from service.heap import freeze_heap
 from service.logs import log_event
 from service.metrics import Metrics
 from service.recording_files import past_recording, repair_unfinished
@@ -72,8 +72,7 @@ def _worker_main(conn: Any, settings: Settings) -> None:
     metrics = Metrics()
     manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
     _warm_up(manager)
-    gc.collect()
-    gc.freeze()  # the start-up heap out of the collector's reach, as in the HTTP process (service.app.freeze_heap)
+    freeze_heap()
     last_sweep = time.monotonic()
     while True:
         if conn.poll(settings.sweep_s):

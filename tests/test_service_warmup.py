@@ -78,7 +78,7 @@ def test_first_session_loads_no_compiled_function_on_its_steps() -> None:
 
 
 def test_the_start_up_heap_is_out_of_the_collectors_reach() -> None:
-    """After start-up the service froze its heap (``service.app.freeze_heap``): a full
+    """After start-up the service froze its heap (``service.heap.freeze_heap``): a full
     collection walks only what came after (a session's few objects), not the ~200,000 of
     start-up, which took 80-150 ms with the event loop stopped."""
     got = _run()
