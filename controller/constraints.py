@@ -113,6 +113,13 @@ class VelocityLimits:
         return None
 
 
+def image_bounds(bounds: tuple[float, float, float, float], margin: float) -> tuple[Array, Array]:
+    """(lower, upper) pixel bounds (2,) of the image (umin, umax, vmin, vmax) less ``margin``:
+    (umin + m, vmin + m), (umax − m, vmax − m)."""
+    umin, umax, vmin, vmax = bounds
+    return np.array([umin + margin, vmin + margin]), np.array([umax - margin, vmax - margin])
+
+
 class FieldOfView:
     """Every feature the iterate marks ``in_view`` (tracked ones, and untracked ones whose
     last model error is known: their prediction is the model plus that error) inside the
@@ -129,9 +136,7 @@ class FieldOfView:
     name = "fov"
 
     def __init__(self, bounds: tuple[float, float, float, float], margin: float, current: Array | None = None) -> None:
-        umin, umax, vmin, vmax = bounds
-        self.lo = np.array([umin + margin, vmin + margin])
-        self.hi = np.array([umax - margin, vmax - margin])
+        self.lo, self.hi = image_bounds(bounds, margin)
         self.current = current
 
     def bounds(self, it: Iterate) -> None:

@@ -87,7 +87,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from controller.constraints import JointLimits
+from controller.constraints import JointLimits, image_bounds
 from controller.execution import ExecutionModel, Nominal
 from controller.image_model import ImageEval
 from controller.mpc import Mpc, MpcResult, MpcSettings
@@ -359,8 +359,7 @@ class MpcServo:
         key = (self.task.camera.bounds, self.mpc.s.fov_margin_px)
         cached = getattr(self, "_fov_cache", None)
         if cached is None or cached[0] != key:
-            (umin, umax, vmin, vmax), m = key
-            cached = self._fov_cache = (key, np.array([umin + m, vmin + m]), np.array([umax - m, vmax - m]))
+            cached = self._fov_cache = (key, *image_bounds(*key))
         return cached[1], cached[2]
 
     def _in_view(self, q_e: Array, q_ref: Array, q_b: Array, err: Array, allow: Array, tol: float) -> tuple[Array, Array] | None:
@@ -548,18 +547,19 @@ class MpcServo:
 
     def _execute(self, q: Array, pre: list[Array], q_e: Array, qp: Array, qdot: Array, floor: Array | None,
                  lambdas: tuple[float, ...], limits: bool | str, view: tuple[Array, Array, float] | None = None,
-                 budget: tuple[Array, Array] | None = None) -> tuple[Array, BoxCover, float, int, tuple[Array, Array] | None] | None:
+                 budget: tuple[Array, Array] | None = None) -> tuple[tuple[Array, BoxCover, float, int, tuple[Array, Array] | None] | None, bool]:
         """The largest shortening λ·q̇ (shaped to the budget, ``ExecutionModel.budget(qp)`` unless
         given) whose execution cover is certified, inside the joint limits when ``limits``, and
         keeping every feature in view when ``view`` = (model error, relaxation, tolerance), see
-        ``_in_view``: (q̇, cover, λ, queries, the model at q_ref from ``_in_view`` or None without ``view``).
+        ``_in_view``: ((q̇, cover, λ, queries, the model at q_ref from ``_in_view`` or None without
+        ``view``) or None when no λ passes, whether some certified λ failed only the view check).
         ``limits="now"`` (a margin retreat): inside them except where the cover's own box around
         the measured q (q ± the inflation w) already reaches past a limit, and there no farther
         out than q ∓ w: the retreat never takes a joint farther out than where the arm may be now."""
         ex = self.execution
         robot = self.task.robot
         queries = 0
-        self._view_blocked = False
+        blocked = False
         budget = ex.budget(qp) if budget is None else budget
         for lam in lambdas:
             cmd, _ = ex.shape(lam * qdot, qp, budget)
@@ -580,10 +580,10 @@ class MpcServo:
             if view is not None:
                 at_ref = self._in_view(q_e, q_ref, q_b, *view)
                 if at_ref is None:
-                    self._view_blocked = True
+                    blocked = True
                     continue
-            return cmd, cover, lam, queries, at_ref
-        return None
+            return (cmd, cover, lam, queries, at_ref), blocked
+        return None, blocked
 
     def _answer(self, status: str, reason: str, q_e: Array, cmd: Array, cover: BoxCover, t_e: float, error: float,
                 lam: float, region: Region | None, res: MpcResult | None, timings: dict[str, float], extra: dict) -> StepResult:
@@ -664,7 +664,7 @@ class MpcServo:
         floor = np.minimum(floor, 0.0)
         queries = 0
         for lam in (1.0, 0.5, 0.25, 0.125, 0.0625, 0.03125):
-            got = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False if outside else "now")
+            got, _ = self._execute(q, pre, q_e, qp, want, floor, (lam,), limits=False if outside else "now")
             if got is None:
                 continue
             cmd, cover, _, n, _ = got
@@ -725,7 +725,7 @@ class MpcServo:
         if not np.any(v):
             return None
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0), budget=(blo, bhi))
+        got, _ = self._execute(q, pre, q_e, qp, v, None, (1.0, 0.5, 0.25), limits=True, view=(err, relax, 0.0), budget=(blo, bhi))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
         if got is None:
             return None
@@ -828,9 +828,9 @@ class MpcServo:
         timings["dcc_ms"] = (time.perf_counter() - tc) * 1e3 - timings.get("solve_region_ms", 0.0)
 
         tx = time.perf_counter()
-        got = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True, view=(err, est, VIEW_TOLERANCE_PX))
+        got, blocked = self._execute(q, pre, q_e, qp, res.qdot, None, (1.0, 0.5, 0.25, 0.0), limits=True, view=(err, est, VIEW_TOLERANCE_PX))
         timings["certify_ms"] = (time.perf_counter() - tx) * 1e3
-        if got is None and self._view_blocked:
+        if got is None and blocked:
             return self._stop(q, t_e, "infeasible", "every certified command would take a feature out of the image (margin included)", error)
         if got is None:
             if float(np.min(eta_q)) < float(np.max(self.dcc.motion(2.0 * ex.inflation(qp, res.qdot)))) + self.recovery_tolerance:

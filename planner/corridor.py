@@ -107,6 +107,21 @@ class Corridor:
         }
 
 
+def _width(lo: Array, hi: Array) -> Array:
+    """Geometric-mean width of each box [rad], (B,)."""
+    return np.exp(np.mean(np.log(np.maximum(hi - lo, 1e-12)), axis=1))
+
+
+def _segment_admissible(a: Array, b: Array, admissible: Admissible, step: float) -> bool:
+    """``admissible`` at the interior samples a + (k/n)(b − a), k = 1..n−1, n = ⌈|b − a| / step⌉
+    (True when there are none)."""
+    n = int(np.ceil(np.linalg.norm(b - a) / step))
+    if n <= 1:
+        return True
+    t = np.arange(1, n)[:, None] / n
+    return bool(np.all(admissible(a + t * (b - a))))
+
+
 def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, tuple[csr_matrix, Array]]:
     """Milestone tree, edge lengths, edge bottleneck sizes s_e / s_ref and the symmetric CSR graph with
     each stored entry's edge index, built once per roadmap object."""
@@ -117,7 +132,7 @@ def _structures(roadmap: Roadmap) -> tuple[object, Array, Array, tuple[csr_matri
 
     V, E = len(roadmap.milestones), roadmap.edges
     L = np.linalg.norm(roadmap.milestones[E[:, 0]] - roadmap.milestones[E[:, 1]], axis=1)
-    g = np.exp(np.mean(np.log(np.maximum(roadmap.boxes_hi - roadmap.boxes_lo, 1e-12)), axis=1))
+    g = _width(roadmap.boxes_lo, roadmap.boxes_hi)
     starts, ends = roadmap._edge_slices()
     size = np.full(len(E), 1e-12)
     has = ends > starts
@@ -186,10 +201,7 @@ def plan_corridor(
     direct = dcc.check(q0, goal)
     straight = direct.free
     if straight and admissible is not None:
-        n = int(np.ceil(np.linalg.norm(goal - q0) / direct_step))
-        if n > 1:
-            t = np.arange(1, n)[:, None] / n
-            straight = bool(np.all(admissible(q0 + t * (goal - q0))))
+        straight = _segment_admissible(q0, goal, admissible, direct_step)
     if straight:
         W = np.array([q0, goal])
         return Corridor(direct.boxes_lo, direct.boxes_hi, np.zeros(len(direct.boxes_lo), dtype=np.int64), W, [],
@@ -259,11 +271,6 @@ def plan_corridor(
     return Corridor(np.vstack(los), np.vstack(his), np.concatenate(seg), W, path, float(total), (time.perf_counter() - t0) * 1e3)
 
 
-def _width(lo: Array, hi: Array) -> Array:
-    """Geometric-mean width of each box [rad], (B,)."""
-    return np.exp(np.mean(np.log(np.maximum(hi - lo, 1e-12)), axis=1))
-
-
 def shortcut(c: Corridor, q: Array, progress: float, dcc: Dcc, admissible: Admissible | None = None, direct_step: float = 0.05) -> Corridor | None:
     """The corridor from q that skips the next waypoint ahead of arc length ``progress``:
     q → the waypoint after it → the rest of ``c`` unchanged, if DCC certifies the segment from
@@ -291,10 +298,8 @@ def shortcut(c: Corridor, q: Array, progress: float, dcc: Dcc, admissible: Admis
     skipped = (c.box_segment >= i - 1) & (c.box_segment < j)
     if skipped.any() and _width(res.boxes_lo, res.boxes_hi).min() < _width(c.boxes_lo[skipped], c.boxes_hi[skipped]).min():
         return None  # never narrower than the boxes it replaces: a shortcut grazing an obstacle is no faster to follow
-    if admissible is not None:
-        n = int(np.ceil(np.linalg.norm(W[j] - q) / direct_step))
-        if n > 1 and not np.all(admissible(q + (np.arange(1, n)[:, None] / n) * (W[j] - q))):
-            return None
+    if admissible is not None and not _segment_admissible(q, W[j], admissible, direct_step):
+        return None
     keep = c.box_segment >= j
     lo, hi = np.vstack([res.boxes_lo, c.boxes_lo[keep]]), np.vstack([res.boxes_hi, c.boxes_hi[keep]])
     seg = np.concatenate([np.zeros(len(res.boxes_lo), dtype=np.int64), c.box_segment[keep] - j + 1])

@@ -4,7 +4,7 @@
 ``dcc.check(Q[a], Q[b])`` gives (free or not; the boxes of a free edge, bit for bit), with
 the endpoints' η taken from ``eta`` (as ``Dcc.seed_eta`` would seed them) and every other
 distance query made inside one numba function: the same forward kinematics and exact
-distance kernels (``planner.collision``'s compiled ``_segments`` and ``_channels``), the
+distance kernels (``planner.collision``'s compiled ``_segments`` and ``_clearance_channels``), the
 same η = (d − δ) − ε, the same priority queue (worst violation first, ties in push order)
 and the same floating-point operations in the same order, so nothing of the certificate
 changes, only the Python around it goes. Per edge:
