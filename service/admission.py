@@ -15,7 +15,8 @@ Two rules make that impossible:
 ``run_step`` is the one way a step is run, for the REST route, its fast lane
 (``service.step_lane``) and the stream (``service.stream``): admitted, then on the event
 loop when ``SessionManager.try_step`` takes it (short, no roadmap, the session's lock free:
-no thread hop), else in the step pool; answered as the JSON bytes of the answer body.
+no thread hop), else in the step pool, or (``--workers N``) awaited from a worker process;
+answered as the JSON bytes of the answer body.
 
 The cost of one admitted step is bounded by the MPC settings' bounds (horizons, iteration
 cap: ``service.schemas`` / ``planner.cell``), so a session's thread is freed in bounded time.
@@ -76,12 +77,14 @@ async def run_step(state: Any, sid: str, req: StepRequest) -> bytes:
     """One step of session ``sid``, admitted (``StepAdmission``), as the JSON bytes of its
     answer (``SessionManager.step_body``; non-finite floats cannot occur there, they are
     null). ``state``: the app's state (``sessions``, ``admission``, ``pools``). A
-    ``--workers N`` manager has no ``try_step``: every step is a call to a worker process, in
-    the step pool. Raises the manager's ``DomainError``s and ``SessionBusy``."""
+    ``--workers N`` manager (``service.shards``) has ``step_json`` instead: the step is a call
+    to a worker process, awaited on the loop. Raises the manager's ``DomainError``s and ``SessionBusy``."""
     manager = state.sessions
-    try_step = getattr(manager, "try_step", None)
     with state.admission.one_at_a_time(sid):
-        body = try_step(sid, req) if try_step is not None else None
+        step_json = getattr(manager, "step_json", None)
+        if step_json is not None:
+            return await step_json(sid, req)
+        body = manager.try_step(sid, req)
         if body is not None:
             return pydantic_core.to_json(body)
         return await anyio.to_thread.run_sync(_step_json, manager, sid, req, limiter=state.pools.steps)

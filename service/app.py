@@ -131,8 +131,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             raise
         app.state.pools = Pools(settings.max_sessions)
         warm_up_ms = None
-        if hasattr(manager, "wait_ready"):
-            await asyncio.to_thread(manager.wait_ready)  # each worker warmed itself up (service.shards)
+        if settings.workers > 1:
+            await manager.start()  # linked to this loop; each worker warmed itself up (service.shards)
         else:
             warm_up_ms = round(await asyncio.to_thread(manager.warm_up), 1)  # the first session's first step is not 30-100 ms late
         frozen = freeze_heap()
@@ -143,7 +143,10 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             while True:
                 await asyncio.sleep(settings.sweep_s)
                 try:
-                    await asyncio.to_thread(manager.sweep)
+                    if settings.workers > 1:
+                        await manager.sweep()  # on the loop: worker calls (service.shards)
+                    else:
+                        await asyncio.to_thread(manager.sweep)
                 except Exception as exc:  # noqa: BLE001  # pragma: no cover
                     log_event("watchdog.error", level="error", reason=f"{type(exc).__name__}: {exc}")
 
@@ -154,7 +157,10 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-            await asyncio.to_thread(manager.close_all, "shutdown")
+            if settings.workers > 1:
+                await manager.close_all("shutdown")
+            else:
+                await asyncio.to_thread(manager.close_all, "shutdown")
             thaw_heap()
             log_event("service.stopped")
 

@@ -177,6 +177,7 @@ class SessionManager:
         self.cells = cells if cells is not None else CellRegistry(settings.cells_dir)
         self.roadmaps = roadmaps
         self.metrics = metrics
+        self.halted_total = 0  # sessions the watchdog halted so far (what a --workers process reports)
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
         self._ended: collections.OrderedDict[str, Path | None] = collections.OrderedDict()
@@ -531,6 +532,7 @@ class SessionManager:
         )
         s.servo = None
         self.metrics.sessions_halted.inc()
+        self.halted_total += 1
         self._close_recorder(s, f"halted by the watchdog after {idle:.1f} s without a step")
         log_event("session.halted", level="warning", session=s.id, idle_s=round(idle, 3), watchdog_s=wd, steps=s.steps)
         self._update_gauge()

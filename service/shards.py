@@ -4,38 +4,58 @@ A servo step is CPU-bound Python (the MPC, DCC, the recorder), so one interprete
 the sessions of at most one core. With ``workers > 1`` the HTTP process keeps only the
 routing: each session lives in one worker process (its own ``SessionManager``: controller,
 lock, watchdog, recorder), chosen as the least loaded at creation, and every call for it
-goes to that worker over a pipe. Workers answer one call at a time; calls for sessions
-on different workers run in parallel. The answers are the ones a single-process service
+goes to that worker over a socket pair. The answers are the ones a single-process service
 gives (the same ``SessionManager`` computes them), so the API does not change.
+
+The link, on the HTTP side, is an asyncio protocol on the event loop: a call is written to
+the worker's socket (never blocking the loop) and awaited as a future, which the link's
+``data_received`` resolves when the answer arrives. No thread carries a step: the REST
+route, its fast lane and the stream await ``step_json`` on the loop, and several calls are
+in flight per worker, queued in its socket, so a worker goes from one answer to the next
+call without waiting for the HTTP process. A worker answers its calls one at a time, in the
+order sent; a step's answer comes back as the JSON bytes of its body, encoded in the worker.
+The routes that run in threads (create, state, delete, recording) call the same coroutines
+through the loop (``asyncio.run_coroutine_threadsafe``).
 
 Isolation, the guarantees:
 
-- *no unbounded wait on a worker*: every call waits at most ``worker_timeout_s`` for the
-  worker's pipe and as long again for its answer (a create ``CREATE_TIMEOUT_FACTOR`` times that,
-  a fresh worker's first answer ``STARTUP_TIMEOUT_S``); ``/healthz`` and the session cap read
-  counts the HTTP process keeps, never a pipe;
-- *a dead or frozen worker is replaced*: a call that finds the worker gone (pipe closed,
-  process exited) or gets no answer in time, or a watchdog sweep that finds the process
-  dead or unresponsive, kills it and starts a new one in its place. Its sessions are lost:
-  each answers 410 ``session_lost`` naming why (the call that found a frozen worker gets 503);
-  their recordings stay downloadable by id, repaired (``service.recording_files``);
+- *no unbounded wait on a worker*: the call a worker is on (the oldest unanswered one)
+  must be answered within ``worker_timeout_s`` of the answer before it (a create
+  ``CREATE_TIMEOUT_FACTOR`` times that, a fresh worker's first answer ``STARTUP_TIMEOUT_S``),
+  or the worker is frozen; a call the worker reaches more than ``worker_timeout_s`` after it
+  was sent is not executed but refused (503, retry): the worker checks that before it runs
+  the call, so a step a caller was refused is never carried out. ``/healthz`` and the
+  session cap read counts the HTTP process keeps, never a worker;
+- *a dead or frozen worker is replaced*: a worker whose socket closes (the process exited),
+  that leaves its current call unanswered too long, or that the watchdog sweep finds dead or
+  unresponsive is killed and a new one started in its place. Its sessions are lost: each
+  answers 410 ``session_lost`` naming why (the call the worker froze on gets 503); their
+  recordings stay downloadable by id, repaired (``service.recording_files``);
 - *one session cap*: live counts per worker are kept here, updated by every answer and by
   the sweep (an upper bound: sessions are created only through here, and only the worker's
-  watchdog lowers its count), and a create reserves its place under one lock, so
-  ``max_sessions`` holds across workers, with the same 429 as one process;
+  watchdog lowers its count), and a create reserves its place on the loop, where every count
+  changes, so ``max_sessions`` holds across workers, with the same 429 as one process;
 - *metrics*: the HTTP process counts steps, latencies and stops from the answers, and the
   workers' watchdog halts from the halt totals every answer carries.
 """
 
 from __future__ import annotations
 
+import asyncio
 import collections
+import itertools
 import multiprocessing as mp
+import os
+import pickle
+import socket
+import struct
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import pydantic_core
 
 from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
 from service.heap import freeze_heap
@@ -48,6 +68,8 @@ from service.settings import Settings
 _LOST_KEPT = 10_000
 CREATE_TIMEOUT_FACTOR = 4  # a create (cell, IK, collision world) may take this many worker timeouts
 STARTUP_TIMEOUT_S = 120.0  # a fresh worker's first answer (imports, warm-up) may take this long
+_HEADER = struct.Struct("!i")  # multiprocessing.Connection's framing: a signed 4-byte length, then the pickle
+_LONG = struct.Struct("!Q")  # after a header of -1: the 8-byte length of a message of 2 GiB or more
 
 
 @dataclass
@@ -56,13 +78,12 @@ class _Created:
     body: dict[str, Any]
 
 
-def _halted_total(metrics: Metrics) -> int:
-    return int(metrics.registry.get_sample_value("servoplan_sessions_halted_total") or 0)
-
-
 def _worker_main(conn: Any, settings: Settings) -> None:
-    """One worker: a SessionManager answering calls from the pipe, sweeping its watchdog.
-    Every answer is (status, payload, live sessions, sessions halted so far)."""
+    """One worker: a SessionManager answering calls from its socket in order, sweeping its
+    watchdog between them. A call is (id, op, args, take_by); its answer is (id, status,
+    payload, live sessions, sessions halted so far). A call read after ``take_by``
+    (``time.monotonic``, one clock for every process of the machine) is answered
+    ``expired`` without running it."""
     import signal
 
     from service.roadmaps import RoadmapRegistry
@@ -77,41 +98,48 @@ def _worker_main(conn: Any, settings: Settings) -> None:
     while True:
         if conn.poll(settings.sweep_s):
             try:
-                op, args = conn.recv()
+                cid, op, args, take_by = conn.recv()
             except (EOFError, OSError):
                 break
             if op == "stop":
                 manager.close_all("shutdown")
-                conn.send(("ok", None, 0, _halted_total(metrics)))
+                conn.send((cid, "ok", None, 0, manager.halted_total))
                 break
+            if time.monotonic() > take_by:
+                conn.send((cid, "expired", None, manager.live_count(), manager.halted_total))
+                continue
             try:
-                if op == "create":
-                    s = manager.create(SessionCreate.model_validate(args[0]))
-                    out: Any = manager.created_body(s)
-                elif op == "step":
-                    req = args[1] if isinstance(args[1], StepRequest) else StepRequest.model_validate(args[1])
-                    out = manager.step(args[0], req)
-                elif op == "state":
-                    out = manager.state(args[0])
-                elif op == "delete":
-                    out = manager.delete(args[0])
-                elif op == "recording":
-                    path, temporary = manager.recording_file(args[0])
-                    out = (str(path), temporary)
-                elif op == "ping":
-                    out = None
-                else:
-                    raise InternalError(f"unknown worker call {op!r}")
-                reply: tuple[Any, ...] = ("ok", out)
+                reply: tuple[Any, ...] = ("ok", _answer(manager, op, args))
             except DomainError as exc:
                 reply = ("err", to_wire(exc))
             except Exception as exc:  # noqa: BLE001
                 reply = ("err", to_wire(InternalError(f"{type(exc).__name__}: {exc}")))
-            conn.send((*reply, manager.live_count(), _halted_total(metrics)))
+            conn.send((cid, *reply, manager.live_count(), manager.halted_total))
         now = time.monotonic()
         if now - last_sweep >= settings.sweep_s:
             manager.sweep()
             last_sweep = now
+
+
+def _answer(manager: Any, op: str, args: tuple[Any, ...]) -> Any:
+    """One call's payload. A step's: its body as JSON bytes, and what the HTTP process's
+    metrics count (status, reason, timings)."""
+    if op == "step":
+        req = args[1] if isinstance(args[1], StepRequest) else StepRequest.model_validate(args[1])
+        out = manager.step(args[0], req)
+        return pydantic_core.to_json(out), out.get("status", ""), out.get("reason", ""), out.get("timings_ms") or {}
+    if op == "create":
+        return manager.created_body(manager.create(SessionCreate.model_validate(args[0])))
+    if op == "state":
+        return manager.state(args[0])
+    if op == "delete":
+        return manager.delete(args[0])
+    if op == "recording":
+        path, temporary = manager.recording_file(args[0])
+        return str(path), temporary
+    if op == "ping":
+        return None
+    raise InternalError(f"unknown worker call {op!r}")
 
 
 def _warm_up(manager: Any) -> None:
@@ -124,7 +152,7 @@ def _warm_up(manager: Any) -> None:
 
 
 class _WorkerGone(Exception):
-    """The worker process died or froze; ``why`` says which."""
+    """The worker process died or froze; ``why`` says which, ``frozen``: it froze on this call."""
 
     def __init__(self, why: str, frozen: bool) -> None:
         super().__init__(why)
@@ -132,12 +160,62 @@ class _WorkerGone(Exception):
         self.frozen = frozen
 
 
+class _Expired(Exception):
+    """The worker reached the call too late and did not run it."""
+
+
+@dataclass
+class _Call:
+    op: str
+    timeout: float  # how long the worker may be on it
+    future: asyncio.Future[tuple[str, Any]]
+
+
+class _Link(asyncio.Protocol):
+    """The HTTP process's end of one worker's socket: frames in, answers to ``on_answer``."""
+
+    def __init__(self, on_answer: Any, on_lost: Any) -> None:
+        self._buf = bytearray()
+        self._on_answer = on_answer
+        self._on_lost = on_lost
+        self.transport: asyncio.Transport | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def data_received(self, data: bytes) -> None:
+        buf = self._buf
+        buf += data
+        while len(buf) >= _HEADER.size:
+            n, start = _HEADER.unpack_from(buf)[0], _HEADER.size
+            if n == -1:
+                if len(buf) < _HEADER.size + _LONG.size:
+                    return
+                n, start = _LONG.unpack_from(buf, _HEADER.size)[0], _HEADER.size + _LONG.size
+            if len(buf) < start + n:
+                return
+            message = pickle.loads(memoryview(buf)[start:start + n])
+            del buf[:start + n]
+            self._on_answer(message)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._on_lost()
+
+    def send(self, message: tuple[Any, ...]) -> None:
+        data = pickle.dumps(message, pickle.HIGHEST_PROTOCOL)
+        assert self.transport is not None
+        self.transport.write(_HEADER.pack(len(data)) + data)
+
+
 @dataclass
 class _Worker:
     proc: Any
-    conn: Any
+    sock: socket.socket
     generation: int
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    link: _Link | None = None
+    linking: asyncio.Task[Any] | None = None  # until the link is made
+    calls: collections.OrderedDict[int, _Call] = field(default_factory=collections.OrderedDict)  # unanswered, in the order sent
+    overdue: asyncio.TimerHandle | None = None  # fires when the call the worker is on has taken too long
     sessions: set[str] = field(default_factory=set)
     live: int = 0  # upper bound of its live sessions (see the module docstring)
     pending: int = 0  # creates reserved on it, not answered yet
@@ -147,205 +225,276 @@ class _Worker:
 
 
 class ShardedSessions:
-    """The ``SessionManager`` calls the app makes, answered by worker processes."""
+    """The ``SessionManager`` calls the app makes, answered by worker processes. ``start``
+    (awaited in the app's lifespan) links the workers to the running event loop; from then
+    on every count and route changes on that loop only."""
 
     def __init__(self, settings: Settings, metrics: Metrics, workers: int) -> None:
         self.settings = settings
         self.metrics = metrics
         self._ctx = mp.get_context("spawn")
-        self._lock = threading.Lock()  # routes, counts, reservations, the worker list
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._ids = itertools.count()
         self._route: dict[str, int] = {}
         self._lost: collections.OrderedDict[str, str] = collections.OrderedDict()
         self._creating = 0
         self._closing = False
-        self._workers = [self._start(g) for g in range(workers)]
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._workers = [self._spawn(g) for g in range(workers)]
         self.recording_enabled = settings.recordings_dir is not None
 
     # ---------------------------------------------------------------- processes
-    def _start(self, generation: int) -> _Worker:
-        parent, child = self._ctx.Pipe()
+    def _spawn(self, generation: int) -> _Worker:
+        parent, child = self._ctx.Pipe(duplex=True)  # a socket pair
         proc = self._ctx.Process(target=_worker_main, args=(child, self.settings), daemon=True, name="servoplan-worker")
         proc.start()
         child.close()
-        return _Worker(proc, parent, generation)
+        sock = socket.socket(fileno=os.dup(parent.fileno()))
+        parent.close()
+        return _Worker(proc, sock, generation)
 
-    def _replace(self, w: int, worker: _Worker, why: str) -> None:
-        """Kill ``worker`` (slot ``w``) and start another there; its sessions are lost."""
-        with self._lock:
-            if self._workers[w] is not worker or self._closing:
-                return  # already replaced by another caller (or shutting down)
-            worker.retired = why
-            lost = sorted(worker.sessions)
-            for sid in lost:
-                self._route.pop(sid, None)
-                self._lost[sid] = why
-            while len(self._lost) > _LOST_KEPT:
-                self._lost.popitem(last=False)
-            replacement = self._start(worker.generation + len(self._workers))
-            self._workers[w] = replacement
+    def _background(self, coro: Any) -> asyncio.Task[Any]:
+        assert self._loop is not None
+        task = self._loop.create_task(coro)
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    async def _attach(self, worker: _Worker) -> None:
+        assert self._loop is not None
+        _, link = await self._loop.create_unix_connection(lambda: _Link(lambda m: self._answered(worker, m), lambda: self._closed(worker)), sock=worker.sock)
+        worker.link = link
+
+    async def start(self) -> None:
+        """Link every worker to the running loop, then wait until each answers (its imports
+        done, within ``STARTUP_TIMEOUT_S``); a worker that does not is replaced once. Awaited
+        at start-up, before the first request."""
+        self._loop = asyncio.get_running_loop()
+        for worker in self._workers:
+            worker.linking = self._background(self._attach(worker))
+        for w in range(len(self._workers)):
+            for _ in range(2):
+                worker = self._workers[w]
+                try:
+                    await self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
+                    break
+                except _WorkerGone:
+                    continue  # replaced (by the timer or the closed socket): try the new one once
+
+    def _answered(self, worker: _Worker, message: tuple[Any, ...]) -> None:
+        cid, status, payload, live, halted = message
+        call = worker.calls.pop(cid, None)
+        worker.ready = True
+        worker.live = int(live)
+        if halted > worker.halted:
+            self.metrics.sessions_halted.inc(halted - worker.halted)
+            worker.halted = int(halted)
+        self._watch(worker)
+        if call is not None and not call.future.done():
+            call.future.set_result((status, payload))
+
+    def _watch(self, worker: _Worker) -> None:
+        """Arm the timer of the call the worker is on now: the oldest unanswered one."""
+        if worker.overdue is not None:
+            worker.overdue.cancel()
+            worker.overdue = None
+        if worker.calls and worker.retired is None:
+            assert self._loop is not None
+            cid, call = next(iter(worker.calls.items()))
+            worker.overdue = self._loop.call_later(call.timeout, self._frozen, worker, cid)
+
+    def _frozen(self, worker: _Worker, cid: int) -> None:
+        call = worker.calls.get(cid)
+        if call is not None:
+            self._retire(worker, f"its worker process did not answer within {call.timeout:g} s", frozen_on=cid)
+
+    def _closed(self, worker: _Worker) -> None:
+        """The worker's socket closed: the process exited (its end closes when it does)."""
+        if worker.retired is None and not self._closing:
+            worker.proc.join(0.5)  # exited: reaped at once
+            self._retire(worker, f"its worker process died (exit code {worker.proc.exitcode})")
+
+    def _retire(self, worker: _Worker, why: str, frozen_on: int | None = None) -> None:
+        """Kill ``worker`` and start another in its slot; its sessions are lost, its calls fail
+        (the one it froze on as frozen). On the loop; when closing, no replacement."""
+        if worker.retired is not None or worker not in self._workers:
+            return
+        w = self._workers.index(worker)
+        worker.retired = why
+        if worker.overdue is not None:
+            worker.overdue.cancel()
+        lost = sorted(worker.sessions)
+        for sid in lost:
+            self._route.pop(sid, None)
+            self._lost[sid] = why
+        while len(self._lost) > _LOST_KEPT:
+            self._lost.popitem(last=False)
+        for cid, call in worker.calls.items():
+            if not call.future.done():
+                call.future.set_exception(_WorkerGone(why, frozen=cid == frozen_on))
+        worker.calls.clear()
         if worker.proc.is_alive():
             worker.proc.kill()
-        worker.proc.join(5)
-        worker.conn.close()
+        if worker.link is not None and worker.link.transport is not None:
+            worker.link.transport.abort()
+        if self._closing:
+            return
+        replacement = self._spawn(worker.generation + len(self._workers))
+        self._workers[w] = replacement
+        replacement.linking = self._background(self._attach(replacement))
+        self._background(asyncio.to_thread(worker.proc.join, 5))
         log_event("worker.replaced", level="error", worker=w, pid=worker.proc.pid, new_pid=replacement.proc.pid, reason=why, sessions_lost=len(lost))
         if lost and self.settings.recordings_dir is not None:
             threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
 
-    def _exchange(self, worker: _Worker, op: str, args: tuple[Any, ...], timeout: float) -> tuple[Any, ...]:
+    # ------------------------------------------------------------------- calls
+    async def _exchange(self, worker: _Worker, op: str, args: tuple[Any, ...], timeout: float) -> tuple[str, Any]:
+        """Send one call and await its answer (status, payload); ``_WorkerGone`` when the worker
+        is or gets retired before it answers."""
+        if worker.retired is None and worker.link is None and worker.linking is not None:
+            await asyncio.shield(worker.linking)
+        if worker.retired is not None:
+            raise _WorkerGone(worker.retired, frozen=False)
+        assert self._loop is not None and worker.link is not None
+        queue_s = self.settings.worker_timeout_s if worker.ready else max(self.settings.worker_timeout_s, STARTUP_TIMEOUT_S)
         if not worker.ready:
             timeout = max(timeout, STARTUP_TIMEOUT_S)
-        if not worker.lock.acquire(timeout=timeout):
-            raise unavailable(f"the worker process holding this session did not take the call within {timeout:g} s; retry")
-        try:
-            try:
-                worker.conn.send((op, args))
-                if not worker.conn.poll(timeout):
-                    alive = worker.proc.is_alive()
-                    raise _WorkerGone(f"its worker process did not answer within {timeout:g} s" if alive else "its worker process died", frozen=alive)
-                reply = worker.conn.recv()
-            except (EOFError, OSError) as exc:
-                raise _WorkerGone(f"its worker process died ({type(exc).__name__}, exit code {worker.proc.exitcode})", frozen=False) from None
-        finally:
-            worker.lock.release()
-        status, payload, live, halted = reply
-        worker.ready = True
-        with self._lock:
-            worker.live = int(live)
-            if halted > worker.halted:
-                self.metrics.sessions_halted.inc(halted - worker.halted)
-                worker.halted = int(halted)
-        return status, payload
+        cid = next(self._ids)
+        future: asyncio.Future[tuple[str, Any]] = self._loop.create_future()
+        worker.calls[cid] = _Call(op, timeout, future)
+        worker.link.send((cid, op, args, time.monotonic() + queue_s))
+        if len(worker.calls) == 1:
+            self._watch(worker)
+        return await future
 
-    def _call(self, w: int, op: str, *args: Any, sid: str | None = None) -> Any:
-        with self._lock:
-            worker = self._workers[w]
+    async def _call(self, w: int, op: str, *args: Any, sid: str | None = None) -> Any:
+        worker = self._workers[w]
         timeout = self.settings.worker_timeout_s * (CREATE_TIMEOUT_FACTOR if op == "create" else 1)
         try:
-            status, payload = self._exchange(worker, op, args, timeout)
+            status, payload = await self._exchange(worker, op, args, timeout)
         except _WorkerGone as gone:
-            self._replace(w, worker, gone.why)
-            if worker.retired is not None and worker.retired != gone.why:  # replaced meanwhile (the sweep): that is why
-                raise worker_lost(sid, worker.retired) if sid else unavailable(f"{worker.retired}; it was restarted, retry") from None
             if gone.frozen:
                 raise unavailable(f"{'session ' + repr(sid) + ': ' if sid else ''}{gone.why}; it was restarted and its sessions are lost (they answer 410)") from None
             raise worker_lost(sid, gone.why) if sid else unavailable(f"{gone.why}; it was restarted, retry") from None
+        if status == "expired":
+            raise unavailable(f"the worker process holding this session did not take the call within {self.settings.worker_timeout_s:g} s; retry")
         if status == "err":
             raise from_wire(payload)
         return payload
 
+    def _blocking(self, coro: Any) -> Any:
+        """Run a call's coroutine on the service's loop from a route's thread, and wait for it."""
+        loop = self._loop
+        try:
+            on_loop = asyncio.get_running_loop() is loop
+        except RuntimeError:
+            on_loop = False
+        if loop is None or on_loop:
+            coro.close()
+            raise InternalError("a worker call was made outside a thread of the running service")
+        return asyncio.run_coroutine_threadsafe(coro, loop).result()
+
     def _worker_of(self, sid: str) -> int:
-        with self._lock:
-            w = self._route.get(sid)
-            lost = self._lost.get(sid)
+        w = self._route.get(sid)
         if w is None:
+            lost = self._lost.get(sid)
             if lost is not None:
                 raise worker_lost(sid, lost)
             raise not_found(f"no session {sid!r}: create one with POST /v1/sessions (sessions do not survive a restart of the service)")
         return w
 
-    # ------------------------------------------------------------------- calls
     def live_count(self) -> int:
-        """Live sessions (an upper bound, never a pipe call: see the module docstring)."""
-        with self._lock:
-            return sum(wk.live for wk in self._workers) + self._creating
+        """Live sessions (an upper bound, never a worker call: see the module docstring)."""
+        return sum(wk.live for wk in self._workers) + self._creating
 
-    def create(self, body: SessionCreate) -> _Created:
-        with self._lock:
-            if sum(wk.live for wk in self._workers) + self._creating >= self.settings.max_sessions:
-                raise too_many_sessions(self.settings.max_sessions)
-            self._creating += 1
-            w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
-            reserved = self._workers[w]
-            reserved.pending += 1
+    async def _create(self, body: SessionCreate) -> _Created:
+        if sum(wk.live for wk in self._workers) + self._creating >= self.settings.max_sessions:
+            raise too_many_sessions(self.settings.max_sessions)
+        self._creating += 1
+        w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
+        reserved = self._workers[w]
+        reserved.pending += 1
         try:
-            out = self._call(w, "create", body.model_dump(mode="json"))
-            with self._lock:
-                worker = self._workers[w]
-                if worker is not reserved:  # pragma: no cover - replaced between the answer and here
-                    raise worker_lost(out["id"], reserved.retired or "its worker process was replaced")
-                worker.sessions.add(out["id"])
-                self._route[out["id"]] = w
+            out = await self._call(w, "create", body.model_dump(mode="json"))
+            if self._workers[w] is not reserved:  # pragma: no cover - replaced between the answer and here
+                raise worker_lost(out["id"], reserved.retired or "its worker process was replaced")
+            reserved.sessions.add(out["id"])
+            self._route[out["id"]] = w
         finally:
-            with self._lock:
-                self._creating -= 1
-                reserved.pending -= 1
+            self._creating -= 1
+            reserved.pending -= 1
         self.metrics.sessions_created.inc()
         return _Created(out["id"], out)
+
+    def create(self, body: SessionCreate) -> _Created:
+        return self._blocking(self._create(body))
 
     def created_body(self, s: _Created) -> dict[str, Any]:
         return s.body
 
-    def step(self, sid: str, req: StepRequest) -> dict[str, Any]:
+    async def step_json(self, sid: str, req: StepRequest) -> bytes:
+        """One step, awaited on the loop: the JSON bytes of its answer, encoded by the worker."""
         t0 = time.perf_counter()
-        out = self._call(self._worker_of(sid), "step", sid, req, sid=sid)
-        self.metrics.observe_step(out.get("status", ""), out.get("reason", ""), time.perf_counter() - t0, out.get("timings_ms") or {})
-        return out
+        body, status, reason, timings = await self._call(self._worker_of(sid), "step", sid, req, sid=sid)
+        self.metrics.observe_step(status, reason, time.perf_counter() - t0, timings)
+        return body
+
+    async def _state(self, sid: str) -> dict[str, Any]:
+        return await self._call(self._worker_of(sid), "state", sid, sid=sid)
 
     def state(self, sid: str) -> dict[str, Any]:
-        return self._call(self._worker_of(sid), "state", sid, sid=sid)
+        return self._blocking(self._state(sid))
 
-    def delete(self, sid: str) -> dict[str, Any]:
+    async def _delete(self, sid: str) -> dict[str, Any]:
         w = self._worker_of(sid)
-        out = self._call(w, "delete", sid, sid=sid)
-        with self._lock:
-            self._route.pop(sid, None)
-            self._workers[w].sessions.discard(sid)
+        out = await self._call(w, "delete", sid, sid=sid)
+        self._route.pop(sid, None)
+        self._workers[w].sessions.discard(sid)
         return out
 
-    def recording_file(self, sid: str) -> tuple[Path, bool]:
-        with self._lock:
-            routed = sid in self._route
-        if not routed:
+    def delete(self, sid: str) -> dict[str, Any]:
+        return self._blocking(self._delete(sid))
+
+    async def _recording_file(self, sid: str) -> tuple[Path, bool]:
+        if sid not in self._route:
             past = past_recording(self.settings.recordings_dir, sid)
             if past is not None:
                 return past, False  # a lost session's, or one of an earlier run
-        path, temporary = self._call(self._worker_of(sid), "recording", sid, sid=sid)
+        path, temporary = await self._call(self._worker_of(sid), "recording", sid, sid=sid)
         return Path(path), bool(temporary)
 
-    def wait_ready(self) -> None:
-        """Block until every worker answers (its imports done), each within ``worker_timeout_s``;
-        a worker that does not is replaced once. Called at start-up, before the first request."""
-        for w in range(len(self._workers)):
-            for _ in range(2):
-                with self._lock:
-                    worker = self._workers[w]
-                try:
-                    self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
-                    break
-                except _WorkerGone as gone:
-                    self._replace(w, worker, f"{gone.why} at start-up")
+    def recording_file(self, sid: str) -> tuple[Path, bool]:
+        return self._blocking(self._recording_file(sid))
 
-    def sweep(self) -> None:
+    async def sweep(self) -> None:
         """Each worker sweeps its own sessions; here: replace dead or unresponsive workers,
-        refresh the live counts (a worker busy answering a call is left alone)."""
+        refresh the live counts (a worker with calls in flight is left to their timers)."""
         for w in range(len(self._workers)):
-            with self._lock:
-                worker = self._workers[w]
-                if self._closing:
-                    return
+            if self._closing:
+                return
+            worker = self._workers[w]
             if not worker.proc.is_alive():
-                self._replace(w, worker, f"its worker process died (exit code {worker.proc.exitcode})")
+                self._retire(worker, f"its worker process died (exit code {worker.proc.exitcode})")
                 continue
-            if worker.lock.locked() or not worker.ready:
-                continue  # answering a call, or still starting (the caller's timeout covers it)
+            if worker.calls or not worker.ready or worker.link is None:
+                continue
             try:
-                self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
-            except _WorkerGone as gone:
-                self._replace(w, worker, gone.why)
-            except DomainError:
-                pass
+                await self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
+            except _WorkerGone:
+                pass  # retired by its timer: replaced already
 
-    def close_all(self, why: str = "shutdown") -> None:
-        with self._lock:
-            self._closing = True
-            workers = list(self._workers)
+    async def close_all(self, why: str = "shutdown") -> None:
+        self._closing = True
+        workers = list(self._workers)
         for worker in workers:
             try:
-                self._exchange(worker, "stop", (), self.settings.worker_timeout_s)
-            except (_WorkerGone, DomainError, EOFError, OSError, BrokenPipeError):
+                await self._exchange(worker, "stop", (), self.settings.worker_timeout_s)
+            except _WorkerGone:
                 pass
         for worker in workers:
-            worker.proc.join(timeout=10)
+            await asyncio.to_thread(worker.proc.join, 10)
             if worker.proc.is_alive():
                 worker.proc.kill()
-                worker.proc.join(5)
+                await asyncio.to_thread(worker.proc.join, 5)
+            if worker.link is not None and worker.link.transport is not None:
+                worker.link.transport.close()
