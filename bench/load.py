@@ -4,7 +4,7 @@ own cell-controller process over the WebSocket stream.
 ``load`` is the service as ``servoplan serve`` starts it by default (one process: the
 sessions live in the HTTP process): 24 sessions (the budget), then a sweep of session
 counts, with and without recording, for the largest count that holds. ``load-workers``
-is the deployment for loads beyond one core: ``--workers 2`` and every session recorded.
+is the same against the deployment for loads beyond one core, ``--workers 2``.
 
 The cell controllers are the simulator here, so their CPU is spent on the same two
 cores as the service's. Each is as cheap as a real one: per period it reads the joints
@@ -97,6 +97,7 @@ def _control(url: str, cell_name: str, seed: int, start_at: float, duration: flo
     period = 1.0 / rate
     lat: list[float] = []
     errors = 0
+    first_error = ""
     with ServoClient(url) as client:
         sid = client.create_session(cell_name, q0=q)
         stream = client.stream(sid)
@@ -113,8 +114,9 @@ def _control(url: str, cell_name: str, seed: int, start_at: float, duration: flo
                 answer = stream.step(q, uv, k * period)
                 lat.append((time.perf_counter() - t0) * 1e3)
                 q = q + period * np.asarray(answer["qdot"], dtype=float)
-            except Exception:  # noqa: BLE001
+            except Exception as exc:  # noqa: BLE001
                 errors += 1
+                first_error = first_error or f"{type(exc).__name__}: {exc}"
             k += 1
             sleep = start + k * period - time.perf_counter()
             if sleep > 0:
@@ -122,7 +124,7 @@ def _control(url: str, cell_name: str, seed: int, start_at: float, duration: flo
         cpu = time.process_time() - cpu0
         stream.close()
         client.delete(sid)
-    return {"lat": lat, "errors": errors, "cpu_s": cpu}
+    return {"lat": lat, "errors": errors, "cpu_s": cpu, "failed": first_error and f"a step failed: {first_error}"}
 
 
 def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: int, duration: float, record: bool, workers: int, status) -> dict:  # noqa: ANN001
@@ -131,11 +133,14 @@ def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: 
 
     what = f"{workers} session process{'es' if workers > 1 else ''}, recording {'on' if record else 'off'}"
     status(f"starting the service ({what})")
-    proc, url = start_local_service(tmp, record, workers, env={"SERVOPLAN_MAX_SESSIONS": str(max(16, n_sessions + 4))})
+    start_in = 3.0 + 0.25 * n_sessions  # every session created first (the pool's processes are warm)
+    # the sessions wait for the common start without a step: the watchdog must outlast that wait
+    env = {"SERVOPLAN_MAX_SESSIONS": str(max(16, n_sessions + 4)), "SERVOPLAN_WATCHDOG_S": f"{start_in + 30.0:g}"}
+    proc, url = start_local_service(tmp, record, workers, env=env)
     try:
         status(f"{n_sessions} cell controllers at {RATE:.0f} Hz for {duration:.0f} s ({what})")
         pool = controllers.get(n_sessions)  # a larger pool is spawned and warm before the start is set
-        start_at = time.time() + 3.0 + 0.25 * n_sessions  # every session created first (the pool's processes are warm)
+        start_at = time.time() + start_in
         jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at, duration, RATE)) for i in range(n_sessions)]
         time.sleep(max(0.0, start_at - time.time()))
         cpu0 = tree_cpu_s(proc.pid)
@@ -146,7 +151,8 @@ def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: 
     lat = np.concatenate([np.asarray(g["lat"], dtype=float) for g in got]) if got else np.zeros(0)
     steps = max(1, len(lat))
     return {"lat": lat, "errors": sum(g["errors"] for g in got), "asked": n_sessions * RATE * duration, "n": n_sessions, "duration": duration,
-            "what": what, "service_ms": service_cpu * 1e3 / steps, "client_ms": sum(g["cpu_s"] for g in got) * 1e3 / steps}
+            "what": what, "service_ms": service_cpu * 1e3 / steps, "client_ms": sum(g["cpu_s"] for g in got) * 1e3 / steps,
+            "failed": sorted({g["failed"] for g in got if g.get("failed")})}
 
 
 def _holds(run: dict) -> bool:
@@ -171,7 +177,7 @@ def _figures(run: dict) -> list[Figure]:
                detail=f"{len(lat)} steps in {duration:.0f} s ({achieved:.0f} steps/s of {asked:.0f} asked); {n} controller processes on the WebSocket stream; service: {run['what']}; all on this machine"),
         Figure(f"p50 step latency, {n} sessions at 30 Hz", pct(lat, 50), "ms"),
         Figure("deadlines missed (> 33 ms)", float(np.sum(lat > DEADLINE_MS)), "steps", 0.0, detail=f"of {len(lat)}"),
-        Figure("errors", float(run["errors"]), "requests", 0.0),
+        Figure("errors", float(run["errors"]), "requests", 0.0, detail="; ".join(run["failed"][:3])),
         Figure("throughput", achieved, "steps/s", asked * 0.97, compare=">="),
         Figure("service CPU per step", run["service_ms"], "ms", detail="the service's processes (all threads, /proc schedstat) over the run, per answered step"),
         Figure("cell-controller CPU per step", run["client_ms"], "ms", detail="the controller processes' own CPU over their stepping windows, per step: the simulator's share of the machine"),
@@ -179,16 +185,17 @@ def _figures(run: dict) -> list[Figure]:
     ]
 
 
-def _largest(probe, cap: int) -> tuple[int, list[int]]:  # noqa: ANN001
-    """The largest n in 1..cap with probe(n) true, by doubling from 1 and then bisecting (a
-    count that holds is taken to mean every smaller one does); also the counts tried, in order."""
+def _largest(probe, cap: int, start: int = 1) -> tuple[int, list[int]]:  # noqa: ANN001
+    """The largest n in 1..cap with probe(n) true, by doubling from ``start`` and then
+    bisecting (a count that holds is taken to mean every smaller one does; when ``start``
+    fails, the search bisects below it); also the counts tried, in order."""
     tried: list[int] = []
 
     def ok(n: int) -> bool:
         tried.append(n)
         return bool(probe(n))
 
-    lo, n = 0, 1
+    lo, n = 0, max(1, min(start, cap))
     while n <= cap and ok(n):
         lo, n = n, n * 2
     if n <= cap:
@@ -206,16 +213,9 @@ def _largest(probe, cap: int) -> tuple[int, list[int]]:  # noqa: ANN001
     return lo, tried
 
 
-@section("load", "24 sessions at 30 Hz against the default service (one process), and the largest count that holds")
-def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
-    """Cell controllers, each its own process with its own connection (the WebSocket
-    stream) and simulated camera (module docstring), step their sessions at 30 Hz for a
-    fixed time against ``servoplan serve`` as it starts by default; client-side latency per
-    step, deadlines missed (> 33 ms), errors, and the CPU per step of the service and of the
-    controllers. Then, with and without recording, the largest session count that holds (0
-    late, 0 errors, >= 97 % of the asked steps): doubling from 1, then bisecting. Bounded in
-    count and time, 127.0.0.1 only. On this machine the controllers share the two cores with
-    the service."""
+def _sweep(ctx: BenchContext, quick: bool, workers: int, start: int) -> list[Figure]:
+    """The budget's run (24 sessions, recording off) against ``servoplan serve --workers
+    workers``, then, with and without recording, the largest session count that holds."""
     cell = ctx.cell()
     duration = 4.0 if quick else 10.0
     sweep_s = 3.0 if quick else 6.0
@@ -227,16 +227,16 @@ def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
         with tempfile.TemporaryDirectory() as tmpd:
             tmp = Path(tmpd)
             (tmp / "roadmaps").mkdir()
-            main = _run_load(controllers, tmp, cell.name, n_main, duration, False, 1, ctx.status)
+            main = _run_load(controllers, tmp, cell.name, n_main, duration, False, workers, ctx.status)
             largest: dict[bool, int] = {}
             tried: dict[bool, list[int]] = {}
             for record in (False, True):
                 def probe(n: int, record: bool = record) -> bool:
                     if (n, record) not in results:
-                        results[(n, record)] = _run_load(controllers, tmp, cell.name, n, sweep_s, record, 1, ctx.status)
+                        results[(n, record)] = _run_load(controllers, tmp, cell.name, n, sweep_s, record, workers, ctx.status)
                     return _holds(results[(n, record)])
 
-                largest[record], tried[record] = _largest(probe, cap)
+                largest[record], tried[record] = _largest(probe, cap, 1 if quick else start)
     finally:
         controllers.close()
     figures = _figures(main)
@@ -249,23 +249,30 @@ def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
         if at is not None:
             parts.append(f"at {n}: p99 {pct(at['lat'], 99):.1f} ms; {_cpu_detail(at)}")
         if first_fail is not None:
-            parts.append(f"at {first_fail['n']} (fails): p99 {pct(first_fail['lat'], 99):.1f} ms, {int(np.sum(first_fail['lat'] > DEADLINE_MS))} late; {_cpu_detail(first_fail)}")
+            why = f"{int(np.sum(first_fail['lat'] > DEADLINE_MS))} late, {first_fail['errors']} errors" + "".join(f" ({f})" for f in first_fail["failed"][:2])
+            parts.append(f"at {first_fail['n']} (fails): p99 {pct(first_fail['lat'], 99):.1f} ms, {why}; {_cpu_detail(first_fail)}")
         name = "same, recording on" if record else "largest 30 Hz session count that holds"  # the names bench.record looks up
         figures.append(Figure(name, n, "sessions", detail="; ".join(parts) + ("; every session recorded to .rrd" if record else "")))
     return figures
 
 
-@section("load-workers", "24 sessions at 30 Hz against --workers 2, recording on")
+@section("load", "24 sessions at 30 Hz against the default service (one process), and the largest count that holds")
+def bench_load(ctx: BenchContext, quick: bool) -> list[Figure]:
+    """Cell controllers, each its own process with its own connection (the WebSocket
+    stream) and simulated camera (module docstring), step their sessions at 30 Hz for a
+    fixed time against ``servoplan serve`` as it starts by default; client-side latency per
+    step, deadlines missed (> 33 ms), errors, and the CPU per step of the service and of the
+    controllers. Then, with and without recording, the largest session count that holds (0
+    late, 0 errors, >= 97 % of the asked steps): doubling from 1, then bisecting. Bounded in
+    count and time, 127.0.0.1 only. On this machine the controllers share the two cores with
+    the service."""
+    return _sweep(ctx, quick, 1, 1)
+
+
+@section("load-workers", "24 sessions at 30 Hz against --workers 2, and the largest count that holds")
 def bench_load_workers(ctx: BenchContext, quick: bool) -> list[Figure]:
-    """The same cell controllers against ``servoplan serve --workers 2``, every session recorded."""
-    cell = ctx.cell()
-    n = 8 if quick else 24
-    controllers = _Controllers()
-    try:
-        with tempfile.TemporaryDirectory() as tmpd:
-            tmp = Path(tmpd)
-            (tmp / "roadmaps").mkdir()
-            run = _run_load(controllers, tmp, cell.name, n, 4.0 if quick else 10.0, True, 2, ctx.status)
-    finally:
-        controllers.close()
-    return _figures(run)
+    """``load`` against ``servoplan serve --workers 2`` (the sessions in two worker
+    processes, module ``service.shards``): the deployment for loads beyond one core. The
+    sweeps double from 8 (the default service's count is below that on this machine, so
+    the smaller counts would only cost time; a failing 8 bisects below it)."""
+    return _sweep(ctx, quick, 2, 8)

@@ -81,3 +81,60 @@ def test_errors_and_watchdog_across_processes(sharded) -> None:  # noqa: ANN001
         c.delete(sid)
         metrics = c.metrics()
         assert "servoplan_steps_total" in metrics
+
+
+def test_a_worker_refuses_a_call_it_reaches_too_late_and_answers_pipelined_calls_in_order(tmp_path: Path) -> None:
+    """The worker end of ``--workers``, in a real spawned process: calls sent back to back
+    (several in flight) are answered in order, each with its id; a call the worker reads after
+    its ``take_by`` is answered ``expired`` and not run (the session's step count does not
+    move), so the 503 the HTTP process gives for it never hides an executed step."""
+    import multiprocessing as mp
+
+    from service.schemas import StepRequest
+    from service.settings import Settings
+    from service.shards import _worker_main
+
+    cell = load_cell("paper-experiment")
+    plant = Plant.from_cell(cell, seed=0)
+    features = plant.model.features(cell.q0)
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe(duplex=True)
+    settings = Settings(roadmaps_dir=tmp_path, watchdog_s=60.0)
+    proc = ctx.Process(target=_worker_main, args=(child, settings), daemon=True)
+    proc.start()
+    child.close()
+    try:
+        later = time.monotonic() + 120.0
+        parent.send((1, "ping", (), later))
+        assert parent.poll(120) and parent.recv()[:2] == (1, "ok")
+        parent.send((2, "create", ({"cell": "paper-experiment"},), time.monotonic() + 60))
+        assert parent.poll(60)
+        cid, status, created, live, halted = parent.recv()
+        assert (cid, status, live, halted) == (2, "ok", 1, 0), created
+        sid = created["id"]
+
+        def req(t: float) -> StepRequest:
+            return StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": t})
+
+        parent.send((3, "step", (sid, req(0.0)), time.monotonic() - 1.0))  # already too late when read
+        parent.send((4, "state", (sid,), time.monotonic() + 60))
+        parent.send((5, "step", (sid, req(0.0)), time.monotonic() + 60))
+        parent.send((6, "state", (sid,), time.monotonic() + 60))
+        answers = []
+        for _ in range(4):
+            assert parent.poll(60)
+            answers.append(parent.recv())
+        assert [a[0] for a in answers] == [3, 4, 5, 6]
+        assert answers[0][1:3] == ("expired", None)
+        assert answers[1][1] == "ok" and answers[1][2]["steps"] == 0  # the refused step did not run
+        body, status, reason, timings = answers[2][2]
+        assert answers[2][1] == "ok" and status == "moving" and b'"qdot"' in body and timings["total_ms"] > 0
+        assert answers[3][2]["steps"] == 1
+        parent.send((7, "stop", (), time.monotonic() + 60))
+        assert parent.poll(60) and parent.recv()[:2] == (7, "ok")
+        proc.join(30)
+        assert proc.exitcode == 0
+    finally:
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
