@@ -113,6 +113,9 @@ def _control(url: str, cell_name: str, seed: int, start_at: float, duration: flo
             try:
                 answer = stream.step(q, uv, k * period)
                 lat.append((time.perf_counter() - t0) * 1e3)
+                if answer.get("reason") == "halted":  # a fast answer that is no step at all
+                    errors += 1
+                    first_error = first_error or f"halted: {answer.get('detail')}"
                 q = q + period * np.asarray(answer["qdot"], dtype=float)
             except Exception as exc:  # noqa: BLE001
                 errors += 1

@@ -1,6 +1,8 @@
 """Per-session admission of steps, the thread pools the routes run in, and ``run_step``: one admitted step.
 
-A step is CPU-bound work in a thread. Left to FastAPI's one shared pool, 60 concurrent
+In one service process a step is CPU-bound work, on the loop or in a thread (with
+``--workers N`` it runs in a worker process, ``service.shards``, and the rules below
+that concern threads do not apply; the first does). Left to FastAPI's one shared pool, 60 concurrent
 steps of one session each took a pool slot and waited there on that session's lock, and
 another session's steps queued behind them for seconds (until its watchdog halted it).
 Two rules make that impossible:

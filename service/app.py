@@ -115,7 +115,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     metrics.roadmaps.set(len(roadmaps))
     cells = CellRegistry(settings.cells_dir)
     repair_unfinished(settings.recordings_dir)  # before any session of this run writes there
-    if settings.workers > 1:
+    sharded = settings.workers > 1  # the manager's start, sweep and close are coroutines on the loop (service.shards)
+    if sharded:
         from service.shards import ShardedSessions
 
         manager: Any = ShardedSessions(settings, metrics, settings.workers)
@@ -131,8 +132,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             raise
         app.state.pools = Pools(settings.max_sessions)
         warm_up_ms = None
-        if settings.workers > 1:
-            await manager.start()  # linked to this loop; each worker warmed itself up (service.shards)
+        if sharded:
+            await manager.start()  # linked to this loop; each worker warmed itself up
         else:
             warm_up_ms = round(await asyncio.to_thread(manager.warm_up), 1)  # the first session's first step is not 30-100 ms late
         frozen = freeze_heap()
@@ -143,8 +144,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             while True:
                 await asyncio.sleep(settings.sweep_s)
                 try:
-                    if settings.workers > 1:
-                        await manager.sweep()  # on the loop: worker calls (service.shards)
+                    if sharded:
+                        await manager.sweep()
                     else:
                         await asyncio.to_thread(manager.sweep)
                 except Exception as exc:  # noqa: BLE001  # pragma: no cover
@@ -157,7 +158,7 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-            if settings.workers > 1:
+            if sharded:
                 await manager.close_all("shutdown")
             else:
                 await asyncio.to_thread(manager.close_all, "shutdown")

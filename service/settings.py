@@ -13,7 +13,7 @@
 | ``SERVOPLAN_BODY_LIMIT`` | ``262144`` | largest request body in bytes (more: 413) |
 | ``SERVOPLAN_READ_TIMEOUT_S`` | ``10`` | a request must arrive whole (headers and body) within this (else 408) |
 | ``SERVOPLAN_WORKERS`` | ``1`` | processes that hold the sessions (``servoplan serve --workers``) |
-| ``SERVOPLAN_WORKER_TIMEOUT_S`` | ``30`` | longest wait for a worker process's answer (then 503, and the worker is replaced) |
+| ``SERVOPLAN_WORKER_TIMEOUT_S`` | ``30`` | longest a worker process may be on one call (then 503, and the worker is replaced), and longest a call may wait in its queue (then 503, not run) |
 | ``SERVOPLAN_REPLICA`` | unset | this replica's name behind a load balancer: session ids become ``<name>-<hex>`` (``service.ids``) |
 """
 
@@ -53,7 +53,7 @@ class Settings:
     sweep_interval_s: float | None = None  # watchdog scan period; default min(1, watchdog_s / 4)
     workers: int = 1  # processes that hold sessions; 1: sessions live in the HTTP process
     read_timeout_s: float = 10.0  # a request must arrive whole within this (service.server)
-    worker_timeout_s: float = 30.0  # longest wait for a worker process's answer (--workers N); then 503
+    worker_timeout_s: float = 30.0  # --workers N: longest a worker may be on one call (then 503, replaced) or a call may queue (then 503, not run)
     replica: str | None = None  # name prefixed to session ids, for routing by a load balancer (service.ids)
 
     def __post_init__(self) -> None:

@@ -24,13 +24,18 @@ Isolation, the guarantees:
   ``CREATE_TIMEOUT_FACTOR`` times that, a fresh worker's first answer ``STARTUP_TIMEOUT_S``),
   or the worker is frozen; a call the worker reaches more than ``worker_timeout_s`` after it
   was sent is not executed but refused (503, retry): the worker checks that before it runs
-  the call, so a step a caller was refused is never carried out. ``/healthz`` and the
-  session cap read counts the HTTP process keeps, never a worker;
+  the call, so a step refused that way is never carried out. A caller cancelled while its
+  call is out (a closed connection) still waits for the answer, so the session's one step
+  in flight stays one. ``/healthz`` and the session cap read counts the HTTP process
+  keeps, never a worker;
 - *a dead or frozen worker is replaced*: a worker whose socket closes (the process exited),
   that leaves its current call unanswered too long, or that the watchdog sweep finds dead or
   unresponsive is killed and a new one started in its place. Its sessions are lost: each
-  answers 410 ``session_lost`` naming why (the call the worker froze on gets 503); their
-  recordings stay downloadable by id, repaired (``service.recording_files``);
+  answers 410 ``session_lost`` naming why (the call the worker froze on gets 503, and may
+  have run: its session is lost with the rest); their recordings stay downloadable by id,
+  repaired (``service.recording_files``). A slot whose replacement cannot be started is
+  retried by every sweep; a worker that does not start twice at start-up stops the service
+  from starting;
 - *one session cap*: live counts per worker are kept here, updated by every answer and by
   the sweep (an upper bound: sessions are created only through here, and only the worker's
   watchdog lowers its count), and a create reserves its place on the loop, where every count
@@ -43,10 +48,12 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import itertools
 import multiprocessing as mp
 import os
 import pickle
+import select
 import socket
 import struct
 import threading
@@ -68,6 +75,7 @@ from service.settings import Settings
 _LOST_KEPT = 10_000
 CREATE_TIMEOUT_FACTOR = 4  # a create (cell, IK, collision world) may take this many worker timeouts
 STARTUP_TIMEOUT_S = 120.0  # a fresh worker's first answer (imports, warm-up) may take this long
+STOP_GRACE_S = 10.0  # at shutdown a worker may take this much more than worker_timeout_s to close its sessions
 _HEADER = struct.Struct("!i")  # multiprocessing.Connection's framing: a signed 4-byte length, then the pickle
 _LONG = struct.Struct("!Q")  # after a header of -1: the 8-byte length of a message of 2 GiB or more
 
@@ -160,19 +168,15 @@ class _WorkerGone(Exception):
         self.frozen = frozen
 
 
-class _Expired(Exception):
-    """The worker reached the call too late and did not run it."""
-
-
-@dataclass
+@dataclass(eq=False)
 class _Call:
-    op: str
     timeout: float  # how long the worker may be on it
     future: asyncio.Future[tuple[str, Any]]
 
 
 class _Link(asyncio.Protocol):
-    """The HTTP process's end of one worker's socket: frames in, answers to ``on_answer``."""
+    """The HTTP process's end of one worker's socket: ``multiprocessing.Connection`` frames
+    in, each message to ``on_answer``; ``on_lost`` when the socket closes."""
 
     def __init__(self, on_answer: Any, on_lost: Any) -> None:
         self._buf = bytearray()
@@ -194,20 +198,24 @@ class _Link(asyncio.Protocol):
                 n, start = _LONG.unpack_from(buf, _HEADER.size)[0], _HEADER.size + _LONG.size
             if len(buf) < start + n:
                 return
-            message = pickle.loads(memoryview(buf)[start:start + n])
+            with memoryview(buf) as view:
+                message = pickle.loads(view[start:start + n])
             del buf[:start + n]
             self._on_answer(message)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._on_lost()
 
-    def send(self, message: tuple[Any, ...]) -> None:
+    def usable(self) -> bool:
+        return self.transport is not None and not self.transport.is_closing()
+
+    @staticmethod
+    def frame(message: tuple[Any, ...]) -> bytes:
         data = pickle.dumps(message, pickle.HIGHEST_PROTOCOL)
-        assert self.transport is not None
-        self.transport.write(_HEADER.pack(len(data)) + data)
+        return _HEADER.pack(len(data)) + data
 
 
-@dataclass
+@dataclass(eq=False)
 class _Worker:
     proc: Any
     sock: socket.socket
@@ -222,6 +230,12 @@ class _Worker:
     retired: str | None = None  # why it was replaced, once it was
     ready: bool = False  # it has answered once (a fresh process imports for seconds first)
     halted: int = 0  # its watchdog halts reported so far
+    seen_dead: bool = False  # a sweep found the process gone before its socket said so
+
+
+def _died(worker: _Worker) -> str:
+    code = worker.proc.exitcode
+    return f"its worker process died (exit code {code})" if code is not None else "its worker process died (its connection closed)"
 
 
 class ShardedSessions:
@@ -245,12 +259,19 @@ class ShardedSessions:
 
     # ---------------------------------------------------------------- processes
     def _spawn(self, generation: int) -> _Worker:
-        parent, child = self._ctx.Pipe(duplex=True)  # a socket pair
+        parent, child = self._ctx.Pipe(duplex=True)  # a socket pair (POSIX)
         proc = self._ctx.Process(target=_worker_main, args=(child, self.settings), daemon=True, name="servoplan-worker")
-        proc.start()
-        child.close()
-        sock = socket.socket(fileno=os.dup(parent.fileno()))
-        parent.close()
+        try:
+            proc.start()
+        finally:
+            child.close()
+        try:
+            sock = socket.socket(fileno=os.dup(parent.fileno()))
+        except OSError:
+            proc.kill()
+            raise
+        finally:
+            parent.close()
         return _Worker(proc, sock, generation)
 
     def _background(self, coro: Any) -> asyncio.Task[Any]:
@@ -262,24 +283,43 @@ class ShardedSessions:
 
     async def _attach(self, worker: _Worker) -> None:
         assert self._loop is not None
-        _, link = await self._loop.create_unix_connection(lambda: _Link(lambda m: self._answered(worker, m), lambda: self._closed(worker)), sock=worker.sock)
+        try:
+            _, link = await self._loop.create_unix_connection(lambda: _Link(lambda m: self._answered(worker, m), lambda: self._closed(worker)), sock=worker.sock)
+        except OSError as exc:
+            self._retire(worker, f"its worker process could not be linked ({type(exc).__name__}: {exc})")
+            return
         worker.link = link
+
+    def _relink(self, w: int, worker: _Worker) -> None:
+        """Start a worker in slot ``w`` in place of the retired ``worker`` (logged when it
+        cannot be started: the sweep tries again)."""
+        try:
+            replacement = self._spawn(worker.generation + len(self._workers))
+        except OSError as exc:
+            log_event("worker.start_failed", level="error", worker=w, reason=f"{type(exc).__name__}: {exc}")
+            return
+        self._workers[w] = replacement
+        replacement.linking = self._background(self._attach(replacement))
+        log_event("worker.replaced", level="error", worker=w, pid=worker.proc.pid, new_pid=replacement.proc.pid, reason=worker.retired)
 
     async def start(self) -> None:
         """Link every worker to the running loop, then wait until each answers (its imports
-        done, within ``STARTUP_TIMEOUT_S``); a worker that does not is replaced once. Awaited
-        at start-up, before the first request."""
+        done, within ``STARTUP_TIMEOUT_S``); a worker that does not is replaced once, and
+        when its replacement does not answer either the service does not start. Awaited at
+        start-up, before the first request."""
         self._loop = asyncio.get_running_loop()
         for worker in self._workers:
             worker.linking = self._background(self._attach(worker))
         for w in range(len(self._workers)):
+            why = ""
             for _ in range(2):
-                worker = self._workers[w]
                 try:
-                    await self._exchange(worker, "ping", (), self.settings.worker_timeout_s)
+                    await self._exchange(self._workers[w], "ping", (), self.settings.worker_timeout_s)
                     break
-                except _WorkerGone:
-                    continue  # replaced (by the timer or the closed socket): try the new one once
+                except _WorkerGone as gone:
+                    why = gone.why  # replaced (by the timer or the closed socket): try the new one once
+            else:
+                raise RuntimeError(f"worker process {w} did not start twice; last: {why}")
 
     def _answered(self, worker: _Worker, message: tuple[Any, ...]) -> None:
         cid, status, payload, live, halted = message
@@ -293,7 +333,7 @@ class ShardedSessions:
         if call is not None and not call.future.done():
             call.future.set_result((status, payload))
 
-    def _watch(self, worker: _Worker) -> None:
+    def _watch(self, worker: _Worker, delay: float | None = None) -> None:
         """Arm the timer of the call the worker is on now: the oldest unanswered one."""
         if worker.overdue is not None:
             worker.overdue.cancel()
@@ -301,25 +341,34 @@ class ShardedSessions:
         if worker.calls and worker.retired is None:
             assert self._loop is not None
             cid, call = next(iter(worker.calls.items()))
-            worker.overdue = self._loop.call_later(call.timeout, self._frozen, worker, cid)
+            worker.overdue = self._loop.call_later(call.timeout if delay is None else delay, self._frozen, worker, cid)
 
     def _frozen(self, worker: _Worker, cid: int) -> None:
         call = worker.calls.get(cid)
-        if call is not None:
-            self._retire(worker, f"its worker process did not answer within {call.timeout:g} s", frozen_on=cid)
+        if call is None or worker.retired is not None:
+            return
+        if select.select([worker.sock], [], [], 0)[0]:  # its answer is here, not read yet (a busy loop): read it first
+            self._watch(worker, delay=0.01)
+            return
+        self._retire(worker, f"its worker process did not answer within {call.timeout:g} s", frozen_on=cid)
 
     def _closed(self, worker: _Worker) -> None:
-        """The worker's socket closed: the process exited (its end closes when it does)."""
-        if worker.retired is None and not self._closing:
-            worker.proc.join(0.5)  # exited: reaped at once
-            self._retire(worker, f"its worker process died (exit code {worker.proc.exitcode})")
+        """The worker's socket closed: the process exited (its end closes when it does).
+        Every answer it sent before has been read by now."""
+        if worker.retired is not None:
+            return
+        if self._closing and not worker.calls:
+            worker.retired = "the service shut down"  # its answer to stop came first
+            return
+        if not self._closing:
+            worker.proc.join(0.05)  # exited: reaped at once (the exit code for the message)
+        self._retire(worker, _died(worker))
 
     def _retire(self, worker: _Worker, why: str, frozen_on: int | None = None) -> None:
         """Kill ``worker`` and start another in its slot; its sessions are lost, its calls fail
         (the one it froze on as frozen). On the loop; when closing, no replacement."""
-        if worker.retired is not None or worker not in self._workers:
+        if worker.retired is not None:
             return
-        w = self._workers.index(worker)
         worker.retired = why
         if worker.overdue is not None:
             worker.overdue.cancel()
@@ -337,39 +386,55 @@ class ShardedSessions:
             worker.proc.kill()
         if worker.link is not None and worker.link.transport is not None:
             worker.link.transport.abort()
-        if self._closing:
-            return
-        replacement = self._spawn(worker.generation + len(self._workers))
-        self._workers[w] = replacement
-        replacement.linking = self._background(self._attach(replacement))
         self._background(asyncio.to_thread(worker.proc.join, 5))
-        log_event("worker.replaced", level="error", worker=w, pid=worker.proc.pid, new_pid=replacement.proc.pid, reason=why, sessions_lost=len(lost))
         if lost and self.settings.recordings_dir is not None:
             threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
+        slot = next((w for w, current in enumerate(self._workers) if current is worker), None)
+        log_event("worker.retired", level="error", worker=slot, pid=worker.proc.pid, reason=why, sessions_lost=len(lost))
+        if slot is not None and not self._closing:
+            self._relink(slot, worker)
 
     # ------------------------------------------------------------------- calls
     async def _exchange(self, worker: _Worker, op: str, args: tuple[Any, ...], timeout: float) -> tuple[str, Any]:
         """Send one call and await its answer (status, payload); ``_WorkerGone`` when the worker
-        is or gets retired before it answers."""
+        is or gets retired before it answers. A caller cancelled meanwhile still waits for
+        the answer (bounded by the worker's timer) before it gives up: until then the call
+        may be running, and the session's admission (``StepAdmission``) must stay held."""
         if worker.retired is None and worker.link is None and worker.linking is not None:
             await asyncio.shield(worker.linking)
+        if worker.retired is None and (worker.link is None or not worker.link.usable()):
+            self._retire(worker, _died(worker))
         if worker.retired is not None:
             raise _WorkerGone(worker.retired, frozen=False)
-        assert self._loop is not None and worker.link is not None
-        queue_s = self.settings.worker_timeout_s if worker.ready else max(self.settings.worker_timeout_s, STARTUP_TIMEOUT_S)
+        if self._closing and op != "stop":
+            raise unavailable("the service is shutting down")
+        assert self._loop is not None and worker.link is not None and worker.link.transport is not None
+        queue_s = self._queue_s(worker)
         if not worker.ready:
             timeout = max(timeout, STARTUP_TIMEOUT_S)
         cid = next(self._ids)
+        frame = _Link.frame((cid, op, args, time.monotonic() + queue_s))
         future: asyncio.Future[tuple[str, Any]] = self._loop.create_future()
-        worker.calls[cid] = _Call(op, timeout, future)
-        worker.link.send((cid, op, args, time.monotonic() + queue_s))
+        worker.calls[cid] = _Call(timeout, future)
+        worker.link.transport.write(frame)
         if len(worker.calls) == 1:
             self._watch(worker)
-        return await future
+        try:
+            return await asyncio.shield(future)
+        except asyncio.CancelledError:
+            with contextlib.suppress(Exception):
+                await asyncio.shield(future)
+            raise
+
+    def _queue_s(self, worker: _Worker) -> float:
+        """How long after it is sent a call may wait in the worker's queue before the worker
+        refuses it: ``worker_timeout_s``, or the start-up allowance before its first answer."""
+        return self.settings.worker_timeout_s if worker.ready else max(self.settings.worker_timeout_s, STARTUP_TIMEOUT_S)
 
     async def _call(self, w: int, op: str, *args: Any, sid: str | None = None) -> Any:
         worker = self._workers[w]
         timeout = self.settings.worker_timeout_s * (CREATE_TIMEOUT_FACTOR if op == "create" else 1)
+        queue_s = self._queue_s(worker)
         try:
             status, payload = await self._exchange(worker, op, args, timeout)
         except _WorkerGone as gone:
@@ -377,7 +442,8 @@ class ShardedSessions:
                 raise unavailable(f"{'session ' + repr(sid) + ': ' if sid else ''}{gone.why}; it was restarted and its sessions are lost (they answer 410)") from None
             raise worker_lost(sid, gone.why) if sid else unavailable(f"{gone.why}; it was restarted, retry") from None
         if status == "expired":
-            raise unavailable(f"the worker process holding this session did not take the call within {self.settings.worker_timeout_s:g} s; retry")
+            whose = "holding this session" if sid else "chosen for this call"
+            raise unavailable(f"the worker process {whose} did not take the call within {queue_s:g} s (it was busy); the call was not run, retry")
         if status == "err":
             raise from_wire(payload)
         return payload
@@ -408,7 +474,7 @@ class ShardedSessions:
         return sum(wk.live for wk in self._workers) + self._creating
 
     async def _create(self, body: SessionCreate) -> _Created:
-        if sum(wk.live for wk in self._workers) + self._creating >= self.settings.max_sessions:
+        if self.live_count() >= self.settings.max_sessions:
             raise too_many_sessions(self.settings.max_sessions)
         self._creating += 1
         w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
@@ -467,14 +533,22 @@ class ShardedSessions:
         return self._blocking(self._recording_file(sid))
 
     async def sweep(self) -> None:
-        """Each worker sweeps its own sessions; here: replace dead or unresponsive workers,
-        refresh the live counts (a worker with calls in flight is left to their timers)."""
+        """Each worker sweeps its own sessions; here: start a worker in a slot whose
+        replacement could not be started, retire a dead process (its socket normally says so
+        first, after its last answers are read; a process found dead by two sweeps in a row is
+        retired here), ping idle workers (a frozen one is retired by the ping's timer), which
+        also refreshes the live counts."""
         for w in range(len(self._workers)):
             if self._closing:
                 return
             worker = self._workers[w]
+            if worker.retired is not None:
+                self._relink(w, worker)
+                continue
             if not worker.proc.is_alive():
-                self._retire(worker, f"its worker process died (exit code {worker.proc.exitcode})")
+                if worker.seen_dead or worker.link is None:
+                    self._retire(worker, _died(worker))
+                worker.seen_dead = True
                 continue
             if worker.calls or not worker.ready or worker.link is None:
                 continue
@@ -484,17 +558,19 @@ class ShardedSessions:
                 pass  # retired by its timer: replaced already
 
     async def close_all(self, why: str = "shutdown") -> None:
+        """Stop every worker (each closes its sessions and recordings first), all at once; a
+        worker gets ``worker_timeout_s`` plus ``STOP_GRACE_S`` for that, then it is killed."""
         self._closing = True
         workers = list(self._workers)
-        for worker in workers:
-            try:
-                await self._exchange(worker, "stop", (), self.settings.worker_timeout_s)
-            except _WorkerGone:
-                pass
-        for worker in workers:
+
+        async def stop(worker: _Worker) -> None:
+            with contextlib.suppress(_WorkerGone):
+                await self._exchange(worker, "stop", (), self.settings.worker_timeout_s + STOP_GRACE_S)
             await asyncio.to_thread(worker.proc.join, 10)
             if worker.proc.is_alive():
                 worker.proc.kill()
                 await asyncio.to_thread(worker.proc.join, 5)
             if worker.link is not None and worker.link.transport is not None:
                 worker.link.transport.close()
+
+        await asyncio.gather(*(stop(worker) for worker in workers))

@@ -138,3 +138,86 @@ def test_a_worker_refuses_a_call_it_reaches_too_late_and_answers_pipelined_calls
         if proc.is_alive():
             proc.kill()
             proc.join(5)
+
+
+def test_the_link_reads_connection_frames_however_they_are_split() -> None:
+    """``_Link`` parses ``multiprocessing.Connection``'s framing: the real bytes of four
+    messages (one of 300 kB, past the socket's buffer and Connection's 16 kB split point),
+    fed one byte at a time and then all at once, give the four messages in order."""
+    import multiprocessing.connection as mpc
+    import socket
+
+    from service.shards import _Link
+
+    messages = [(1, "ok", None, 0, 0), (2, "ok", (b"x" * 300_000, "moving", "", {"total_ms": 1.0}), 1, 0), (3, "err", {"code": "x"}, 1, 2), (4, "expired", None, 1, 2)]
+    a, b = socket.socketpair()
+    conn = mpc.Connection(os.dup(a.fileno()))
+    raw = bytearray()
+
+    def read() -> None:  # until end of file: both descriptors of the other end closed
+        while chunk := b.recv(1 << 16):
+            raw.extend(chunk)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    for m in messages:
+        conn.send(m)
+    conn.close()
+    a.close()
+    reader.join(10)
+    assert len(raw) > 300_000
+    for chunks in ([bytes([c]) for c in raw], [bytes(raw)]):
+        got: list[tuple] = []
+        link = _Link(got.append, lambda: None)
+        for chunk in chunks:
+            link.data_received(chunk)
+        assert got == messages
+    b.close()
+
+
+def test_a_call_a_busy_worker_reaches_too_late_is_refused_and_not_run(tmp_path: Path) -> None:
+    """``ShardedSessions`` with a real worker process: while the worker is stopped (SIGSTOP)
+    for longer than ``worker_timeout_s`` but shorter than the timer of the call it is on (a
+    create's is 4 times longer), a create and a step queue behind; resumed, the worker
+    refuses both unrun: each caller gets 503 saying the call was not run, the session's step
+    count does not move, no session is added, the worker is kept, and the next step is answered."""
+    import asyncio
+    import signal
+
+    from service.errors import Unavailable
+    from service.metrics import Metrics
+    from service.schemas import SessionCreate, StepRequest
+    from service.settings import Settings
+    from service.shards import ShardedSessions
+
+    cell = load_cell("paper-experiment")
+    features = Plant.from_cell(cell, seed=0).model.features(cell.q0)
+    req = StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": 0.0})
+    settings = Settings(roadmaps_dir=tmp_path, watchdog_s=60.0, worker_timeout_s=1.0, workers=2)
+
+    async def scenario() -> None:
+        ss = ShardedSessions(settings, Metrics(), 1)
+        try:
+            await ss.start()
+            sid = (await ss._create(SessionCreate(cell="paper-experiment"))).id
+            worker = ss._workers[0]
+            pid = worker.proc.pid
+            os.kill(pid, signal.SIGSTOP)
+            try:
+                create = asyncio.ensure_future(ss._create(SessionCreate(cell="paper-experiment")))
+                await asyncio.sleep(0.05)
+                step = asyncio.ensure_future(ss.step_json(sid, req))
+                await asyncio.sleep(1.5)
+            finally:
+                os.kill(pid, signal.SIGCONT)
+            for refused in (create, step):
+                with pytest.raises(Unavailable, match="did not take the call within 1 s .*the call was not run"):
+                    await asyncio.wait_for(refused, 30)
+            assert ss._workers[0] is worker and worker.retired is None
+            assert (await ss._state(sid))["steps"] == 0 and ss.live_count() == 1
+            assert b'"status":"moving"' in await ss.step_json(sid, req)
+            assert (await ss._state(sid))["steps"] == 1
+        finally:
+            await ss.close_all()
+
+    asyncio.run(scenario())
