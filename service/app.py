@@ -115,7 +115,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
     metrics.roadmaps.set(len(roadmaps))
     cells = CellRegistry(settings.cells_dir)
     repair_unfinished(settings.recordings_dir)  # before any session of this run writes there
-    if settings.workers > 1:
+    sharded = settings.workers > 1  # the manager's start, sweep and close are coroutines on the loop (service.shards)
+    if sharded:
         from service.shards import ShardedSessions
 
         manager: Any = ShardedSessions(settings, metrics, settings.workers)
@@ -131,8 +132,8 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             raise
         app.state.pools = Pools(settings.max_sessions)
         warm_up_ms = None
-        if hasattr(manager, "wait_ready"):
-            await asyncio.to_thread(manager.wait_ready)  # each worker warmed itself up (service.shards)
+        if sharded:
+            await manager.start()  # linked to this loop; each worker warmed itself up
         else:
             warm_up_ms = round(await asyncio.to_thread(manager.warm_up), 1)  # the first session's first step is not 30-100 ms late
         frozen = freeze_heap()
@@ -143,7 +144,10 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             while True:
                 await asyncio.sleep(settings.sweep_s)
                 try:
-                    await asyncio.to_thread(manager.sweep)
+                    if sharded:
+                        await manager.sweep()
+                    else:
+                        await asyncio.to_thread(manager.sweep)
                 except Exception as exc:  # noqa: BLE001  # pragma: no cover
                     log_event("watchdog.error", level="error", reason=f"{type(exc).__name__}: {exc}")
 
@@ -154,7 +158,10 @@ def create_app(settings: Settings | None = None, recorder_factory: RecorderFacto
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
-            await asyncio.to_thread(manager.close_all, "shutdown")
+            if sharded:
+                await manager.close_all("shutdown")
+            else:
+                await asyncio.to_thread(manager.close_all, "shutdown")
             thaw_heap()
             log_event("service.stopped")
 
