@@ -24,9 +24,9 @@ Isolation, the guarantees:
   ``CREATE_TIMEOUT_FACTOR`` times that, a fresh worker's first answer ``STARTUP_TIMEOUT_S``),
   or the worker is frozen; a call the worker reaches more than ``worker_timeout_s`` after it
   was sent is not executed but refused (503, retry): the worker checks that before it runs
-  the call, so a step refused that way is never carried out. A caller cancelled while its
-  call is out (a closed connection) still waits for the answer, so the session's one step
-  in flight stays one. ``/healthz`` and the session cap read counts the HTTP process
+  the call, so a step refused that way is never carried out. A step whose caller is
+  cancelled while it is out (uvicorn's cancel at the end of a graceful shutdown) still
+  waits for the answer, once, so the session's one step in flight stays one. ``/healthz`` and the session cap read counts the HTTP process
   keeps, never a worker;
 - *a dead or frozen worker is replaced*: a worker whose socket closes (the process exited),
   that leaves its current call unanswered too long, or that the watchdog sweep finds dead or
@@ -233,6 +233,17 @@ class _Worker:
     seen_dead: bool = False  # a sweep found the process gone before its socket said so
 
 
+def _readable(sock: socket.socket) -> bool:
+    """Whether ``sock`` has bytes to read now (``poll``: any descriptor number); False when
+    that cannot be told."""
+    try:
+        poller = select.poll()
+        poller.register(sock.fileno(), select.POLLIN)
+        return bool(poller.poll(0))
+    except (OSError, ValueError):
+        return False
+
+
 def _died(worker: _Worker) -> str:
     code = worker.proc.exitcode
     return f"its worker process died (exit code {code})" if code is not None else "its worker process died (its connection closed)"
@@ -285,8 +296,8 @@ class ShardedSessions:
         assert self._loop is not None
         try:
             _, link = await self._loop.create_unix_connection(lambda: _Link(lambda m: self._answered(worker, m), lambda: self._closed(worker)), sock=worker.sock)
-        except OSError as exc:
-            self._retire(worker, f"its worker process could not be linked ({type(exc).__name__}: {exc})")
+        except Exception as exc:  # noqa: BLE001 - the slot is retried by the sweep, not left half-linked
+            self._retire(worker, f"its worker process could not be linked ({type(exc).__name__}: {exc})", relink=False)
             return
         worker.link = link
 
@@ -319,6 +330,7 @@ class ShardedSessions:
                 except _WorkerGone as gone:
                     why = gone.why  # replaced (by the timer or the closed socket): try the new one once
             else:
+                await self.close_all()
                 raise RuntimeError(f"worker process {w} did not start twice; last: {why}")
 
     def _answered(self, worker: _Worker, message: tuple[Any, ...]) -> None:
@@ -347,7 +359,7 @@ class ShardedSessions:
         call = worker.calls.get(cid)
         if call is None or worker.retired is not None:
             return
-        if select.select([worker.sock], [], [], 0)[0]:  # its answer is here, not read yet (a busy loop): read it first
+        if _readable(worker.sock):  # its answer is here, not read yet (a busy loop): read it first
             self._watch(worker, delay=0.01)
             return
         self._retire(worker, f"its worker process did not answer within {call.timeout:g} s", frozen_on=cid)
@@ -364,15 +376,18 @@ class ShardedSessions:
             worker.proc.join(0.05)  # exited: reaped at once (the exit code for the message)
         self._retire(worker, _died(worker))
 
-    def _retire(self, worker: _Worker, why: str, frozen_on: int | None = None) -> None:
-        """Kill ``worker`` and start another in its slot; its sessions are lost, its calls fail
-        (the one it froze on as frozen). On the loop; when closing, no replacement."""
+    def _retire(self, worker: _Worker, why: str, frozen_on: int | None = None, relink: bool = True) -> None:
+        """Kill ``worker`` and start another in its slot (``relink``; else the next sweep
+        does); its sessions are lost, its calls fail (the one it froze on as frozen). On the
+        loop; when closing, no replacement."""
         if worker.retired is not None:
             return
         worker.retired = why
         if worker.overdue is not None:
             worker.overdue.cancel()
         lost = sorted(worker.sessions)
+        worker.sessions.clear()
+        worker.live = 0  # its sessions no longer count against the cap
         for sid in lost:
             self._route.pop(sid, None)
             self._lost[sid] = why
@@ -391,7 +406,7 @@ class ShardedSessions:
             threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
         slot = next((w for w, current in enumerate(self._workers) if current is worker), None)
         log_event("worker.retired", level="error", worker=slot, pid=worker.proc.pid, reason=why, sessions_lost=len(lost))
-        if slot is not None and not self._closing:
+        if slot is not None and relink and not self._closing:
             self._relink(slot, worker)
 
     # ------------------------------------------------------------------- calls
@@ -399,15 +414,16 @@ class ShardedSessions:
         """Send one call and await its answer (status, payload); ``_WorkerGone`` when the worker
         is or gets retired before it answers. A caller cancelled meanwhile still waits for
         the answer (bounded by the worker's timer) before it gives up: until then the call
-        may be running, and the session's admission (``StepAdmission``) must stay held."""
+        may be running, and the session's admission (``StepAdmission``) must stay held (a
+        step; other calls give up at once)."""
         if worker.retired is None and worker.link is None and worker.linking is not None:
             await asyncio.shield(worker.linking)
         if worker.retired is None and (worker.link is None or not worker.link.usable()):
             self._retire(worker, _died(worker))
-        if worker.retired is not None:
-            raise _WorkerGone(worker.retired, frozen=False)
         if self._closing and op != "stop":
             raise unavailable("the service is shutting down")
+        if worker.retired is not None:
+            raise _WorkerGone(worker.retired, frozen=False)
         assert self._loop is not None and worker.link is not None and worker.link.transport is not None
         queue_s = self._queue_s(worker)
         if not worker.ready:
@@ -419,6 +435,8 @@ class ShardedSessions:
         worker.link.transport.write(frame)
         if len(worker.calls) == 1:
             self._watch(worker)
+        if op != "step":
+            return await future
         try:
             return await asyncio.shield(future)
         except asyncio.CancelledError:
@@ -476,8 +494,11 @@ class ShardedSessions:
     async def _create(self, body: SessionCreate) -> _Created:
         if self.live_count() >= self.settings.max_sessions:
             raise too_many_sessions(self.settings.max_sessions)
+        usable = [i for i, wk in enumerate(self._workers) if wk.retired is None]
+        if not usable:
+            raise unavailable("no worker process is running (a replacement could not be started yet); retry")
         self._creating += 1
-        w = min(range(len(self._workers)), key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
+        w = min(usable, key=lambda i: (self._workers[i].live + self._workers[i].pending, len(self._workers[i].sessions)))
         reserved = self._workers[w]
         reserved.pending += 1
         try:
@@ -573,4 +594,4 @@ class ShardedSessions:
             if worker.link is not None and worker.link.transport is not None:
                 worker.link.transport.close()
 
-        await asyncio.gather(*(stop(worker) for worker in workers))
+        await asyncio.gather(*(stop(worker) for worker in workers), return_exceptions=True)

@@ -7,6 +7,7 @@ import subprocess
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -165,7 +166,7 @@ def test_the_link_reads_connection_frames_however_they_are_split() -> None:
     conn.close()
     a.close()
     reader.join(10)
-    assert len(raw) > 300_000
+    assert not reader.is_alive() and len(raw) > 300_000
     for chunks in ([bytes([c]) for c in raw], [bytes(raw)]):
         got: list[tuple] = []
         link = _Link(got.append, lambda: None)
@@ -205,8 +206,9 @@ def test_a_call_a_busy_worker_reaches_too_late_is_refused_and_not_run(tmp_path: 
             os.kill(pid, signal.SIGSTOP)
             try:
                 create = asyncio.ensure_future(ss._create(SessionCreate(cell="paper-experiment")))
-                await asyncio.sleep(0.05)
+                await _until(lambda: len(worker.calls) == 1)
                 step = asyncio.ensure_future(ss.step_json(sid, req))
+                await _until(lambda: len(worker.calls) == 2)
                 await asyncio.sleep(1.5)
             finally:
                 os.kill(pid, signal.SIGCONT)
@@ -216,6 +218,57 @@ def test_a_call_a_busy_worker_reaches_too_late_is_refused_and_not_run(tmp_path: 
             assert ss._workers[0] is worker and worker.retired is None
             assert (await ss._state(sid))["steps"] == 0 and ss.live_count() == 1
             assert b'"status":"moving"' in await ss.step_json(sid, req)
+            assert (await ss._state(sid))["steps"] == 1
+        finally:
+            await ss.close_all()
+
+    asyncio.run(scenario())
+
+
+async def _until(done: Any, limit_s: float = 10.0) -> None:
+    import asyncio
+
+    deadline = time.monotonic() + limit_s
+    while not done():
+        assert time.monotonic() < deadline, "condition not reached"
+        await asyncio.sleep(0.005)
+
+
+def test_a_cancelled_step_keeps_waiting_for_its_answer(tmp_path: Path) -> None:
+    """A step whose caller is cancelled while the worker has it (here: stopped) does not give
+    up until the answer is in: the caller's admission (one step per session in flight)
+    stays held meanwhile. The step runs, and the worker has no call left afterwards."""
+    import asyncio
+    import signal
+
+    from service.metrics import Metrics
+    from service.schemas import SessionCreate, StepRequest
+    from service.settings import Settings
+    from service.shards import ShardedSessions
+
+    cell = load_cell("paper-experiment")
+    features = Plant.from_cell(cell, seed=0).model.features(cell.q0)
+    req = StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": 0.0})
+    settings = Settings(roadmaps_dir=tmp_path, watchdog_s=60.0, worker_timeout_s=5.0, workers=2)
+
+    async def scenario() -> None:
+        ss = ShardedSessions(settings, Metrics(), 1)
+        try:
+            await ss.start()
+            sid = (await ss._create(SessionCreate(cell="paper-experiment"))).id
+            worker = ss._workers[0]
+            os.kill(worker.proc.pid, signal.SIGSTOP)
+            try:
+                step = asyncio.ensure_future(ss.step_json(sid, req))
+                await _until(lambda: len(worker.calls) == 1)
+                step.cancel()
+                await asyncio.sleep(0.5)
+                assert not step.done()  # still waiting for the worker's answer
+            finally:
+                os.kill(worker.proc.pid, signal.SIGCONT)
+            with pytest.raises(asyncio.CancelledError):
+                await asyncio.wait_for(step, 30)
+            assert not worker.calls and worker.retired is None
             assert (await ss._state(sid))["steps"] == 1
         finally:
             await ss.close_all()
