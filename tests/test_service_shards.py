@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import threading
 import time
 from pathlib import Path
+from collections.abc import AsyncIterator
 from typing import Any
 
 import pytest
@@ -186,22 +188,10 @@ def test_a_call_a_busy_worker_reaches_too_late_is_refused_and_not_run(tmp_path: 
     import signal
 
     from service.errors import Unavailable
-    from service.metrics import Metrics
-    from service.schemas import SessionCreate, StepRequest
-    from service.settings import Settings
-    from service.shards import ShardedSessions
-
-    cell = load_cell("paper-experiment")
-    features = Plant.from_cell(cell, seed=0).model.features(cell.q0)
-    req = StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": 0.0})
-    settings = Settings(roadmaps_dir=tmp_path, watchdog_s=60.0, worker_timeout_s=1.0, workers=2)
+    from service.schemas import SessionCreate
 
     async def scenario() -> None:
-        ss = ShardedSessions(settings, Metrics(), 1)
-        try:
-            await ss.start()
-            sid = (await ss._create(SessionCreate(cell="paper-experiment"))).id
-            worker = ss._workers[0]
+        async with _one_worker(tmp_path, 1.0) as (ss, worker, sid, req):
             pid = worker.proc.pid
             os.kill(pid, signal.SIGSTOP)
             try:
@@ -219,8 +209,6 @@ def test_a_call_a_busy_worker_reaches_too_late_is_refused_and_not_run(tmp_path: 
             assert (await ss._state(sid))["steps"] == 0 and ss.live_count() == 1
             assert b'"status":"moving"' in await ss.step_json(sid, req)
             assert (await ss._state(sid))["steps"] == 1
-        finally:
-            await ss.close_all()
 
     asyncio.run(scenario())
 
@@ -241,22 +229,8 @@ def test_a_cancelled_step_keeps_waiting_for_its_answer(tmp_path: Path) -> None:
     import asyncio
     import signal
 
-    from service.metrics import Metrics
-    from service.schemas import SessionCreate, StepRequest
-    from service.settings import Settings
-    from service.shards import ShardedSessions
-
-    cell = load_cell("paper-experiment")
-    features = Plant.from_cell(cell, seed=0).model.features(cell.q0)
-    req = StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": 0.0})
-    settings = Settings(roadmaps_dir=tmp_path, watchdog_s=60.0, worker_timeout_s=5.0, workers=2)
-
     async def scenario() -> None:
-        ss = ShardedSessions(settings, Metrics(), 1)
-        try:
-            await ss.start()
-            sid = (await ss._create(SessionCreate(cell="paper-experiment"))).id
-            worker = ss._workers[0]
+        async with _one_worker(tmp_path, 5.0) as (ss, worker, sid, req):
             os.kill(worker.proc.pid, signal.SIGSTOP)
             try:
                 step = asyncio.ensure_future(ss.step_json(sid, req))
@@ -270,7 +244,26 @@ def test_a_cancelled_step_keeps_waiting_for_its_answer(tmp_path: Path) -> None:
                 await asyncio.wait_for(step, 30)
             assert not worker.calls and worker.retired is None
             assert (await ss._state(sid))["steps"] == 1
-        finally:
-            await ss.close_all()
 
     asyncio.run(scenario())
+
+
+@contextlib.asynccontextmanager
+async def _one_worker(tmp_path: Path, worker_timeout_s: float) -> AsyncIterator[tuple[Any, Any, str, Any]]:
+    """A started ``ShardedSessions`` with one real worker process and one paper-experiment
+    session on it: (sessions, the worker, the session id, a step request at q0)."""
+    from service.metrics import Metrics
+    from service.schemas import SessionCreate, StepRequest
+    from service.settings import Settings
+    from service.shards import ShardedSessions
+
+    cell = load_cell("paper-experiment")
+    features = Plant.from_cell(cell, seed=0).model.features(cell.q0)
+    req = StepRequest.model_validate({"q": list(cell.q0), "features": features.tolist(), "t": 0.0})
+    ss = ShardedSessions(Settings(roadmaps_dir=tmp_path, watchdog_s=60.0, worker_timeout_s=worker_timeout_s, workers=2), Metrics(), 1)
+    try:
+        await ss.start()
+        sid = (await ss._create(SessionCreate(cell="paper-experiment"))).id
+        yield ss, ss._workers[0], sid, req
+    finally:
+        await ss.close_all()
