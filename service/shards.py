@@ -103,6 +103,10 @@ def _worker_main(conn: Any, settings: Settings) -> None:
     _warm_up(manager)
     freeze_heap()
     last_sweep = time.monotonic()
+
+    def answer(cid: int, status: str, payload: Any) -> None:
+        conn.send((cid, status, payload, manager.live_count(), manager.halted_total))
+
     while True:
         if conn.poll(settings.sweep_s):
             try:
@@ -110,19 +114,18 @@ def _worker_main(conn: Any, settings: Settings) -> None:
             except (EOFError, OSError):
                 break
             if op == "stop":
-                manager.close_all("shutdown")
-                conn.send((cid, "ok", None, 0, manager.halted_total))
+                manager.close_all(*args)
+                answer(cid, "ok", None)
                 break
             if time.monotonic() > take_by:
-                conn.send((cid, "expired", None, manager.live_count(), manager.halted_total))
+                answer(cid, "expired", None)
                 continue
             try:
-                reply: tuple[Any, ...] = ("ok", _answer(manager, op, args))
+                answer(cid, "ok", _answer(manager, op, args))
             except DomainError as exc:
-                reply = ("err", to_wire(exc))
+                answer(cid, "err", to_wire(exc))
             except Exception as exc:  # noqa: BLE001
-                reply = ("err", to_wire(InternalError(f"{type(exc).__name__}: {exc}")))
-            conn.send((cid, *reply, manager.live_count(), manager.halted_total))
+                answer(cid, "err", to_wire(InternalError(f"{type(exc).__name__}: {exc}")))
         now = time.monotonic()
         if now - last_sweep >= settings.sweep_s:
             manager.sweep()
@@ -133,8 +136,7 @@ def _answer(manager: Any, op: str, args: tuple[Any, ...]) -> Any:
     """One call's payload. A step's: its body as JSON bytes, and what the HTTP process's
     metrics count (status, reason, timings)."""
     if op == "step":
-        req = args[1] if isinstance(args[1], StepRequest) else StepRequest.model_validate(args[1])
-        out = manager.step(args[0], req)
+        out = manager.step(args[0], args[1])  # a StepRequest, validated by the HTTP process
         return pydantic_core.to_json(out), out.get("status", ""), out.get("reason", ""), out.get("timings_ms") or {}
     if op == "create":
         return manager.created_body(manager.create(SessionCreate.model_validate(args[0])))
@@ -579,14 +581,14 @@ class ShardedSessions:
                 pass  # retired by its timer: replaced already
 
     async def close_all(self, why: str = "shutdown") -> None:
-        """Stop every worker (each closes its sessions and recordings first), all at once; a
-        worker gets ``worker_timeout_s`` plus ``STOP_GRACE_S`` for that, then it is killed."""
+        """Stop every worker (each closes its sessions and recordings first, for ``why``), all
+        at once; a worker gets ``worker_timeout_s`` plus ``STOP_GRACE_S`` for that, then it is killed."""
         self._closing = True
         workers = list(self._workers)
 
         async def stop(worker: _Worker) -> None:
             with contextlib.suppress(_WorkerGone):
-                await self._exchange(worker, "stop", (), self.settings.worker_timeout_s + STOP_GRACE_S)
+                await self._exchange(worker, "stop", (why,), self.settings.worker_timeout_s + STOP_GRACE_S)
             await asyncio.to_thread(worker.proc.join, 10)
             if worker.proc.is_alive():
                 worker.proc.kill()
