@@ -58,7 +58,8 @@ that step cannot be certified or would take a feature into the margin, the MPC s
 present model error) with the corridor box that holds q as its region. Once the point
 ahead is the goal the final image goal takes over. The arm farther than
 ``leave_tolerance`` from the path, or no progress along it for ``stall_steps``, replans
-from q (at most ``max_replans`` times, then the final image goal). Each step first tries
+from q (at most ``max_replans`` times, then the final image goal; after no progress,
+through the roadmap before the straight segment). Each step first tries
 to skip the next waypoint (``planner.corridor.shortcut``: DCC certifies the straight
 segment from q to the waypoint after it, the features stay in view along it and its boxes
 are no narrower than those it replaces). Without a planned corridor a stall (the error
@@ -98,8 +99,25 @@ from planner.corridor import Corridor, plan_corridor, shortcut
 from planner.regions import Region, Regions
 from planner.transforms import Array
 
+NO_PROGRESS = "no progress along the corridor"  # ``plan``'s reason for a replan after a stall on the corridor
 VIEW_TOLERANCE_PX = 1.0  # what the MPC's executed command may exceed its field-of-view bounds by (the SQP's linearisation)
 _QUARTERS = np.linspace(0.25, 1.0, 4)[:, None]  # where ``_in_view`` checks each segment
+
+def follow_speed(dq: Array, lo: Array, hi: Array, dt: float) -> float:
+    """The factor s >= 0 of the follower's command v = s·dq towards its target point dq away:
+
+        s = min(1/dt, min_{j: dq_j > 0, hi_j >= 0} hi_j/dq_j, min_{j: dq_j < 0, lo_j <= 0} lo_j/dq_j),
+
+    the largest speed along dq the execution budget [lo, hi] allows (no faster than reaching
+    the point in one period). A joint whose budget lies wholly on the other side of 0 from
+    dq_j (its velocity in force cannot reverse within one period: at 100 Hz, a joint moving
+    faster than one period's velocity change) bounds no speed along dq; the command is
+    shaped from that velocity within the budget when it is executed. Its ratio is negative
+    and, taken as the minimum, would point the whole command away from the target."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(dq > 0, hi / dq, np.where(dq < 0, lo / dq, np.inf))
+    return float(min(np.min(np.where(scale < 0.0, np.inf, scale)), 1.0 / dt))
+
 
 def kept_fraction(q: Array, q_end: Array, lo: Array, hi: Array) -> float:
     """Largest t in [0, 1] with q + t·(q_end − q) inside [lo, hi] (q inside)."""
@@ -398,16 +416,24 @@ class MpcServo:
         reaches (the final image goal takes over at its last box, as at ``goal_q``'s). A
         direct (certified straight) corridor is followed only when planned after a stall
         (``why`` other than "start"): at the start the final image goal leads there as
-        without a roadmap."""
+        without a roadmap. After no progress along a corridor (``why`` = ``NO_PROGRESS``)
+        each goal is tried through the roadmap first and by the straight segment only when
+        the roadmap has no route: replanning from where the arm stalled would otherwise
+        give the segment it made no progress along again."""
         self._plan_pending = False
         rm = self.regions.roadmap
         goals = [] if self.goal_q is None else [self.goal_q]
         if rm is not None and len(rm.milestones):
             goals += list(self._image_goals())
         c = None
+        speed = (1.0 - self.execution.velocity_margin) * self.task.robot.velocity_limit
+        stalled = why == NO_PROGRESS
         for i, g in enumerate(goals):
-            c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible, clearance_weight=self.clearance_weight,
-                              joint_speed=(1.0 - self.execution.velocity_margin) * self.task.robot.velocity_limit)
+            for direct in ((False, True) if stalled else (True,)):
+                c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible, clearance_weight=self.clearance_weight,
+                                  joint_speed=speed, direct=direct)
+                if c is not None:
+                    break
             if c is not None:
                 break
         if c is not None:
@@ -439,7 +465,7 @@ class MpcServo:
             if (lost or stuck) and self._progress + self.lookahead < c.length:
                 if self._replans < self.max_replans:
                     self._replans += 1
-                    c = self.plan(q, "left the corridor" if lost else "no progress along the corridor")
+                    c = self.plan(q, "left the corridor" if lost else NO_PROGRESS)
                 else:
                     self._corridor = c = None
                     self.corridor_events.append("given up: final image goal")
@@ -719,9 +745,7 @@ class MpcServo:
         dq = np.clip(q_c, lo + inset, hi - inset) - q_e
         self._corridor_box = b
         blo, bhi = ex.budget(qp)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            scale = np.where(dq > 0, bhi / dq, np.where(dq < 0, blo / dq, np.inf))
-        v = dq * float(min(np.min(scale), 1.0 / self.dt))
+        v = dq * follow_speed(dq, blo, bhi, self.dt)
         if not np.any(v):
             return None
         tx = time.perf_counter()

@@ -176,9 +176,12 @@ def plan_corridor(
     max_repairs: int = 20,
     direct_step: float = 0.05,
     joint_speed: Array | None = None,
+    direct: bool = True,
 ) -> Corridor | None:
     """The corridor from q0 to goal (module docstring), or None when DCC certifies no
     connection of q0 or the goal, or no admissible milestone path joins them.
+    ``direct=False`` skips step 1: the corridor goes through the roadmap even where the
+    straight segment is certified (a replan after following that segment made no progress).
 
     Assumptions, checked: q0 and goal finite, of the roadmap's dof. The boxes come from DCC
     (``dcc``) and the roadmap; the roadmap must have been built for ``dcc``'s world
@@ -198,14 +201,15 @@ def plan_corridor(
 
     def length(d: Array) -> Array:
         return np.linalg.norm(d, axis=-1) if joint_speed is None else np.max(np.abs(d) / joint_speed, axis=-1)
-    direct = dcc.check(q0, goal)
-    straight = direct.free
-    if straight and admissible is not None:
-        straight = _segment_admissible(q0, goal, admissible, direct_step)
-    if straight:
-        W = np.array([q0, goal])
-        return Corridor(direct.boxes_lo, direct.boxes_hi, np.zeros(len(direct.boxes_lo), dtype=np.int64), W, [],
-                        float(length(goal - q0)), (time.perf_counter() - t0) * 1e3)
+    if direct:
+        seg = dcc.check(q0, goal)
+        straight = seg.free
+        if straight and admissible is not None:
+            straight = _segment_admissible(q0, goal, admissible, direct_step)
+        if straight:
+            W = np.array([q0, goal])
+            return Corridor(seg.boxes_lo, seg.boxes_hi, np.zeros(len(seg.boxes_lo), dtype=np.int64), W, [],
+                            float(length(goal - q0)), (time.perf_counter() - t0) * 1e3)
     if roadmap is None or len(roadmap.milestones) == 0 or len(roadmap.edges) == 0:
         return None
     tree, L, size, adj = _structures(roadmap)

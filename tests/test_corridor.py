@@ -274,3 +274,61 @@ def test_the_follower_skips_a_needless_waypoint_and_every_executed_sample_is_cer
         assert inside.all(), f"an executed sample outside the step's certified cover: {S[~inside][0]}"
         d = np.array([world.distance(x) for x in S])
         assert np.all(d > world.margin), f"FCL distance {d.min():.4g} m <= margin {world.margin}"
+
+
+def test_the_follower_never_commands_away_from_its_target_point() -> None:
+    """``follow_speed`` on random budgets, a third of them excluding 0 (a joint moving faster
+    than one period's velocity change, as at 100 Hz): the factor is >= 0 and at most 1/dt,
+    every joint whose budget holds 0 stays inside it, and it is the largest such factor
+    (1/dt or a joint at the bound on dq's side of its budget). The old formula took the negative ratio of a
+    joint whose budget excludes 0 and drove the arm away from the corridor (the campaign's
+    paper-simulation episode 41, stuck for its 20,000 steps)."""
+    from controller.mpc_servo import follow_speed
+
+    rng = np.random.default_rng(3)
+    dt = 0.01
+    negative = 0
+    for _ in range(2000):
+        dq = rng.normal(0.0, 0.05, 6) * (rng.random(6) > 0.1)
+        centre = rng.normal(0.0, 0.3, 6) * (rng.random(6) < 0.33)
+        half = rng.uniform(0.01, 0.3, 6)
+        lo, hi = centre - half, centre + half
+        with np.errstate(divide="ignore", invalid="ignore"):
+            old = np.where(dq > 0, hi / dq, np.where(dq < 0, lo / dq, np.inf))
+        negative += bool(np.min(old) < 0)
+        s = follow_speed(dq, lo, hi, dt)
+        assert 0.0 <= s <= 1.0 / dt
+        holds = (lo <= 0.0) & (0.0 <= hi)
+        v = s * dq
+        assert np.all((lo[holds] - 1e-12 <= v[holds]) & (v[holds] <= hi[holds] + 1e-12)), (dq, lo, hi, s)
+        up, down = (dq > 0) & (hi >= 0.0), (dq < 0) & (lo <= 0.0)  # the joints that can bound the speed along dq
+        assert np.all(v[up] <= hi[up] + 1e-12) and np.all(v[down] >= lo[down] - 1e-12), (dq, lo, hi, s)
+        at_bound = (up & np.isclose(v, hi)) | (down & np.isclose(v, lo))
+        assert s == 1.0 / dt or at_bound.any(), (dq, lo, hi, s)
+    assert negative > 300, "the draw must exercise budgets the old formula got wrong"
+
+
+def test_a_replan_after_no_progress_goes_through_the_roadmap() -> None:
+    """On a465-bin the straight segment q0 → goal is certified. A replan after no progress
+    along the corridor takes the roadmap's route (milestones) rather than that segment, which
+    is where the arm stalled (the campaign's a465-bin episode 81 replanned the same segment
+    until its step limit); any other replan, and a roadmap with no route, keep the segment."""
+    from controller.mpc_servo import NO_PROGRESS
+
+    cell = load_cell("a465-bin")
+    task = _task(cell)
+    world = task.world
+    goal = goal_configuration(cell, robot=task.robot, world=world).q
+    assert Dcc(world).check(cell.q0, goal).free
+    rm = Roadmap.load(ROADMAPS / "a465-bin-corridor.npz", cell)
+    servo = MpcServo(task, Regions(Dcc(world), rm), goal_q=goal)
+    after_stall = servo.plan(cell.q0, NO_PROGRESS)
+    assert after_stall is not None and after_stall.milestones, servo.corridor_events
+    assert np.allclose(after_stall.waypoints[0], cell.q0) and np.allclose(after_stall.waypoints[-1], goal)
+    left = servo.plan(cell.q0, "left the corridor")
+    assert left is not None and not left.milestones, servo.corridor_events
+    no_route = Roadmap(rm.milestones, rm.clearance, rm.edges[:0], rm.boxes_lo[:0], rm.boxes_hi[:0], rm.box_edge[:0], dict(rm.meta))
+    assert plan_corridor(cell.q0, goal, Dcc(world), no_route, direct=False) is None
+    bare = MpcServo(task, Regions(Dcc(world), no_route), goal_q=goal)
+    fallback = bare.plan(cell.q0, NO_PROGRESS)
+    assert fallback is not None and not fallback.milestones, bare.corridor_events
