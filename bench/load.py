@@ -130,8 +130,12 @@ def _control(url: str, cell_name: str, seed: int, start_at: float, duration: flo
     return {"lat": lat, "errors": errors, "cpu_s": cpu, "failed": first_error and f"a step failed: {first_error}"}
 
 
-def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: int, duration: float, record: bool, workers: int, status) -> dict:  # noqa: ANN001
-    """``n_sessions`` controllers (a process of ``controllers`` each) against one fresh service."""
+def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: int, duration: float, record: bool, workers: int, status,  # noqa: ANN001
+              spread: bool = False) -> dict:
+    """``n_sessions`` controllers (a process of ``controllers`` each) against one fresh
+    service. All step at the same instants (every session's step arrives at once: the worst
+    case for the latency), or with ``spread`` controller i starts i/n of a period later
+    (independent cells' clocks, in the most even phases)."""
     from clients.local_service import stop_service
 
     what = f"{workers} session process{'es' if workers > 1 else ''}, recording {'on' if record else 'off'}"
@@ -144,7 +148,8 @@ def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: 
         status(f"{n_sessions} cell controllers at {RATE:.0f} Hz for {duration:.0f} s ({what})")
         pool = controllers.get(n_sessions)  # a larger pool is spawned and warm before the start is set
         start_at = time.time() + start_in
-        jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at, duration, RATE)) for i in range(n_sessions)]
+        phase = [i / (n_sessions * RATE) if spread else 0.0 for i in range(n_sessions)]
+        jobs = [pool.apply_async(_cell_controller, (url, cell_name, i, start_at + phase[i], duration, RATE)) for i in range(n_sessions)]
         time.sleep(max(0.0, start_at - time.time()))
         cpu0 = tree_cpu_s(proc.pid)
         got = [j.get(timeout=duration + 120) for j in jobs]
@@ -154,7 +159,7 @@ def _run_load(controllers: _Controllers, tmp: Path, cell_name: str, n_sessions: 
     lat = np.concatenate([np.asarray(g["lat"], dtype=float) for g in got]) if got else np.zeros(0)
     steps = max(1, len(lat))
     return {"lat": lat, "errors": sum(g["errors"] for g in got), "asked": n_sessions * RATE * duration, "n": n_sessions, "duration": duration,
-            "what": what, "service_ms": service_cpu * 1e3 / steps, "client_ms": sum(g["cpu_s"] for g in got) * 1e3 / steps,
+            "what": what, "spread": spread, "service_ms": service_cpu * 1e3 / steps, "client_ms": sum(g["cpu_s"] for g in got) * 1e3 / steps,
             "failed": sorted({g["failed"] for g in got if g.get("failed")})}
 
 
@@ -171,17 +176,28 @@ def _cpu_detail(run: dict) -> str:
             f"of this machine's {os.cpu_count()} (measured at the rate achieved, {len(run['lat']) / run['duration']:.0f} steps/s)")
 
 
+SPREAD = ", phases spread"  # the suffix of the spread run's figure names (bench.record looks them up)
+
+
 def _figures(run: dict) -> list[Figure]:
     lat, n, duration = run["lat"], run["n"], run["duration"]
     achieved = len(lat) / duration
     asked = n * RATE
-    return [
-        Figure(f"p99 step latency, {n} sessions at 30 Hz", pct(lat, 99), "ms", 33.0,
-               detail=f"{len(lat)} steps in {duration:.0f} s ({achieved:.0f} steps/s of {asked:.0f} asked); {n} controller processes on the WebSocket stream; service: {run['what']}; all on this machine"),
-        Figure(f"p50 step latency, {n} sessions at 30 Hz", pct(lat, 50), "ms"),
-        Figure("deadlines missed (> 33 ms)", float(np.sum(lat > DEADLINE_MS)), "steps", 0.0, detail=f"of {len(lat)}"),
-        Figure("errors", float(run["errors"]), "requests", 0.0, detail="; ".join(run["failed"][:3])),
-        Figure("throughput", achieved, "steps/s", asked * 0.97, compare=">="),
+    sfx = SPREAD if run["spread"] else ""
+    when = ("controller i steps i/n of a period after controller 0 (independent cells' clocks, evenly spread)" if run["spread"]
+            else "every controller steps at the same instants (each period's steps arrive together: the worst case)")
+    figures = [
+        Figure(f"p99 step latency, {n} sessions at 30 Hz{sfx}", pct(lat, 99), "ms", 33.0,
+               detail=f"{len(lat)} steps in {duration:.0f} s ({achieved:.0f} steps/s of {asked:.0f} asked); {n} controller processes on the WebSocket stream; "
+                      f"{when}; service: {run['what']}; all on this machine"),
+        Figure(f"p50 step latency, {n} sessions at 30 Hz{sfx}", pct(lat, 50), "ms"),
+        Figure(f"deadlines missed (> 33 ms){sfx}", float(np.sum(lat > DEADLINE_MS)), "steps", 0.0, detail=f"of {len(lat)}"),
+        Figure(f"errors{sfx}", float(run["errors"]), "requests", 0.0, detail="; ".join(run["failed"][:3])),
+        Figure(f"throughput{sfx}", achieved, "steps/s", asked * 0.97, compare=">="),
+    ]
+    if run["spread"]:
+        return figures
+    return figures + [
         Figure("service CPU per step", run["service_ms"], "ms", detail="the service's processes (all threads, /proc schedstat) over the run, per answered step"),
         Figure("cell-controller CPU per step", run["client_ms"], "ms", detail="the controller processes' own CPU over their stepping windows, per step: the simulator's share of the machine"),
         Figure(f"CPU needed for {n} × 30 Hz", (run["service_ms"] + run["client_ms"]) * asked / 1e3, "cores", detail=_cpu_detail(run)),
@@ -218,7 +234,9 @@ def _largest(probe, cap: int, start: int = 1) -> tuple[int, list[int]]:  # noqa:
 
 def _sweep(ctx: BenchContext, quick: bool, workers: int, start: int) -> list[Figure]:
     """The budget's run (24 sessions, recording off) against ``servoplan serve --workers
-    workers``, then, with and without recording, the largest session count that holds."""
+    workers``, with every session stepping at the same instants and again with their phases
+    spread over the period, then, with and without recording, the largest session count
+    that holds (same instants)."""
     cell = ctx.cell()
     duration = 4.0 if quick else 10.0
     sweep_s = 3.0 if quick else 6.0
@@ -231,6 +249,7 @@ def _sweep(ctx: BenchContext, quick: bool, workers: int, start: int) -> list[Fig
             tmp = Path(tmpd)
             (tmp / "roadmaps").mkdir()
             main = _run_load(controllers, tmp, cell.name, n_main, duration, False, workers, ctx.status)
+            spread = _run_load(controllers, tmp, cell.name, n_main, duration, False, workers, ctx.status, spread=True)
             largest: dict[bool, int] = {}
             tried: dict[bool, list[int]] = {}
             for record in (False, True):
@@ -242,7 +261,7 @@ def _sweep(ctx: BenchContext, quick: bool, workers: int, start: int) -> list[Fig
                 largest[record], tried[record] = _largest(probe, cap, 1 if quick else start)
     finally:
         controllers.close()
-    figures = _figures(main)
+    figures = _figures(main) + _figures(spread)
     for record in (False, True):
         n = largest[record]
         at = results.get((n, record))

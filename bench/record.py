@@ -22,6 +22,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from bench.load import SPREAD
+
 BEGIN = "<!-- bench:begin -->"
 END = "<!-- bench:end -->"
 RECORD = Path("docs/bench/latest.json")
@@ -151,8 +153,8 @@ def _floor(figs: list[dict[str, Any]]) -> str:
     return f"floor {_num(rf['value'])} / {_num(sf['value'])} ms; ours {_num(ro['value'])} / {_num(so['value'])} ms"
 
 
-def _load_rows(section: str, label: str, n: int) -> Row:
-    return Row(label, tuple((section, x) for x in (
+def _load_rows(section: str, label: str, n: int, sfx: str = "") -> Row:
+    return Row(label, tuple((section, x + sfx) for x in (
         f"p99 step latency, {n} sessions at 30 Hz", f"p50 step latency, {n} sessions at 30 Hz", "deadlines missed (> 33 ms)", "errors", "throughput")), _load)
 
 
@@ -175,9 +177,11 @@ def _rows(sizes: tuple[int, ...], n_load: int = 24) -> list[Row]:
         Row("A full garbage collection in a started service (the event loop's pause): heap not frozen / after the start-up freeze",
             (("rest", "full garbage collection in a started service, heap not frozen"), ("rest", "same, after the service's start-up freeze")), judged=False),
         _load_rows("load", f"{n_load} sessions at 30 Hz ({30 * n_load} steps/s) on the stream, one service process, recording off", n_load),
+        _load_rows("load", "  same, the sessions' phases spread over the period (independent cells' clocks)", n_load, SPREAD),
         Row("Largest number of 30 Hz sessions that holds (0 late, 0 errors): recording off / on",
             (("load", "largest 30 Hz session count that holds"), ("load", "same, recording on")), judged=False),
         _load_rows("load-workers", f"{n_load} sessions at 30 Hz on the stream, `--workers 2` (two session processes), recording off", n_load),
+        _load_rows("load-workers", "  same, the sessions' phases spread over the period", n_load, SPREAD),
         Row("Largest number of 30 Hz sessions that holds with `--workers 2`: recording off / on",
             (("load-workers", "largest 30 Hz session count that holds"), ("load-workers", "same, recording on")), judged=False),
         Row("Region lookup among the roadmap's boxes: p50 / p99",
