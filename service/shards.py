@@ -35,7 +35,9 @@ Isolation, the guarantees:
   have run: its session is lost with the rest); their recordings stay downloadable by id,
   repaired (``service.recording_files``). A slot whose replacement cannot be started is
   retried by every sweep; a worker that does not start twice at start-up stops the service
-  from starting;
+  from starting. A slot whose replacements keep dying before their first answer (a worker
+  that crashes while it starts) is restarted after a growing pause, ``respawn_delay``, so
+  a crash loop does not take the core the other workers' sessions need;
 - *one session cap*: live counts per worker are kept here, updated by every answer and by
   the sweep (an upper bound: sessions are created only through here, and only the worker's
   watchdog lowers its count), and a create reserves its place on the loop, where every count
@@ -76,6 +78,16 @@ _LOST_KEPT = 10_000
 CREATE_TIMEOUT_FACTOR = 4  # a create (cell, IK, collision world) may take this many worker timeouts
 STARTUP_TIMEOUT_S = 120.0  # a fresh worker's first answer (imports, warm-up) may take this long
 STOP_GRACE_S = 10.0  # at shutdown a worker may take this much more than worker_timeout_s to close its sessions
+RESPAWN_MAX_S = 60.0  # the longest pause before a crash-looping slot's next worker
+
+
+def respawn_delay(failures: int) -> float:
+    """The pause [s] before slot's next worker after ``failures`` workers in a row died (or
+    could not be started) before their first answer: none for the first (a worker that ran
+    and died is replaced at once, and so is a replacement that dies once), then 1, 2, 4, …
+    s up to ``RESPAWN_MAX_S``: a starting worker spends seconds of CPU importing before it
+    can fail again."""
+    return 0.0 if failures <= 1 else min(RESPAWN_MAX_S, 2.0 ** (failures - 2))
 _HEADER = struct.Struct("!i")  # multiprocessing.Connection's framing: a signed 4-byte length, then the pickle
 _LONG = struct.Struct("!Q")  # after a header of -1: the 8-byte length of a message of 2 GiB or more
 
@@ -233,6 +245,8 @@ class _Worker:
     ready: bool = False  # it has answered once (a fresh process imports for seconds first)
     halted: int = 0  # its watchdog halts reported so far
     seen_dead: bool = False  # a sweep found the process gone before its socket said so
+    failures: int = 0  # workers of this slot in a row, this one included once retired, that ended before their first answer
+    not_before: float = 0.0  # time.monotonic() before which the slot gets no new worker (``respawn_delay``)
 
 
 def _readable(sock: socket.socket) -> bool:
@@ -304,13 +318,19 @@ class ShardedSessions:
         worker.link = link
 
     def _relink(self, w: int, worker: _Worker) -> None:
-        """Start a worker in slot ``w`` in place of the retired ``worker`` (logged when it
-        cannot be started: the sweep tries again)."""
+        """Start a worker in slot ``w`` in place of the retired ``worker``, unless the slot's
+        pause (``respawn_delay``) has not passed (logged when it cannot be started: the
+        sweep tries again, after the next pause)."""
+        if time.monotonic() < worker.not_before:
+            return
         try:
             replacement = self._spawn(worker.generation + len(self._workers))
         except OSError as exc:
+            worker.failures += 1
+            worker.not_before = time.monotonic() + respawn_delay(worker.failures)
             log_event("worker.start_failed", level="error", worker=w, reason=f"{type(exc).__name__}: {exc}")
             return
+        replacement.failures = worker.failures
         self._workers[w] = replacement
         replacement.linking = self._background(self._attach(replacement))
         log_event("worker.replaced", level="error", worker=w, pid=worker.proc.pid, new_pid=replacement.proc.pid, reason=worker.retired)
@@ -385,6 +405,9 @@ class ShardedSessions:
         if worker.retired is not None:
             return
         worker.retired = why
+        worker.failures = 0 if worker.ready else worker.failures + 1
+        pause = respawn_delay(worker.failures)
+        worker.not_before = time.monotonic() + pause
         if worker.overdue is not None:
             worker.overdue.cancel()
         lost = sorted(worker.sessions)
@@ -407,7 +430,7 @@ class ShardedSessions:
         if lost and self.settings.recordings_dir is not None:
             threading.Thread(target=repair_unfinished, args=(self.settings.recordings_dir, lost), daemon=True, name="recording-repair").start()
         slot = next((w for w, current in enumerate(self._workers) if current is worker), None)
-        log_event("worker.retired", level="error", worker=slot, pid=worker.proc.pid, reason=why, sessions_lost=len(lost))
+        log_event("worker.retired", level="error", worker=slot, pid=worker.proc.pid, reason=why, sessions_lost=len(lost), respawn_in_s=pause)
         if slot is not None and relink and not self._closing:
             self._relink(slot, worker)
 

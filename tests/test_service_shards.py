@@ -248,6 +248,60 @@ def test_a_cancelled_step_keeps_waiting_for_its_answer(tmp_path: Path) -> None:
     asyncio.run(scenario())
 
 
+def test_respawn_delay_grows_after_the_second_early_death_and_is_capped() -> None:
+    from service.shards import RESPAWN_MAX_S, respawn_delay
+
+    assert [respawn_delay(k) for k in range(6)] == [0.0, 0.0, 1.0, 2.0, 4.0, 8.0]
+    assert respawn_delay(100) == RESPAWN_MAX_S
+
+
+def test_a_slot_whose_workers_die_while_starting_waits_before_the_next(tmp_path: Path) -> None:
+    """A worker that crashes while it starts (here: its recordings directory has become a
+    file, so its ``SessionManager`` cannot start) is not respawned in a tight loop. The
+    running worker is killed and replaced at once; its replacement dies before its first
+    answer and is replaced at once too; the next one dies and the slot waits
+    ``respawn_delay(2)`` = 1 s (a sweep before that starts nothing). With the directory
+    back, a sweep after the pause starts a worker that answers, and a later death of that
+    one is replaced at once again."""
+    import asyncio
+    import shutil
+    import signal
+
+    from service.metrics import Metrics
+    from service.settings import Settings
+    from service.shards import ShardedSessions
+
+    rec = tmp_path / "recordings"
+
+    async def scenario() -> None:
+        ss = ShardedSessions(Settings(roadmaps_dir=tmp_path, recordings_dir=rec, watchdog_s=60.0, worker_timeout_s=5.0, workers=2), Metrics(), 1)
+        try:
+            await ss.start()
+            first = ss._workers[0]
+            shutil.rmtree(rec)
+            rec.write_text("not a directory")
+            os.kill(first.proc.pid, signal.SIGKILL)
+            await _until(lambda: ss._workers[0].retired is not None and ss._workers[0].failures == 2, 60.0)
+            waiting = ss._workers[0]
+            assert waiting is not first and waiting.not_before > time.monotonic()
+            await ss.sweep()
+            assert ss._workers[0] is waiting, "restarted before its pause"
+            rec.unlink()
+            await _until(lambda: time.monotonic() >= waiting.not_before, 5.0)
+            await ss.sweep()
+            fresh = ss._workers[0]
+            assert fresh is not waiting and fresh.failures == 2
+            assert await ss._exchange(fresh, "ping", (), 60.0) == ("ok", None)
+            assert fresh.ready
+            os.kill(fresh.proc.pid, signal.SIGKILL)
+            await _until(lambda: fresh.retired is not None, 30.0)
+            assert fresh.failures == 0 and ss._workers[0] is not fresh  # it had answered: replaced at once
+        finally:
+            await ss.close_all()
+
+    asyncio.run(scenario())
+
+
 @contextlib.asynccontextmanager
 async def _one_worker(tmp_path: Path, worker_timeout_s: float) -> AsyncIterator[tuple[Any, Any, str, Any]]:
     """A started ``ShardedSessions`` with one real worker process and one paper-experiment
