@@ -393,6 +393,7 @@ class Cell(StrictModel):
     source: str | None = Field(None, exclude=True, description="where the cell was read from")
     _joint_scale: Any = PrivateAttr(None)  # per joint: file units (deg, mm) -> rad, m; set once the robot is read
     _mesh_files: Any = PrivateAttr(())  # the robot's collision mesh files, hashed with its URDF
+    _velocity_limit: Any = PrivateAttr(None)  # the robot's velocity limits, velocity_scale applied; set once the robot is read
     _robot_file: Any = PrivateAttr(None)  # (URDF path, package path) of a robot served by name (parse_cell robots=)
     _base_dir: Path | None = PrivateAttr(None)  # the cell file's directory; None for an inline cell
 
@@ -436,6 +437,14 @@ class Cell(StrictModel):
 
     def held_values(self) -> dict[str, float]:
         return dict(self.robot.held)
+
+    def velocity_limit(self) -> Array:
+        """The robot's joint velocity limits with ``robot.velocity_scale`` applied (read with the robot when the cell is checked)."""
+        if self._velocity_limit is None:
+            from planner.robot import Robot
+
+            self._velocity_limit = Robot.from_cell(self).velocity_limit
+        return np.asarray(self._velocity_limit, dtype=float)
 
     @property
     def joint_scale(self) -> Array:
@@ -542,6 +551,30 @@ def parse_cell(
     return cell
 
 
+MAX_STOP_S = 10.0  # the longest a joint may take to stop from its velocity limit at its acceleration limit
+
+
+def execution_problem(ex: ExecutionSpec, dt: float, velocity_limit: Array) -> str:
+    """What makes ``ex`` unusable with a robot of these velocity limits (one per joint) and
+    MPC period ``dt``, as "field: reason", or "" when nothing does: per-joint lists of the
+    wrong length, an inner loop slower than twice per period, or an acceleration limit so
+    low that a joint would take more than ``MAX_STOP_S`` to stop from its velocity limit
+    (no arm is that slow: it is a unit mistake, and the stop the certificate plans would
+    span more periods than the servo can hold)."""
+    dof = len(velocity_limit)
+    for field_name, vals in (("execution.accel_limit_rad_s2", ex.accel_limit_rad_s2), ("execution.tracking_tolerance_rad", ex.tracking_tolerance_rad)):
+        if isinstance(vals, list) and len(vals) != dof:
+            return f"{field_name}: the robot has {dof} joints, got {len(vals)} values"
+    if ex.inner_loop == "quintic-pid" and dt * ex.rate_hz < 2.0 - 1e-9:
+        return f"execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {dt} s), got {ex.rate_hz} Hz"
+    stop = np.asarray(velocity_limit, dtype=float) / ex.accel(dof)
+    if np.any(stop > MAX_STOP_S):
+        j = int(np.argmax(stop))
+        return (f"execution.accel_limit_rad_s2: joint {j + 1} would take {stop[j]:.3g} s to stop from its velocity limit "
+                f"{velocity_limit[j]:.4g} at {ex.accel(dof)[j]:.4g} per s² (at most {MAX_STOP_S:g} s): give at least {velocity_limit[j] / MAX_STOP_S:.3g}")
+    return ""
+
+
 def _check_robot(cell: Cell, source: str) -> None:
     from planner.robot import Robot, joint_limits  # deferred: a cell is data, reading its URDF is the robot's
     from planner.urdf import UrdfError
@@ -561,12 +594,10 @@ def _check_robot(cell: Cell, source: str) -> None:
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
-    ex = cell.execution
-    for field_name, vals in (("execution.accel_limit_rad_s2", ex.accel_limit_rad_s2), ("execution.tracking_tolerance_rad", ex.tracking_tolerance_rad)):
-        if isinstance(vals, list) and len(vals) != robot.dof:
-            raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
-    if ex.inner_loop == "quintic-pid" and cell.mpc.dt * ex.rate_hz < 2.0 - 1e-9:
-        raise CellError(f"{source}: execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {cell.mpc.dt} s), got {ex.rate_hz} Hz")
+    cell._velocity_limit = robot.velocity_limit * cell.robot.velocity_scale
+    problem = execution_problem(cell.execution, cell.mpc.dt, cell._velocity_limit)
+    if problem:
+        raise CellError(f"{source}: {problem}")
     lo, hi = joint_limits(cell, robot)
     if not np.all(lo < hi):
         raise CellError(f"{source}: robot.lower_deg/upper_deg: every lower limit must be below its upper limit")

@@ -313,6 +313,10 @@ class Robot:
         for j in chain:
             if not np.isfinite(j.lower) or not np.isfinite(j.upper):
                 raise UrdfError(f"{path}: joint {j.name!r} has no finite limits")
+        for name, v in zip(names, vel):
+            if not np.isfinite(v):
+                raise UrdfError(f"{path}: joint {name!r} has no velocity limit: give its <limit> a velocity=... (rad/s, or m/s for a "
+                                "prismatic joint); the servo bounds every command by it")
         return cls(
             model.name,
             names,

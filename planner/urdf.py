@@ -29,6 +29,10 @@ from planner.shapes import Shape, load_mesh
 from planner.transforms import Array
 
 JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
+MAX_EXTENT_M = 100.0  # the largest offset or shape dimension [m] a robot description may hold (numbers past it are unit mistakes)
+MAX_MESH_SCALE = 1e3
+MAX_JOINT_VALUE = 1e3  # |joint limit| [rad or m]
+MAX_JOINT_SPEED = 1e3  # velocity limit [rad/s or m/s]
 
 
 class UrdfError(ValueError):
@@ -147,9 +151,10 @@ def resolve_mesh(uri: str, urdf_path: Path, search: Sequence[Path]) -> Path:
 
 
 # ---------------------------------------------------------------- strict checks
-def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None) -> Array:
-    """The attribute ``attr`` of ``el`` (or ``default``) as exactly ``n`` finite floats; a
-    ``UrdfError`` naming the file, the element and the attribute otherwise."""
+def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None, bound: float | None = None) -> Array:
+    """The attribute ``attr`` of ``el`` (or ``default``) as exactly ``n`` finite floats, each
+    at most ``bound`` in magnitude when given; a ``UrdfError`` naming the file, the element
+    and the attribute otherwise."""
     raw = el.get(attr, default)
     if raw is None:
         raise UrdfError(f"{path}: {where}: <{el.tag}> is missing the attribute {attr!r}")
@@ -159,14 +164,17 @@ def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, defa
         raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} is not {n} number(s)") from None
     if vals.size != n or not np.all(np.isfinite(vals)):
         raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} must be {n} finite number(s)")
+    if bound is not None and np.any(np.abs(vals) > bound):
+        raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} must be at most {bound:g} in magnitude "
+                        "(lengths are metres, angles radians)")
     return vals
 
 
 def _check_origin(path: Path, parent: ET.Element, where: str) -> None:
     o = parent.find("origin")
     if o is not None:
-        _attr_floats(path, o, "xyz", 3, where, "0 0 0")
-        _attr_floats(path, o, "rpy", 3, where, "0 0 0")
+        _attr_floats(path, o, "xyz", 3, where, "0 0 0", MAX_EXTENT_M)
+        _attr_floats(path, o, "rpy", 3, where, "0 0 0", 2.0 * np.pi)
 
 
 def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
@@ -192,19 +200,19 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} has no <geometry>")
             g = geom[0]
             if g.tag == "box":
-                size = _attr_floats(path, g, "size", 3, where)
+                size = _attr_floats(path, g, "size", 3, where, bound=MAX_EXTENT_M)
             elif g.tag in ("cylinder", "capsule"):
-                size = np.concatenate([_attr_floats(path, g, "radius", 1, where), _attr_floats(path, g, "length", 1, where)])
+                size = np.concatenate([_attr_floats(path, g, "radius", 1, where, bound=MAX_EXTENT_M), _attr_floats(path, g, "length", 1, where, bound=MAX_EXTENT_M)])
                 if g.tag == "capsule":
                     capsules.add((name, i))
                     g.tag = "cylinder"
             elif g.tag == "sphere":
-                size = _attr_floats(path, g, "radius", 1, where)
+                size = _attr_floats(path, g, "radius", 1, where, bound=MAX_EXTENT_M)
             elif g.tag == "mesh":
                 if not g.get("filename"):
                     raise UrdfError(f"{path}: {where}: <mesh> has no filename")
                 raw = g.get("scale", "1 1 1").split()
-                size = _attr_floats(path, g, "scale", 1, where) if len(raw) == 1 else _attr_floats(path, g, "scale", 3, where, "1 1 1")
+                size = _attr_floats(path, g, "scale", 1, where, bound=MAX_MESH_SCALE) if len(raw) == 1 else _attr_floats(path, g, "scale", 3, where, "1 1 1", MAX_MESH_SCALE)
             else:
                 raise UrdfError(f"{path}: {where}: unsupported geometry <{g.tag}> (supported: box, cylinder, sphere, capsule, mesh)")
             if np.any(size <= 0):
@@ -236,12 +244,12 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
         if jtype in ("revolute", "prismatic"):
             if lim is None:
                 raise UrdfError(f"{path}: {jtype} {where} has no <limit>")
-            lo = float(_attr_floats(path, lim, "lower", 1, where, "0")[0])
-            hi = float(_attr_floats(path, lim, "upper", 1, where, "0")[0])
+            lo = float(_attr_floats(path, lim, "lower", 1, where, "0", MAX_JOINT_VALUE)[0])
+            hi = float(_attr_floats(path, lim, "upper", 1, where, "0", MAX_JOINT_VALUE)[0])
             if not lo < hi:
                 raise UrdfError(f"{path}: {where} has lower limit {lo} >= upper limit {hi}")
         if lim is not None and jtype != "fixed" and lim.get("velocity") is not None:
-            v = float(_attr_floats(path, lim, "velocity", 1, where)[0])
+            v = float(_attr_floats(path, lim, "velocity", 1, where, bound=MAX_JOINT_SPEED)[0])
             if not v > 0:
                 raise UrdfError(f"{path}: {where} has a non-positive velocity limit {v}")
         if (m := j.find("mimic")) is not None:
@@ -353,5 +361,9 @@ def _shape(path: Path, link: str, col, index: int, search: Sequence[Path], capsu
             mesh = load_mesh(mesh_path, scale)  # type: ignore[arg-type]
         except ValueError as exc:
             raise UrdfError(f"{path}: link {link!r} collision {name!r}: {exc}") from None
+        reach = float(np.max(np.abs(mesh[0]))) if len(mesh[0]) else 0.0
+        if not reach <= MAX_EXTENT_M:
+            raise UrdfError(f"{path}: link {link!r} collision {name!r}: mesh {mesh_path.name} reaches {reach:g} m from its origin "
+                            f"(scale included); at most {MAX_EXTENT_M:g} m (is it in millimetres without scale=\"0.001 0.001 0.001\"?)")
         return Shape("mesh", scale, origin, name, mesh_path, mesh)
     raise UrdfError(f"{path}: link {link!r} collision {name!r}: no geometry yourdfpy understands (capsule?)")

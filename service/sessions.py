@@ -361,7 +361,7 @@ class SessionManager:
         """The cell with its ``[execution]`` overridden, validated like a cell file's."""
         from pydantic import ValidationError
 
-        from planner.cell import ExecutionSpec
+        from planner.cell import ExecutionSpec, execution_problem
 
         merged = cell.execution.model_dump()
         for k, v in overrides.items():
@@ -371,13 +371,9 @@ class SessionManager:
         except ValidationError as err:
             parts = [f"execution.{'.'.join(str(x) for x in e['loc'])}: {e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
             raise validation("; ".join(parts)) from None
-        dof = len(cell.q0)
-        for name in ("accel_limit_rad_s2", "tracking_tolerance_rad"):
-            vals = getattr(ex, name)
-            if isinstance(vals, list) and len(vals) != dof:
-                raise validation(f"execution.{name}: the robot has {dof} joints, got {len(vals)} values")
-        if ex.inner_loop == "quintic-pid" and cell.mpc.dt * ex.rate_hz < 2.0 - 1e-9:
-            raise validation(f"execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {cell.mpc.dt} s)")
+        problem = execution_problem(ex, cell.mpc.dt, cell.velocity_limit())
+        if problem:
+            raise validation(problem)
         return cell.model_copy(update={"execution": ex})
 
     def created_body(self, s: Session) -> dict[str, Any]:

@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import ipaddress
+import math
 import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -65,8 +66,12 @@ class Settings:
             raise SettingsError(f"workers must be in 1..64, got {self.workers}")
         if self.max_sessions < 1:
             raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
-        if not self.watchdog_s > 0:
-            raise SettingsError(f"watchdog_s must be > 0, got {self.watchdog_s}")
+        for name, hi in (("watchdog_s", 3600.0), ("lock_timeout_s", 600.0), ("halted_ttl_s", 7 * 86400.0), ("q_tolerance", 1.0)):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= hi):
+                raise SettingsError(f"{name} must be a finite number in (0, {hi:g}], got {v}")
+        if self.sweep_interval_s is not None and not (math.isfinite(self.sweep_interval_s) and 0 < self.sweep_interval_s <= 60):
+            raise SettingsError(f"sweep_interval_s must be a finite number in (0, 60], got {self.sweep_interval_s}")
         if not 0 < self.read_timeout_s <= 600:
             raise SettingsError(f"read_timeout_s must be in (0, 600], got {self.read_timeout_s}")
         if not 0 < self.worker_timeout_s <= 600:

@@ -144,6 +144,28 @@ def test_slow_and_silent_sockets_are_closed_and_the_service_keeps_serving() -> N
 
 
 # ================================================================= tokens, loopback, HEAD
+@pytest.mark.parametrize("name", ["watchdog_s", "lock_timeout_s", "halted_ttl_s", "q_tolerance", "sweep_interval_s"])
+@pytest.mark.parametrize("value", [float("inf"), float("nan"), -1.0, 1e12])
+def test_settings_refuse_times_that_are_not_finite_and_in_range(name: str, value: float) -> None:
+    """``serve --watchdog inf`` was accepted: every create then answered 500 and left its
+    session live, never halted. Each time setting must be a finite number in its range."""
+    with pytest.raises(SettingsError, match=f"{name} must be a finite number in"):
+        Settings(**{name: value})
+
+
+def test_serve_refuses_an_infinite_watchdog_with_a_message() -> None:
+    import os
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--watchdog", "inf", "--port", "1"], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "SERVOPLAN_WATCHDOG_S": ""})
+    assert out.returncode != 0 and "watchdog_s must be a finite number in (0, 3600]" in out.stderr + out.stdout, out.stderr
+    assert "Traceback" not in out.stderr
+    env = {**os.environ, "SERVOPLAN_WATCHDOG_S": "inf"}
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--port", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode != 0 and "watchdog_s must be a finite number" in out.stderr + out.stdout and "Traceback" not in out.stderr, out.stderr
+
+
 def test_short_tokens_are_refused_beyond_loopback_and_head_healthz_answers(monkeypatch: pytest.MonkeyPatch) -> None:
     """A 1-character token was accepted for --host 0.0.0.0, and HEAD /healthz answered 405."""
     from typer.testing import CliRunner

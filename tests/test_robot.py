@@ -102,7 +102,7 @@ PLANAR = """<?xml version="1.0"?>
     <limit lower="-3" upper="3" velocity="1"/></joint>
   <joint name="j2" type="revolute"><parent link="a"/><child link="b"/><origin xyz="0.4 0 0"/><axis xyz="0 0 1"/>
     <limit lower="-2" upper="2" velocity="2"/></joint>
-  <joint name="j3" type="continuous"><parent link="b"/><child link="c"/><origin xyz="0.3 0 0"/><axis xyz="0 0 1"/></joint>
+  <joint name="j3" type="continuous"><parent link="b"/><child link="c"/><origin xyz="0.3 0 0"/><axis xyz="0 0 1"/><limit effort="1" velocity="3"/></joint>
   <joint name="tip" type="fixed"><parent link="c"/><child link="ee"/><origin xyz="0.1 0 0"/></joint>
 </robot>
 """
@@ -134,7 +134,11 @@ def test_foreign_planar_urdf(tmp_path: Path, rng: np.random.Generator) -> None:
         (PLANAR.replace('<limit lower="-3" upper="3" velocity="1"/>', ""), "has no <limit>"),
         (PLANAR.replace('lower="-2" upper="2"', 'lower="2" upper="-2"'), "lower limit"),
         (PLANAR.replace('<child link="b"/>', '<child link="zz"/>'), "unknown link 'zz'"),
-        (PLANAR.replace('type="continuous"', 'type="prismatic"'), "prismatic"),
+        (PLANAR.replace('type="continuous"', 'type="prismatic"').replace('<limit effort="1" velocity="3"/>', ""), "prismatic"),
+        (PLANAR.replace(' velocity="1"', ""), "joint 'j1' has no velocity limit"),
+        (PLANAR.replace('xyz="0.4 0 0"', 'xyz="1e300 0 0"'), "must be at most 100 in magnitude"),
+        (PLANAR.replace('<box size="0.4 0.05 0.05"/>', '<box size="4e5 0.05 0.05"/>'), "must be at most 100 in magnitude"),
+        (PLANAR.replace('velocity="2"', 'velocity="1e9"'), "must be at most 1000 in magnitude"),
         (PLANAR.replace('<sphere radius="0.03"/>', '<sphere radius="-1"/>'), "must be positive"),
         (PLANAR.replace('xyz="0.4 0 0"', 'xyz="0.4 0"'), "3 finite number"),
         (PLANAR.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>', 1), "zero axis"),

@@ -68,7 +68,7 @@ def test_mesh_capsule_contains_the_mesh(tmp_path: Path, ext: str) -> None:
     urdf = tmp_path / "arm.urdf"
     urdf.write_text(f"""<robot name="m"><link name="a"/><link name="b"><collision><origin xyz="0.1 0 0" rpy="0.2 0.1 0"/>
       <geometry><mesh filename="{mesh_path.name}" scale="1.5 1 1"/></geometry></collision></link>
-      <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/><limit lower="-1" upper="1"/></joint></robot>""")
+      <joint name="j" type="revolute"><parent link="a"/><child link="b"/><axis xyz="0 0 1"/><limit lower="-1" upper="1" velocity="1"/></joint></robot>""")
     robot = Robot.from_urdf(urdf)
     (bs,) = robot.shapes
     cap = bs.shape.swept_sphere()
@@ -107,10 +107,10 @@ HAND = """<?xml version="1.0"?>
   <link name="f1"><collision><origin xyz="0 0 0.03"/><geometry><box size="0.01 0.01 0.06"/></geometry></collision></link>
   <link name="f2"><collision><origin xyz="0 0 0.03"/><geometry><box size="0.01 0.01 0.06"/></geometry></collision></link>
   <link name="tcp"/>
-  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/><limit lower="-3" upper="3"/></joint>
-  <joint name="j2" type="revolute"><parent link="l1"/><child link="palm"/><origin xyz="0 0 0.3"/><axis xyz="0 1 0"/><limit lower="-2" upper="2"/></joint>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/><axis xyz="0 0 1"/><limit lower="-3" upper="3" velocity="1"/></joint>
+  <joint name="j2" type="revolute"><parent link="l1"/><child link="palm"/><origin xyz="0 0 0.3"/><axis xyz="0 1 0"/><limit lower="-2" upper="2" velocity="1"/></joint>
   <joint name="tcp" type="fixed"><parent link="palm"/><child link="tcp"/><origin xyz="0 0 0.1"/></joint>
-  <joint name="finger1" type="revolute"><parent link="palm"/><child link="f1"/><origin xyz="0.04 0 0"/><axis xyz="0 1 0"/><limit lower="0.2" upper="1"/></joint>
+  <joint name="finger1" type="revolute"><parent link="palm"/><child link="f1"/><origin xyz="0.04 0 0"/><axis xyz="0 1 0"/><limit lower="0.2" upper="1" velocity="1"/></joint>
   <joint name="finger2" type="continuous"><parent link="palm"/><child link="f2"/><origin xyz="-0.04 0 0"/><axis xyz="0 1 0"/>
     <mimic joint="finger1" multiplier="-1" offset="0.1"/></joint>
 </robot>
