@@ -113,6 +113,9 @@ async def stream(ws: WebSocket, session_id: str) -> None:
             except ValueError as exc:
                 await ws.close(CLOSE_INVALID, _reason(f"frame is not JSON ({exc})"))
                 return
+            except RecursionError:
+                await ws.close(CLOSE_INVALID, _reason("frame is not a step: JSON nested too deep to read"))
+                return
             if not isinstance(data, dict):
                 await ws.close(CLOSE_INVALID, _reason(f"a step frame is a JSON object with q, features and t, not a {type(data).__name__}"))
                 return

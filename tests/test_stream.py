@@ -122,6 +122,10 @@ def test_bad_frames(url: str, cell: Cell, task: ServoTask) -> None:
         assert code == 1007 and "not JSON" in reason
         code, reason = _closed(url, sid, "[1, 2, 3]")
         assert code == 1007 and "JSON object" in reason
+        code, reason = _closed(url, sid, "[" * 2000 + "]" * 2000)  # json.loads's recursion limit: the handler died without a close
+        assert code == 1007 and "nested too deep" in reason
+        code, reason = _closed(url, sid, '{"q": ' + "[" * 2000 + "]" * 2000 + "}")
+        assert code == 1007 and "nested too deep" in reason
         assert _closed(url, "0123456789abcdef", None)[0] == 4404
         q, f = cell.q0, task.model.features(cell.q0)
         with c.stream(sid) as s:
