@@ -47,12 +47,10 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
 
+from planner.extents import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M
 from planner.strict import Finite, Pixel, PixelCoord, StrictModel
 from planner.transforms import MAX_ANGLE_DEG, Array, make_transform, parse_rotation
 
-MAX_REACH_M = 20.0  # every position lies within this distance of its frame's origin [m]
-MIN_SIZE_M = 1e-3  # smallest obstacle side, radius or length [m]
-MAX_SIZE_M = 10.0  # largest obstacle side, radius or length [m]
 MAX_DOF = 32
 
 Metres = Annotated[float, Field(ge=-MAX_REACH_M, le=MAX_REACH_M)]
@@ -314,6 +312,9 @@ def default_accel_limits(dof: int) -> Array:
     return a
 
 
+TrackingTolerance = Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)]  # [rad]
+
+
 class QuinticPidGains(StrictModel):
     """The inner loop's PID on each joint (a = r̈ + Kp·e + Ki·∫e + Kd·ė, reference feed-forward)."""
 
@@ -355,7 +356,7 @@ class ExecutionSpec(StrictModel):
     accel_limit_rad_s2: list[Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]] | None = Field(
         None, description="joint acceleration limits [rad/s²], one per joint (default: the A465's)"
     )
-    tracking_tolerance_rad: list[Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)]] | float = Field(
+    tracking_tolerance_rad: list[TrackingTolerance] | TrackingTolerance = Field(
         0.001, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
     )
     q_noise_rad: float = Field(1e-4, ge=0.0, le=0.05, allow_inf_nan=False, description="bound on the encoder error of the measured q [rad]")
@@ -589,6 +590,12 @@ def _check_robot(cell: Cell, source: str) -> None:
     except UrdfError as err:
         msg = str(err).replace(str(path), cell.robot.urdf) if inline else str(err)
         raise CellError(f"{source}: robot.urdf: {msg}") from None
+    from planner.collision import ObstacleError, check_robot_shapes
+
+    try:
+        check_robot_shapes(robot)
+    except ObstacleError as err:
+        raise CellError(f"{source}: robot.urdf: {cell.robot.urdf}: {err}") from None
     cell._joint_scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
     cell._mesh_files = tuple(sorted({str(bs.shape.mesh_path) for bs in robot.shapes if bs.shape.mesh_path is not None}))
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):

@@ -36,7 +36,8 @@ import numba
 import numpy as np
 
 from planner import distance as kernels
-from planner.cell import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M, Cell
+from planner.cell import Cell
+from planner.extents import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M
 from planner.robot import BodyShape, Robot
 from planner.serial_fk import serial_frames_into
 from planner.shapes import Shape
@@ -79,6 +80,13 @@ def _check_robot_shape(shape: Shape, what: str) -> None:
         raise ObstacleError(f"{what}: sizes must be positive, finite and at most {MAX_SIZE_M:g} m, got {list(shape.size)}")
     if not np.all(np.isfinite(shape.origin)):
         raise ObstacleError(f"{what}: its origin is not finite")
+
+
+def check_robot_shapes(robot: Robot) -> None:
+    """``ObstacleError`` naming the link of the first collision shape that is not positive,
+    finite and at most ``MAX_SIZE_M``, or not finitely placed."""
+    for bs in robot.shapes:
+        _check_robot_shape(bs.shape, f"robot link {bs.link!r}")
 
 
 def _obstacle_shapes(cell: Cell) -> list[Shape]:
@@ -127,8 +135,7 @@ class CollisionWorld:
         self.obstacles = list(obstacles)
         for i, ob in enumerate(self.obstacles):
             check_obstacle(ob, f"obstacle {ob.name or i!r}")
-        for bs in robot.shapes:
-            _check_robot_shape(bs.shape, f"robot link {bs.link!r}")
+        check_robot_shapes(robot)
         chain = robot.n_bodies == robot.dof and np.array_equal(robot.body_parent, np.arange(-1, robot.n_bodies - 1)) and np.array_equal(robot.body_master, np.arange(robot.dof))
         if self_collision and not chain:
             raise ObstacleError(

@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
+from planner.extents import MAX_REACH_M, MAX_SIZE_M
 from planner.shapes import Shape, load_mesh
 from planner.transforms import Array
 
 JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
-MAX_EXTENT_M = 100.0  # the largest offset or shape dimension [m] a robot description may hold (numbers past it are unit mistakes)
 MAX_MESH_SCALE = 1e3
 MAX_JOINT_VALUE = 1e3  # |joint limit| [rad or m]
 MAX_JOINT_SPEED = 1e3  # velocity limit [rad/s or m/s]
@@ -173,7 +173,7 @@ def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, defa
 def _check_origin(path: Path, parent: ET.Element, where: str) -> None:
     o = parent.find("origin")
     if o is not None:
-        _attr_floats(path, o, "xyz", 3, where, "0 0 0", MAX_EXTENT_M)
+        _attr_floats(path, o, "xyz", 3, where, "0 0 0", MAX_REACH_M)
         _attr_floats(path, o, "rpy", 3, where, "0 0 0", 2.0 * np.pi)
 
 
@@ -200,14 +200,14 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} has no <geometry>")
             g = geom[0]
             if g.tag == "box":
-                size = _attr_floats(path, g, "size", 3, where, bound=MAX_EXTENT_M)
+                size = _attr_floats(path, g, "size", 3, where, bound=MAX_SIZE_M)
             elif g.tag in ("cylinder", "capsule"):
-                size = np.concatenate([_attr_floats(path, g, "radius", 1, where, bound=MAX_EXTENT_M), _attr_floats(path, g, "length", 1, where, bound=MAX_EXTENT_M)])
+                size = np.concatenate([_attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M), _attr_floats(path, g, "length", 1, where, bound=MAX_SIZE_M)])
                 if g.tag == "capsule":
                     capsules.add((name, i))
                     g.tag = "cylinder"
             elif g.tag == "sphere":
-                size = _attr_floats(path, g, "radius", 1, where, bound=MAX_EXTENT_M)
+                size = _attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M)
             elif g.tag == "mesh":
                 if not g.get("filename"):
                     raise UrdfError(f"{path}: {where}: <mesh> has no filename")
@@ -362,8 +362,8 @@ def _shape(path: Path, link: str, col, index: int, search: Sequence[Path], capsu
         except ValueError as exc:
             raise UrdfError(f"{path}: link {link!r} collision {name!r}: {exc}") from None
         reach = float(np.max(np.abs(mesh[0]))) if len(mesh[0]) else 0.0
-        if not reach <= MAX_EXTENT_M:
+        if not reach <= MAX_REACH_M:
             raise UrdfError(f"{path}: link {link!r} collision {name!r}: mesh {mesh_path.name} reaches {reach:g} m from its origin "
-                            f"(scale included); at most {MAX_EXTENT_M:g} m (is it in millimetres without scale=\"0.001 0.001 0.001\"?)")
+                            f"(scale included); at most {MAX_REACH_M:g} m (is it in millimetres without scale=\"0.001 0.001 0.001\"?)")
         return Shape("mesh", scale, origin, name, mesh_path, mesh)
     raise UrdfError(f"{path}: link {link!r} collision {name!r}: no geometry yourdfpy understands (capsule?)")

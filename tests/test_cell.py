@@ -81,6 +81,8 @@ def _mutate(tmp_path: Path, old: str, new: str) -> Path:
     "old, new, field, needle",
     [
         ("f = 0.0048", "f = -0.0048", "camera.f", "greater than or equal to 0.0001"),
+        ("tracking_tolerance_rad = 0.001", "tracking_tolerance_rad = -0.001", "execution.tracking_tolerance_rad", "greater than or equal to 0"),
+        ("tracking_tolerance_rad = 0.001", "tracking_tolerance_rad = 0.6", "execution.tracking_tolerance_rad", "less than or equal to 0.5"),
         ("f = 0.0048", 'f = "big"', "camera.f", "valid number"),
         ("f = 0.0048\n", "", "camera.f", "Field required"),
         ("skew_deg = 90\numin", "skew_deg = 90\nfocal = 3\numin", "camera.focal", "unknown field"),
@@ -148,6 +150,27 @@ def test_broken_urdf_is_reported_through_the_cell(tmp_path: Path) -> None:
     with pytest.raises(CellError) as err:
         load_cell(path)
     assert "broken.urdf" in str(err.value) and "joint 'j'" in str(err.value)
+
+
+def test_a_robot_shape_the_collision_model_refuses_is_refused_with_the_cell(tmp_path: Path) -> None:
+    """A 50 m link passed the URDF's own checks (at most 100 m then), so the cell loaded and
+    was served, and every session on it failed with a 500 when its collision world was
+    built (at most 10 m there). The cell is now refused when it loads, naming the link."""
+    from importlib import resources
+
+    import trimesh
+
+    urdf = (resources.files("planner") / "robots" / "crs_a465.urdf").read_text()
+    column = '<cylinder radius="0.10" length="0.30"/>'
+    assert column in urdf
+    trimesh.creation.box((0.1, 0.1, 0.1)).export(tmp_path / "part.stl")
+    for shape, needle in (('<cylinder radius="0.10" length="50"/>', "<cylinder> attribute length='50' must be at most 10"),
+                          ('<mesh filename="part.stl" scale="20 20 20"/>', "robot link 'base_link': sizes must be positive, finite and at most 10 m")):
+        (tmp_path / "big.urdf").write_text(urdf.replace(column, shape, 1))
+        path = _mutate(tmp_path, 'urdf = "crs_a465.urdf"', 'urdf = "big.urdf"')
+        with pytest.raises(CellError) as err:
+            load_cell(path)
+        assert str(path) in str(err.value) and "big.urdf" in str(err.value) and needle in str(err.value), str(err.value)
 
 
 def test_collinear_points_rejected(tmp_path: Path) -> None:

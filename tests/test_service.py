@@ -295,6 +295,9 @@ def test_bad_session_requests(url: str, client: ServoClient, cell: Cell) -> None
     assert r.status_code == 422 and "execution.tracking_tolerance_rad" in r.json()["message"] and "6 joints" in r.json()["message"], r.text
     r = create({"cell": "paper-experiment", "execution": {"inner_loop": "magic"}})
     assert r.status_code == 422 and "execution.inner_loop" in r.json()["message"], r.text
+    for tol in (-0.001, -1e9, 0.6, 1e300):  # one number for all joints had no range: a negative one shrank every certificate
+        r = create({"cell": "paper-experiment", "execution": {"tracking_tolerance_rad": tol}})
+        assert r.status_code == 422 and "execution.tracking_tolerance_rad" in r.json()["message"], (tol, r.text)
     for tiny in (1e-6, 1e-9):  # a stop planned over millions of periods took seconds and half a GB per step
         r = create({"cell": "paper-experiment", "execution": {"accel_limit_rad_s2": [tiny] * 6}})
         assert r.status_code == 422 and "execution.accel_limit_rad_s2: joint 1 would take" in r.json()["message"] and "at most 10 s" in r.json()["message"], r.text
