@@ -59,6 +59,17 @@ def _rebuild(path: Path | str, cell: str | None) -> str:
     return f"rebuild it: servoplan roadmap build {cell or '<cell>'} --out {Path(str(path)).name}"
 
 
+_META_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {  # what the code and GET /v1/roadmaps read from a roadmap's meta
+    **{k: (str, "a string") for k in ("cell", "cell_hash", "robot_hash", "certificate_version", "code_version", "created", "robot", "planner")},
+    **{k: (int, "an integer") for k in ("dof", "seed", "k_neighbors", "motions_checked", "motions_certified", "distance_queries", "milestones_requested")},
+    **{k: ((int, float), "a number") for k in ("margin", "certified_share", "build_seconds")},
+}
+_ARRAY_KINDS = {  # dtype kinds each array may have
+    "milestones": ("f", "floats"), "clearance": ("f", "floats"), "boxes_lo": ("f", "floats"), "boxes_hi": ("f", "floats"),
+    "edges": ("iu", "integers"), "box_edge": ("iu", "integers"),
+}
+
+
 @dataclass
 class Roadmap:
     milestones: Array
@@ -155,6 +166,8 @@ class Roadmap:
             raise
         except (zipfile.BadZipFile, EOFError, OSError, ValueError, json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise RoadmapError(f"{path}: unreadable or truncated roadmap file ({type(exc).__name__}: {exc})") from None
+        except RecursionError:
+            raise RoadmapError(f"{path}: not a servoplan roadmap (its meta is nested too deep to read)") from None
         if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise RoadmapError(f"{path}: not a servoplan roadmap (format {meta.get('format') if isinstance(meta, dict) else meta!r})")
         if meta.get("format_version") != FORMAT_VERSION:
@@ -173,6 +186,14 @@ class Roadmap:
         return rm
 
     def _validate(self, path: Path) -> None:
+        problems = [f"meta {key!r} is not {what}" for key, (types, what) in _META_TYPES.items()
+                    if key in self.meta and (not isinstance(self.meta[key], types) or isinstance(self.meta[key], bool))]
+        for name in ARRAYS:
+            kind = getattr(self, name).dtype.kind
+            if kind not in _ARRAY_KINDS[name][0]:
+                problems.append(f"{name} are not {_ARRAY_KINDS[name][1]} (dtype {getattr(self, name).dtype})")
+        if problems:
+            raise RoadmapError(f"{path}: inconsistent roadmap: {'; '.join(problems)}")
         V, dof = self.milestones.shape if self.milestones.ndim == 2 else (0, -1)
         problems = []
         if self.milestones.ndim != 2 or dof != self.meta.get("dof"):
@@ -189,7 +210,7 @@ class Roadmap:
             problems.append("box_edge not sorted")
         if self.boxes_lo.size and np.any(self.boxes_lo > self.boxes_hi):
             problems.append("a box has lo > hi")
-        for a in (self.milestones, self.boxes_lo, self.boxes_hi):
+        for a in (self.milestones, self.clearance, self.boxes_lo, self.boxes_hi):
             if a.size and not np.all(np.isfinite(a)):
                 problems.append("non-finite values")
                 break

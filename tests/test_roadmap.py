@@ -213,6 +213,47 @@ def _resaved(rm: Roadmap, path: Path, **meta: object) -> Path:
     return path
 
 
+@pytest.mark.parametrize("change, needle", [
+    ({"meta": {"cell": 5}}, "meta 'cell' is not a string"),
+    ({"meta": {"code_version": [1, 2]}}, "meta 'code_version' is not a string"),
+    ({"meta": {"dof": "6"}}, "meta 'dof' is not an integer"),
+    ({"meta": {"margin": True}}, "meta 'margin' is not a number"),
+    ({"milestones": "U"}, "milestones are not floats (dtype <U"),
+    ({"milestones": "complex"}, "milestones are not floats (dtype complex128)"),
+    ({"edges": "float"}, "edges are not integers (dtype float64)"),
+    ({"box_edge": "float"}, "box_edge are not integers"),
+    ({"clearance": "nan"}, "non-finite values"),
+])
+def test_a_roadmap_whose_meta_or_arrays_have_the_wrong_types_is_refused(small_roadmap: tuple[Roadmap, Path], tmp_path: Path,
+                                                                        change: dict, needle: str) -> None:
+    """Intact checksums over arrays or meta of the wrong types: loaded before, then
+    ``GET /v1/roadmaps`` answered 500 to every client (a non-string cell) or ``roadmap info``
+    printed a traceback (string or structured arrays). Each is refused naming the file, and
+    the service skips it and keeps listing the others."""
+    from service.roadmaps import RoadmapRegistry
+
+    rm, path = small_roadmap
+    arrays = {n: getattr(rm, n) for n in ("milestones", "clearance", "edges", "boxes_lo", "boxes_hi", "box_edge")}
+    for name, how in change.items():
+        if name == "meta":
+            continue
+        a = arrays[name]
+        arrays[name] = {"U": a.astype(str), "complex": a.astype(complex), "float": a.astype(float) + 0.5,
+                        "nan": np.where(np.arange(a.size).reshape(a.shape) == 0, np.nan, a)}[how]
+    bad = tmp_path / "bad.npz"
+    Roadmap(**arrays, meta={**rm.meta, **change.get("meta", {})}).save(bad)
+    with pytest.raises(RoadmapError) as err:
+        Roadmap.load(bad)
+    assert "bad.npz" in str(err.value) and needle in str(err.value), str(err.value)
+    import shutil
+
+    shutil.copy(path, tmp_path / "good.npz")
+    reg = RoadmapRegistry(tmp_path)
+    assert list(reg.items) == ["good"] and reg.skipped[0]["file"] == "bad.npz" and needle in reg.skipped[0]["reason"]
+    assert str(tmp_path) not in reg.skipped[0]["reason"]
+    reg.listing()
+
+
 def test_certificate_version_ages_with_the_code(small_roadmap: tuple[Roadmap, Path], experiment_cell, tmp_path: Path) -> None:
     """A roadmap certified by other bounds, tolerance, margin, shapes or DCC code is refused
     with the command that rebuilds it; the version covers each of those."""
