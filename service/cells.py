@@ -22,6 +22,7 @@ from typing import Any
 from planner.cell import BUNDLED_CELLS, Cell, CellError, bundled_robots, cell_files, load_cell, parse_cell
 from service.errors import validation
 from service.logs import log_event
+from service.redact import redact_paths
 
 
 @dataclass
@@ -66,10 +67,10 @@ class CellRegistry:
             try:
                 cell = load_cell(path)
             except CellError as exc:
-                self._skip(rel, str(exc).replace(str(directory), "<cells>"))
+                self._skip(rel, str(exc), directory)
                 continue
             except Exception as exc:  # noqa: BLE001 - a file must never take the service down
-                self._skip(rel, f"{type(exc).__name__}: {exc}".replace(str(directory), "<cells>"))
+                self._skip(rel, f"{type(exc).__name__}: {exc}", directory)
                 continue
             if cell.name in self.items:
                 self._skip(rel, f"cell name {cell.name!r} is already served ({self.items[cell.name].origin})")
@@ -88,9 +89,11 @@ class CellRegistry:
             self.items[cell.name] = ServedCell(cell.name, cell, rel, len(cell.start.q_deg))
             log_event("cell.loaded", name=cell.name, file=rel, robot=robot, dof=len(cell.start.q_deg))
 
-    def _skip(self, file: str, reason: str) -> None:
-        self.skipped.append({"file": file, "reason": reason})
+    def _skip(self, file: str, reason: str, directory: Path | None = None) -> None:
+        """Logged as it is; listed (``GET /v1/cells``) with the cell directory as ``<cells>``
+        and any other server path by its file name."""
         log_event("cell.skipped", level="warning", file=file, reason=reason)
+        self.skipped.append({"file": file, "reason": redact_paths(reason, directory, "<cells>")})
 
     # ------------------------------------------------------------------ lookups
     def get(self, name: str) -> Cell | None:

@@ -13,6 +13,7 @@ from typing import Any
 
 from planner.roadmap import Roadmap, RoadmapError
 from service.logs import log_event
+from service.redact import redact_paths
 
 log = logging.getLogger("servoplan.service")
 
@@ -70,10 +71,7 @@ class RoadmapRegistry:
         public = reason
         for full in {str(path.resolve()), str(path)}:
             public = public.replace(full, path.name)
-        for full in {str(path.parent.resolve()), str(path.parent)}:
-            if full not in (".", ""):
-                public = public.replace(full, "<roadmap directory>")
-        self.skipped.append({"file": path.name, "reason": public})
+        self.skipped.append({"file": path.name, "reason": redact_paths(public, path.parent, "<roadmap directory>")})
 
     def get(self, rid: str) -> LoadedRoadmap | None:
         return self.items.get(rid)

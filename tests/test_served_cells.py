@@ -63,6 +63,29 @@ def test_registry_skips_bad_files_and_names_them(cells_dir: Path) -> None:
     assert reg.robots["panda.urdf"][0] == PANDA_URDF.resolve()
 
 
+def test_skip_reasons_show_no_server_path_outside_the_cells_directory(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cell naming a URDF by an absolute path elsewhere, and a URDF whose mesh package is
+    searched in ``ROS_PACKAGE_PATH``: their skip reasons showed those server paths."""
+    outside = tmp_path / "secret" / "place"
+    outside.mkdir(parents=True)
+    (outside / "bad.urdf").write_text("not xml")
+    monkeypatch.setenv("ROS_PACKAGE_PATH", str(tmp_path / "ros" / "ws"))
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    text = PANDA_CELL.read_text().replace('"../example-robot-data/robots/panda_description/urdf/panda.urdf"', f'"{outside / "bad.urdf"}"')
+    (cells / "abs.toml").write_text(text.replace('"panda-table"', '"abs"'))
+    urdf = PANDA_URDF.read_text()
+    mesh = urdf.index('filename="', urdf.index("<collision>"))
+    (cells / "pkg.urdf").write_text(urdf[:mesh] + 'filename="package://nopkg/m.stl"' + urdf[urdf.index('"', mesh + 10) + 1:])
+    (cells / "pkg.toml").write_text(text.replace(str(outside / "bad.urdf"), "pkg.urdf").replace('"panda-table"', '"pkg"'))
+    reasons = {s["file"]: s["reason"] for s in CellRegistry(cells).skipped}
+    assert set(reasons) == {"abs.toml", "pkg.toml"}, reasons
+    assert "bad.urdf" in reasons["abs.toml"] and "not well-formed XML" in reasons["abs.toml"]
+    assert "package 'nopkg'" in reasons["pkg.toml"]
+    for r in reasons.values():
+        assert str(tmp_path) not in r and "secret" not in r and "/ros/" not in r, r
+
+
 def test_list_cells(url: str, cells_dir: Path) -> None:
     r = httpx.get(url + "/v1/cells", timeout=10)
     assert r.status_code == 200
