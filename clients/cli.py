@@ -276,6 +276,14 @@ def serve(
         _fail(f"--roadmaps: {settings.roadmaps_dir} is not a directory")
     if settings.cells_dir is not None and not settings.cells_dir.is_dir():
         _fail(f"--cells: {settings.cells_dir} is not a directory")
+    if settings.recordings_dir is not None:
+        try:
+            settings.recordings_dir.mkdir(parents=True, exist_ok=True)
+            probe = settings.recordings_dir / f".servoplan-write-check-{os.getpid()}"
+            probe.touch()
+            probe.unlink()
+        except OSError as exc:
+            _fail(f"--recordings: {settings.recordings_dir} cannot hold recordings ({exc.strerror or type(exc).__name__}); give a writable directory")
     if package_path:
         from planner.urdf import prepend_package_path
 

@@ -628,7 +628,7 @@ def find_cell_file(name: str, directory: Path) -> Path | None:
         try:
             if tomllib.loads(path.read_text(encoding="utf-8")).get("name") == name:
                 return path
-        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError, RecursionError):
             continue
     return None
 
@@ -642,6 +642,8 @@ def load_cell(name_or_path: str | Path, cells_dir: str | Path | None = None) -> 
         path = Path(str(resources.files("planner.cells").joinpath(f"{s.replace('-', '_')}.toml")))
     else:
         path = Path(s)
+        if path.is_dir():
+            raise CellError(f"{s}: is a directory, not a cell file (a cell is one .toml file)")
         if not path.is_file():
             directory = cells_dir if cells_dir is not None else os.environ.get(CELLS_ENV) or None
             found = find_cell_file(s, Path(directory)) if directory is not None and Path(directory).is_dir() else None
@@ -654,6 +656,8 @@ def load_cell(name_or_path: str | Path, cells_dir: str | Path | None = None) -> 
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as err:
         raise CellError(f"{path}: not valid TOML: {err}") from None
+    except RecursionError:
+        raise CellError(f"{path}: not a cell: its TOML is nested too deep to read") from None
     except (OSError, UnicodeDecodeError) as err:
         raise CellError(f"{path}: cannot read: {err}") from None
     return parse_cell(data, str(path), base_dir=path.parent)

@@ -173,6 +173,16 @@ def test_a_robot_shape_the_collision_model_refuses_is_refused_with_the_cell(tmp_
         assert str(path) in str(err.value) and "big.urdf" in str(err.value) and needle in str(err.value), str(err.value)
 
 
+def test_a_cell_nested_too_deep_or_a_directory_is_refused_with_its_name(tmp_path: Path) -> None:
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 5000 + "]" * 5000 + "\n")  # tomllib's recursion: a RecursionError traceback before
+    with pytest.raises(CellError, match="deep.toml: not a cell: its TOML is nested too deep"):
+        load_cell(deep)
+    (tmp_path / "dir.toml").mkdir()
+    with pytest.raises(CellError, match="dir.toml: is a directory, not a cell file"):
+        load_cell(tmp_path / "dir.toml")
+
+
 def test_collinear_points_rejected(tmp_path: Path) -> None:
     data = tomllib.loads(_bundled_text("paper-experiment"))
     data["target"]["points"] = [[0.01 * i, 0, 0] for i in range(10)]

@@ -166,6 +166,19 @@ def test_serve_refuses_an_infinite_watchdog_with_a_message() -> None:
     assert out.returncode != 0 and "watchdog_s must be a finite number" in out.stderr + out.stdout and "Traceback" not in out.stderr, out.stderr
 
 
+def test_serve_refuses_a_recordings_path_it_cannot_write(tmp_path: Path) -> None:
+    """``serve --recordings`` naming a file, or a place no directory can be made, printed a
+    FileExistsError or FileNotFoundError traceback."""
+    import os
+    import sys
+
+    (tmp_path / "a-file").write_text("x")
+    for bad in (tmp_path / "a-file", Path("/proc/servoplan-no-such-dir")):
+        out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--recordings", str(bad), "--port", "1"], capture_output=True, text=True,
+                             timeout=120, env={**os.environ, "SERVOPLAN_RECORDINGS": ""})
+        assert out.returncode == 2 and f"--recordings: {bad} cannot hold recordings" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
 def test_short_tokens_are_refused_beyond_loopback_and_head_healthz_answers(monkeypatch: pytest.MonkeyPatch) -> None:
     """A 1-character token was accepted for --host 0.0.0.0, and HEAD /healthz answered 405."""
     from typer.testing import CliRunner
