@@ -72,7 +72,7 @@ class DccResult:
     boxes_lo: Array  # (B, dof)
     boxes_hi: Array  # (B, dof)
     queries: int  # distance queries made (configurations evaluated)
-    reason: str = ""  # why not free: "endpoint", "collision", "resolution", "limits" (prismatic arms only)
+    reason: str = ""  # why not free: "endpoint", "collision", "resolution", "limits" (prismatic arms only), "non-finite" (a motion bound)
     t_fail: float | None = None  # where the failure was found, in [0, 1]
     certified_to: float = 0.0  # [0, certified_to] is certified (prefix mode: exact; else a lower bound)
     pieces: list[tuple[float, float]] = field(default_factory=list)
@@ -227,6 +227,8 @@ class Dcc:
         if not prefix and (eb <= 0).any():
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
         lam = self.motion_channels(dq)
+        if not np.isfinite(lam).all():  # halving a non-finite bound never ends: nothing to certify with
+            return self._result(False, [], q0, "non-finite", 0.0, 0.0)
         if (lam < ea + eb).all():  # certified whole: the queue below would pop this one piece and stop
             return self._finish(qa, dq, [(0.0, 1.0, ea, eb, lam)], q0)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)

@@ -100,6 +100,14 @@ def install(app: FastAPI, on_reject: Any) -> None:
         detail = [{"loc": _loc(x.get("loc", ())), "msg": str(x.get("msg", "")), "type": x.get("type", "")} for x in errs[:50]]
         return JSONResponse({"error": "validation", "message": _validation_message(errs), "detail": detail}, status_code=422)
 
+    @app.exception_handler(Exception)
+    async def _internal(request: Request, exc: Exception) -> JSONResponse:
+        """Anything no other handler answers: a JSON 500 that names no server detail (the
+        log has the traceback), instead of Starlette's plain-text one."""
+        on_reject(500)
+        return JSONResponse({"error": "internal_error", "message": f"internal error ({type(exc).__name__}) on {request.method} {request.url.path}; "
+                             "the service logged it: please report it with the time of the request"}, status_code=500)
+
     @app.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         if exc.status_code == 400 and exc.detail == "There was an error parsing the body":

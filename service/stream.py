@@ -103,7 +103,7 @@ async def stream(ws: WebSocket, session_id: str) -> None:
         if text is None:
             await ws.close(CLOSE_INVALID, "send each step as a JSON text frame, not binary")
             return
-        if len(text) > limit:
+        if len(text) > limit or (4 * len(text) > limit and len(text.encode()) > limit):  # the limit is in bytes, text in characters
             await ws.close(CLOSE_TOO_BIG, _reason(f"frame larger than the service's limit of {limit} bytes"))
             return
         req = plain_step(text)

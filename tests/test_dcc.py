@@ -179,3 +179,15 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
                 assert margin_slack(world, corners).min() > -1e-9, "a certified box reaches into a self pair's margin"
     print(f"DCC self-collision: {tried} segments, {free} certified")
     assert free > 60 and tried - free > 30
+
+
+def test_a_non_finite_motion_bound_is_refused_not_halved_forever(experiment_world: CollisionWorld, experiment_cell) -> None:
+    """A displacement whose motion bound overflows (here 1e308 rad per joint; before the
+    URDF bounds, link offsets of 1e300 m did it for any step) is never certified: halving
+    an infinite bound never met the exit tests, and the first step spun for ever."""
+    from planner.dcc import Dcc
+
+    q0 = experiment_cell.q0
+    res = Dcc(experiment_world).check(q0, q0 + 1e308, prefix=True)  # prefix: the far end is not checked first
+    assert not res.free and res.reason == "non-finite"
+    assert Dcc(experiment_world).check(q0, q0 + 1e-3).free

@@ -179,6 +179,29 @@ def test_serve_refuses_a_recordings_path_it_cannot_write(tmp_path: Path) -> None
         assert out.returncode == 2 and f"--recordings: {bad} cannot hold recordings" in out.stderr and "Traceback" not in out.stderr, out.stderr
 
 
+def test_an_unexpected_exception_is_a_json_500_naming_no_server_detail() -> None:
+    """The handlers ``service.http_errors.install`` registers, on an app with a route that
+    fails in a way no handler expects: the answer is JSON, not Starlette's plain text, and
+    carries the exception's type but not its message (which may hold server paths)."""
+    from fastapi import FastAPI
+    from fastapi.testclient import TestClient
+
+    from service.http_errors import install
+
+    seen: list[int] = []
+    app = FastAPI()
+    install(app, seen.append)
+
+    @app.get("/boom")
+    def boom() -> None:
+        raise FileExistsError("/srv/secret/recordings")
+
+    r = TestClient(app, raise_server_exceptions=False).get("/boom")
+    assert r.status_code == 500 and r.headers["content-type"].startswith("application/json"), r.text
+    assert r.json()["error"] == "internal_error" and "FileExistsError" in r.json()["message"] and "/srv/secret" not in r.text
+    assert seen == [500]
+
+
 def test_short_tokens_are_refused_beyond_loopback_and_head_healthz_answers(monkeypatch: pytest.MonkeyPatch) -> None:
     """A 1-character token was accepted for --host 0.0.0.0, and HEAD /healthz answered 405."""
     from typer.testing import CliRunner

@@ -122,6 +122,14 @@ def test_bad_frames(url: str, cell: Cell, task: ServoTask) -> None:
         assert code == 1007 and "not JSON" in reason
         code, reason = _closed(url, sid, "[1, 2, 3]")
         assert code == 1007 and "JSON object" in reason
+        code, reason = _closed(url, sid, "é" * 200_000)  # 400 kB in 200,000 characters: the limit is in bytes
+        assert code == 1009 and "limit" in reason, (code, reason)
+        ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream"
+        with connect(ws_url, open_timeout=10) as ws:  # 10 MB: refused as it arrives (uvicorn's own limit was 16 MiB, buffered whole)
+            with pytest.raises(Exception):  # noqa: B017 - the close, or the reset of a send the service stopped reading
+                ws.send("x" * 10_000_000)
+                ws.recv(timeout=10)
+            assert ws.close_code in (1009, 1006), ws.close_code  # 1006: the reset reached the client before the close frame
         code, reason = _closed(url, sid, "[" * 2000 + "]" * 2000)  # json.loads's recursion limit: the handler died without a close
         assert code == 1007 and "nested too deep" in reason
         code, reason = _closed(url, sid, '{"q": ' + "[" * 2000 + "]" * 2000 + "}")
