@@ -417,9 +417,9 @@ class MpcServo:
         direct (certified straight) corridor is followed only when planned after a stall
         (``why`` other than "start"): at the start the final image goal leads there as
         without a roadmap. After no progress along a corridor (``why`` = ``NO_PROGRESS``)
-        each goal is tried through the roadmap first and by the straight segment only when
-        the roadmap has no route: replanning from where the arm stalled would otherwise
-        give the segment it made no progress along again."""
+        every goal is tried through the roadmap first, and the straight segments only when
+        the roadmap has no route to any: replanning from where the arm stalled would
+        otherwise give the segment it made no progress along again."""
         self._plan_pending = False
         rm = self.regions.roadmap
         goals = [] if self.goal_q is None else [self.goal_q]
@@ -427,18 +427,20 @@ class MpcServo:
             goals += list(self._image_goals())
         c = None
         speed = (1.0 - self.execution.velocity_margin) * self.task.robot.velocity_limit
-        stalled = why == NO_PROGRESS
-        for i, g in enumerate(goals):
-            for direct in ((False, True) if stalled else (True,)):
-                c = plan_corridor(q, g, self.dcc, rm, admissible=self._admissible, clearance_weight=self.clearance_weight,
-                                  joint_speed=speed, direct=direct)
-                if c is not None:
-                    break
+        if why == NO_PROGRESS:  # every goal through the roadmap, then the straight segments alone
+            attempts = [(i, g, False, rm) for i, g in enumerate(goals)] + [(i, g, True, None) for i, g in enumerate(goals)]
+        else:
+            attempts = [(i, g, True, rm) for i, g in enumerate(goals)]
+        chosen = -1
+        for i, g, direct, roadmap in attempts:
+            c = plan_corridor(q, g, self.dcc, roadmap, admissible=self._admissible, clearance_weight=self.clearance_weight,
+                              joint_speed=speed, direct=direct)
             if c is not None:
+                chosen = i
                 break
         if c is not None:
             self.planned.append(c)
-        fallback = c is not None and (self.goal_q is None or i > 0)
+        fallback = c is not None and (self.goal_q is None or chosen > 0)
         self.corridor_events.append(f"{why}: " + ("none" if c is None else "direct" if not c.milestones else f"{len(c.milestones)} milestones, {len(c.boxes_lo)} boxes, {c.plan_ms:.1f} ms")
                                     + (" (to the milestone nearest the desired image)" if fallback else ""))
         # a straight corridor is followed only after the image descent stalled (at the start the MPC leads there as without a roadmap)

@@ -555,7 +555,7 @@ def parse_cell(
 MAX_STOP_S = 10.0  # the longest a joint may take to stop from its velocity limit at its acceleration limit
 
 
-def execution_problem(ex: ExecutionSpec, dt: float, velocity_limit: Array) -> str:
+def execution_problem(ex: ExecutionSpec, dt: float, velocity_limit: Array, joint_names: Sequence[str] | None = None) -> str:
     """What makes ``ex`` unusable with a robot of these velocity limits (one per joint) and
     MPC period ``dt``, as "field: reason", or "" when nothing does: per-joint lists of the
     wrong length, an inner loop slower than twice per period, or an acceleration limit so
@@ -568,11 +568,16 @@ def execution_problem(ex: ExecutionSpec, dt: float, velocity_limit: Array) -> st
             return f"{field_name}: the robot has {dof} joints, got {len(vals)} values"
     if ex.inner_loop == "quintic-pid" and dt * ex.rate_hz < 2.0 - 1e-9:
         return f"execution.rate_hz: the inner loop must run at least twice per MPC period (dt = {dt} s), got {ex.rate_hz} Hz"
-    stop = np.asarray(velocity_limit, dtype=float) / ex.accel(dof)
+    accel = ex.accel(dof)
+    stop = np.asarray(velocity_limit, dtype=float) / accel
     if np.any(stop > MAX_STOP_S):
         j = int(np.argmax(stop))
-        return (f"execution.accel_limit_rad_s2: joint {j + 1} would take {stop[j]:.3g} s to stop from its velocity limit "
-                f"{velocity_limit[j]:.4g} at {ex.accel(dof)[j]:.4g} per s² (at most {MAX_STOP_S:g} s): give at least {velocity_limit[j] / MAX_STOP_S:.3g}")
+        name = f"joint {j + 1}" + (f" ({joint_names[j]})" if joint_names is not None else "")
+        need = velocity_limit[j] / MAX_STOP_S
+        k = 2 - math.floor(math.log10(need))  # three significant figures, rounded up
+        return (f"execution.accel_limit_rad_s2: {name} would take {stop[j]:.3g} s to stop from its velocity limit "
+                f"{velocity_limit[j]:.4g} rad/s (m/s) at {accel[j]:.4g} rad/s² (m/s²); at most {MAX_STOP_S:g} s: "
+                f"give it at least {math.ceil(need * 10**k) / 10**k:g}")
     return ""
 
 
@@ -590,19 +595,18 @@ def _check_robot(cell: Cell, source: str) -> None:
     except UrdfError as err:
         msg = str(err).replace(str(path), cell.robot.urdf) if inline else str(err)
         raise CellError(f"{source}: robot.urdf: {msg}") from None
-    from planner.collision import ObstacleError, check_robot_shapes
+    from planner.shapes import robot_shapes_problem
 
-    try:
-        check_robot_shapes(robot)
-    except ObstacleError as err:
-        raise CellError(f"{source}: robot.urdf: {cell.robot.urdf}: {err}") from None
+    problem = robot_shapes_problem(robot.shapes)
+    if problem:
+        raise CellError(f"{source}: robot.urdf: {cell.robot.urdf}: {problem}")
     cell._joint_scale = np.where(robot.joint_prismatic, 1e-3, math.pi / 180.0)
     cell._mesh_files = tuple(sorted({str(bs.shape.mesh_path) for bs in robot.shapes if bs.shape.mesh_path is not None}))
     for field_name, vals in (("start.q_deg", cell.start.q_deg), ("robot.lower_deg", cell.robot.lower_deg), ("robot.upper_deg", cell.robot.upper_deg)):
         if vals is not None and len(vals) != robot.dof:
             raise CellError(f"{source}: {field_name}: the robot has {robot.dof} joints, got {len(vals)} values")
     cell._velocity_limit = robot.velocity_limit * cell.robot.velocity_scale
-    problem = execution_problem(cell.execution, cell.mpc.dt, cell._velocity_limit)
+    problem = execution_problem(cell.execution, cell.mpc.dt, cell._velocity_limit, robot.joint_names)
     if problem:
         raise CellError(f"{source}: {problem}")
     lo, hi = joint_limits(cell, robot)

@@ -40,7 +40,7 @@ from planner.cell import Cell
 from planner.extents import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M
 from planner.robot import BodyShape, Robot
 from planner.serial_fk import serial_frames_into
-from planner.shapes import Shape
+from planner.shapes import Shape, robot_shapes_problem
 from planner.transforms import Array
 
 DISTANCE_TOLERANCE = kernels.ERROR_BOUND  # m: the exact kernels' error bound (rounding, cylinder bracket)
@@ -74,19 +74,13 @@ def check_obstacle(shape: Shape, what: str) -> None:
         raise ObstacleError(f"{what}: a {shape.kind} needs {need} size value(s) in [{MIN_SIZE_M:g}, {MAX_SIZE_M:g}] m, got {list(shape.size)}")
 
 
-def _check_robot_shape(shape: Shape, what: str) -> None:
-    size = np.asarray(shape.size, dtype=float)
-    if not np.all(np.isfinite(size)) or np.any(size <= 0) or np.any(size > MAX_SIZE_M):
-        raise ObstacleError(f"{what}: sizes must be positive, finite and at most {MAX_SIZE_M:g} m, got {list(shape.size)}")
-    if not np.all(np.isfinite(shape.origin)):
-        raise ObstacleError(f"{what}: its origin is not finite")
 
 
 def check_robot_shapes(robot: Robot) -> None:
-    """``ObstacleError`` naming the link of the first collision shape that is not positive,
-    finite and at most ``MAX_SIZE_M``, or not finitely placed."""
-    for bs in robot.shapes:
-        _check_robot_shape(bs.shape, f"robot link {bs.link!r}")
+    """``ObstacleError`` naming the link of the first collision shape ``robot_shapes_problem`` refuses."""
+    problem = robot_shapes_problem(robot.shapes)
+    if problem:
+        raise ObstacleError(problem)
 
 
 def _obstacle_shapes(cell: Cell) -> list[Shape]:

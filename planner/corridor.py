@@ -202,13 +202,13 @@ def plan_corridor(
     def length(d: Array) -> Array:
         return np.linalg.norm(d, axis=-1) if joint_speed is None else np.max(np.abs(d) / joint_speed, axis=-1)
     if direct:
-        seg = dcc.check(q0, goal)
-        straight = seg.free
+        line = dcc.check(q0, goal)
+        straight = line.free
         if straight and admissible is not None:
             straight = _segment_admissible(q0, goal, admissible, direct_step)
         if straight:
             W = np.array([q0, goal])
-            return Corridor(seg.boxes_lo, seg.boxes_hi, np.zeros(len(seg.boxes_lo), dtype=np.int64), W, [],
+            return Corridor(line.boxes_lo, line.boxes_hi, np.zeros(len(line.boxes_lo), dtype=np.int64), W, [],
                             float(length(goal - q0)), (time.perf_counter() - t0) * 1e3)
     if roadmap is None or len(roadmap.milestones) == 0 or len(roadmap.edges) == 0:
         return None

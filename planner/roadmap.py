@@ -210,10 +210,12 @@ class Roadmap:
             problems.append("box_edge not sorted")
         if self.boxes_lo.size and np.any(self.boxes_lo > self.boxes_hi):
             problems.append("a box has lo > hi")
-        for a in (self.milestones, self.clearance, self.boxes_lo, self.boxes_hi):
+        for a in (self.milestones, self.boxes_lo, self.boxes_hi):
             if a.size and not np.all(np.isfinite(a)):
                 problems.append("non-finite values")
                 break
+        if self.clearance.size and (np.isnan(self.clearance).any() or (self.clearance == -np.inf).any()):
+            problems.append("clearance NaN or -inf (+inf is a body with nothing to meet)")
         if problems:
             raise RoadmapError(f"{path}: inconsistent roadmap: {'; '.join(problems)}")
 

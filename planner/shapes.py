@@ -6,12 +6,15 @@ Cylinders and capsules have their axis along the shape frame's z; a capsule's
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import fcl
 import numpy as np
 
+from planner.extents import MAX_MESH_SCALE, MAX_SIZE_M
 from planner.transforms import Array
 
 SHAPE_KINDS = ("box", "cylinder", "sphere", "capsule", "mesh")
@@ -196,6 +199,29 @@ class Shape:
         else:
             raise ValueError(f"unknown shape kind {self.kind!r}")
         return P @ self.origin[:3, :3].T + self.origin[:3, 3]
+
+
+def robot_shape_problem(shape: Shape) -> str:
+    """Why a robot's collision shape cannot be used ("" when it can): a primitive's sizes
+    positive, finite and at most ``MAX_SIZE_M``, a mesh's scale positive, finite and at most
+    ``MAX_MESH_SCALE`` (its extent is the URDF reader's to bound), and a finite placement."""
+    size = np.asarray(shape.size, dtype=float)
+    top, what = (MAX_MESH_SCALE, "a mesh's scale factors") if shape.kind == "mesh" else (MAX_SIZE_M, "sizes")
+    if not np.all(np.isfinite(size)) or np.any(size <= 0) or np.any(size > top):
+        return f"{what} must be positive, finite and at most {top:g}{'' if shape.kind == 'mesh' else ' m'}, got {list(shape.size)}"
+    if not np.all(np.isfinite(shape.origin)):
+        return "its origin is not finite"
+    return ""
+
+
+def robot_shapes_problem(body_shapes: Iterable[Any]) -> str:
+    """"robot link 'x': <why>" for the first of a robot's ``BodyShape``s that
+    ``robot_shape_problem`` refuses, "" when none."""
+    for bs in body_shapes:
+        problem = robot_shape_problem(bs.shape)
+        if problem:
+            return f"robot link {bs.link!r}: {problem}"
+    return ""
 
 
 def load_mesh(path: Path, scale: tuple[float, float, float]) -> tuple[Array, Array]:

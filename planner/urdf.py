@@ -25,14 +25,16 @@ from pathlib import Path
 
 import numpy as np
 
-from planner.extents import MAX_REACH_M, MAX_SIZE_M
+from planner.extents import MAX_MESH_SCALE, MAX_REACH_M, MAX_SIZE_M
 from planner.shapes import Shape, load_mesh
 from planner.transforms import Array
 
 JOINT_TYPES = ("revolute", "continuous", "prismatic", "fixed")
-MAX_MESH_SCALE = 1e3
-MAX_JOINT_VALUE = 1e3  # |joint limit| [rad or m]
+MAX_JOINT_VALUE = 1e3  # |revolute joint limit| [rad] (a prismatic one is bounded by MAX_REACH_M)
 MAX_JOINT_SPEED = 1e3  # velocity limit [rad/s or m/s]
+MAX_ANGLE = 1e3  # |rpy| [rad]: any angle, but no number whose sine has lost its precision
+MAX_MIMIC_MULTIPLIER = 100.0
+MAX_AXIS = 1e3  # |axis component| (the axis is normalised; a huge one overflows its norm)
 
 
 class UrdfError(ValueError):
@@ -151,10 +153,11 @@ def resolve_mesh(uri: str, urdf_path: Path, search: Sequence[Path]) -> Path:
 
 
 # ---------------------------------------------------------------- strict checks
-def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None, bound: float | None = None) -> Array:
+def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, default: str | None = None, bound: float | None = None,
+                 unit: str = "") -> Array:
     """The attribute ``attr`` of ``el`` (or ``default``) as exactly ``n`` finite floats, each
-    at most ``bound`` in magnitude when given; a ``UrdfError`` naming the file, the element
-    and the attribute otherwise."""
+    at most ``bound`` (in ``unit``) in magnitude when given; a ``UrdfError`` naming the file,
+    the element and the attribute otherwise."""
     raw = el.get(attr, default)
     if raw is None:
         raise UrdfError(f"{path}: {where}: <{el.tag}> is missing the attribute {attr!r}")
@@ -165,16 +168,15 @@ def _attr_floats(path: Path, el: ET.Element, attr: str, n: int, where: str, defa
     if vals.size != n or not np.all(np.isfinite(vals)):
         raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} must be {n} finite number(s)")
     if bound is not None and np.any(np.abs(vals) > bound):
-        raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r} must be at most {bound:g} in magnitude "
-                        "(lengths are metres, angles radians)")
+        raise UrdfError(f"{path}: {where}: <{el.tag}> attribute {attr}={raw!r}: each value must be at most {bound:g}{unit} in magnitude")
     return vals
 
 
 def _check_origin(path: Path, parent: ET.Element, where: str) -> None:
     o = parent.find("origin")
     if o is not None:
-        _attr_floats(path, o, "xyz", 3, where, "0 0 0", MAX_REACH_M)
-        _attr_floats(path, o, "rpy", 3, where, "0 0 0", 2.0 * np.pi)
+        _attr_floats(path, o, "xyz", 3, where, "0 0 0", MAX_REACH_M, " m")
+        _attr_floats(path, o, "rpy", 3, where, "0 0 0", MAX_ANGLE, " rad")
 
 
 def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
@@ -200,14 +202,15 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} has no <geometry>")
             g = geom[0]
             if g.tag == "box":
-                size = _attr_floats(path, g, "size", 3, where, bound=MAX_SIZE_M)
+                size = _attr_floats(path, g, "size", 3, where, bound=MAX_SIZE_M, unit=" m")
             elif g.tag in ("cylinder", "capsule"):
-                size = np.concatenate([_attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M), _attr_floats(path, g, "length", 1, where, bound=MAX_SIZE_M)])
+                size = np.concatenate([_attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M, unit=" m"),
+                                       _attr_floats(path, g, "length", 1, where, bound=MAX_SIZE_M, unit=" m")])
                 if g.tag == "capsule":
                     capsules.add((name, i))
                     g.tag = "cylinder"
             elif g.tag == "sphere":
-                size = _attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M)
+                size = _attr_floats(path, g, "radius", 1, where, bound=MAX_SIZE_M, unit=" m")
             elif g.tag == "mesh":
                 if not g.get("filename"):
                     raise UrdfError(f"{path}: {where}: <mesh> has no filename")
@@ -237,26 +240,27 @@ def _check_xml(path: Path, root: ET.Element) -> set[tuple[str, int]]:
                 raise UrdfError(f"{path}: {where} refers to unknown link {ln!r}")
         _check_origin(path, j, where)
         if (a := j.find("axis")) is not None:
-            axis = _attr_floats(path, a, "xyz", 3, where)
+            axis = _attr_floats(path, a, "xyz", 3, where, bound=MAX_AXIS)
             if jtype != "fixed" and np.linalg.norm(axis) < 1e-9:
                 raise UrdfError(f"{path}: {where} has a zero axis")
         lim = j.find("limit")
         if jtype in ("revolute", "prismatic"):
             if lim is None:
                 raise UrdfError(f"{path}: {jtype} {where} has no <limit>")
-            lo = float(_attr_floats(path, lim, "lower", 1, where, "0", MAX_JOINT_VALUE)[0])
-            hi = float(_attr_floats(path, lim, "upper", 1, where, "0", MAX_JOINT_VALUE)[0])
+            top, unit = (MAX_REACH_M, " m") if jtype == "prismatic" else (MAX_JOINT_VALUE, " rad")
+            lo = float(_attr_floats(path, lim, "lower", 1, where, "0", top, unit)[0])
+            hi = float(_attr_floats(path, lim, "upper", 1, where, "0", top, unit)[0])
             if not lo < hi:
                 raise UrdfError(f"{path}: {where} has lower limit {lo} >= upper limit {hi}")
         if lim is not None and jtype != "fixed" and lim.get("velocity") is not None:
-            v = float(_attr_floats(path, lim, "velocity", 1, where, bound=MAX_JOINT_SPEED)[0])
+            v = float(_attr_floats(path, lim, "velocity", 1, where, bound=MAX_JOINT_SPEED, unit=" rad/s (m/s)")[0])
             if not v > 0:
                 raise UrdfError(f"{path}: {where} has a non-positive velocity limit {v}")
         if (m := j.find("mimic")) is not None:
             if not m.get("joint"):
                 raise UrdfError(f"{path}: {where}: <mimic> names no joint")
-            _attr_floats(path, m, "multiplier", 1, where, "1")
-            _attr_floats(path, m, "offset", 1, where, "0")
+            _attr_floats(path, m, "multiplier", 1, where, "1", MAX_MIMIC_MULTIPLIER)
+            _attr_floats(path, m, "offset", 1, where, "0", MAX_REACH_M)
     return capsules
 
 

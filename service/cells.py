@@ -123,7 +123,7 @@ class CellRegistry:
             for name, (path, _) in self.robots.items():
                 msg = msg.replace(str(path), name)
             msg = msg.replace(str(Path(str(resources.files("planner.robots")))) + "/", "")
-            raise validation(msg) from None
+            raise validation(redact_paths(msg)) from None
         return cell, "inline"
 
     def listing(self) -> dict[str, Any]:

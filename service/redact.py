@@ -6,14 +6,19 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-_ABSOLUTE = re.compile(r"(?<![\w<>.~:/-])/(?:[^\s'\"():,;/]+/)*([^\s'\"():,;/]*)")
+_FILE_URI = re.compile(r"file://(?:/[^\s'\"():,;]*/)?")
+_ABSOLUTE = re.compile(r"(?<![\w<>.~:/-])[~]?/(?:[^\s'\"():,;/]+/)*([^\s'\"():,;/]*)")
 
 
 def redact_paths(text: str, directory: Path | None = None, label: str = "<dir>") -> str:
-    """``text`` with ``directory`` (as given and resolved) written as ``label`` and every
-    other absolute path reduced to its last component (``/opt/ros/x.urdf`` -> ``x.urdf``)."""
+    """``text`` with ``directory`` (resolved, and as given when absolute) written as ``label``
+    where it starts a path, and every other absolute path (``/…``, ``~/…``, ``file:///…``)
+    reduced to its last component (``/opt/ros/x.urdf`` -> ``x.urdf``). A path with a space
+    in it keeps the words after the space."""
     if directory is not None:
-        for full in sorted({str(directory.resolve()), str(directory)}, key=len, reverse=True):
-            if full not in (".", "", "/"):
-                text = text.replace(full, label)
+        forms = {str(directory.resolve())} | ({str(directory)} if directory.is_absolute() else set())
+        for full in sorted(forms, key=len, reverse=True):
+            if full != "/":
+                text = re.sub(rf"(?<![\w.~/-]){re.escape(full)}(?=/|$|[\s'\":,;)])", label, text)
+    text = _FILE_URI.sub("", text)
     return _ABSOLUTE.sub(lambda m: m.group(1) or "/", text)

@@ -158,9 +158,10 @@ def config(app: Any, settings: Settings, log_level: str = "warning", **kw: Any) 
         # a step stream's frames are small JSON (0.5 kB in, 6 kB out) at 30-100 Hz: zlib on every
         # frame at both ends cost more CPU than the bytes it saves (clients.client.StepStream)
         ws_per_message_deflate=False,
-        # a frame past the body limit is refused (1009) as it arrives, not buffered whole first
-        # (uvicorn's default allows 16 MiB); the stream's own check then names the limit
-        ws_max_size=settings.body_limit + 1,
+        # a stream frame past the body limit is refused by the WebSocket protocol itself (1009,
+        # its reason names the limit in bytes) as it arrives, not buffered whole first (uvicorn's
+        # default allows 16 MiB); the stream's own byte check holds under another ASGI server
+        ws_max_size=settings.body_limit,
         lifespan="on",
         **kw,
     )

@@ -34,10 +34,12 @@ Isolation, the guarantees:
   answers 410 ``session_lost`` naming why (the call the worker froze on gets 503, and may
   have run: its session is lost with the rest); their recordings stay downloadable by id,
   repaired (``service.recording_files``). A slot whose replacement cannot be started is
-  retried by every sweep; a worker that does not start twice at start-up stops the service
-  from starting. A slot whose replacements keep dying before their first answer (a worker
-  that crashes while it starts) is restarted after a growing pause, ``respawn_delay``, so
-  a crash loop does not take the core the other workers' sessions need;
+  retried by the sweeps; a worker that does not start twice at start-up stops the service
+  from starting. A worker says when it has started (an unasked "ready" message), so a
+  worker a client's call kills later is replaced at once; a slot whose replacements keep
+  dying before they are ready (a worker that crashes while it
+  starts) is restarted after a growing pause, ``respawn_delay``, so a crash loop does not
+  take the core the other workers' sessions need;
 - *one session cap*: live counts per worker are kept here, updated by every answer and by
   the sweep (an upper bound: sessions are created only through here, and only the worker's
   watchdog lowers its count), and a create reserves its place on the loop, where every count
@@ -79,6 +81,7 @@ CREATE_TIMEOUT_FACTOR = 4  # a create (cell, IK, collision world) may take this 
 STARTUP_TIMEOUT_S = 120.0  # a fresh worker's first answer (imports, warm-up) may take this long
 STOP_GRACE_S = 10.0  # at shutdown a worker may take this much more than worker_timeout_s to close its sessions
 RESPAWN_MAX_S = 60.0  # the longest pause before a crash-looping slot's next worker
+READY_ID = -1  # the id of the message a worker sends unasked once it has started (no call has it)
 
 
 def respawn_delay(failures: int) -> float:
@@ -101,9 +104,9 @@ class _Created:
 def _worker_main(conn: Any, settings: Settings) -> None:
     """One worker: a SessionManager answering calls from its socket in order, sweeping its
     watchdog between them. A call is (id, op, args, take_by); its answer is (id, status,
-    payload, live sessions, sessions halted so far). A call read after ``take_by``
-    (``time.monotonic``, one clock for every process of the machine) is answered
-    ``expired`` without running it."""
+    payload, live sessions, sessions halted so far). Once started it sends, unasked,
+    (``READY_ID``, "ready", None, 0, 0). A call read after ``take_by`` (``time.monotonic``,
+    one clock for every process of the machine) is answered ``expired`` without running it."""
     import signal
 
     from service.roadmaps import RoadmapRegistry
@@ -118,6 +121,8 @@ def _worker_main(conn: Any, settings: Settings) -> None:
 
     def answer(cid: int, status: str, payload: Any) -> None:
         conn.send((cid, status, payload, manager.live_count(), manager.halted_total))
+
+    answer(READY_ID, "ready", None)
 
     while True:
         if conn.poll(settings.sweep_s):

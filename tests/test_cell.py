@@ -152,10 +152,12 @@ def test_broken_urdf_is_reported_through_the_cell(tmp_path: Path) -> None:
     assert "broken.urdf" in str(err.value) and "joint 'j'" in str(err.value)
 
 
-def test_a_robot_shape_the_collision_model_refuses_is_refused_with_the_cell(tmp_path: Path) -> None:
-    """A 50 m link passed the URDF's own checks (at most 100 m then), so the cell loaded and
-    was served, and every session on it failed with a 500 when its collision world was
-    built (at most 10 m there). The cell is now refused when it loads, naming the link."""
+def test_a_robot_shape_past_the_size_bounds_is_refused_when_its_cell_loads(tmp_path: Path) -> None:
+    """A 50 m link passed the URDF's own checks then, so the cell loaded and was served, and
+    every session on it failed with a 500 when its collision world was built (at most 10 m
+    there). The URDF reader and the collision model now hold shapes to the same bounds
+    (``planner/extents.py``), checked when the cell loads. A mesh may be scaled up (a
+    normalised 0.1 m mesh at scale 20 is a 2 m part); its extent is what is bounded."""
     from importlib import resources
 
     import trimesh
@@ -164,13 +166,18 @@ def test_a_robot_shape_the_collision_model_refuses_is_refused_with_the_cell(tmp_
     column = '<cylinder radius="0.10" length="0.30"/>'
     assert column in urdf
     trimesh.creation.box((0.1, 0.1, 0.1)).export(tmp_path / "part.stl")
-    for shape, needle in (('<cylinder radius="0.10" length="50"/>', "<cylinder> attribute length='50' must be at most 10"),
-                          ('<mesh filename="part.stl" scale="20 20 20"/>', "robot link 'base_link': sizes must be positive, finite and at most 10 m")):
+    for shape, needle in (('<cylinder radius="0.10" length="50"/>', "<cylinder> attribute length='50': each value must be at most 10 m"),
+                          ('<mesh filename="part.stl" scale="2000 2000 2000"/>', "attribute scale='2000 2000 2000': each value must be at most 1000"),
+                          ('<mesh filename="part.stl" scale="500 500 500"/>', "mesh part.stl reaches 25 m from its origin")):
         (tmp_path / "big.urdf").write_text(urdf.replace(column, shape, 1))
         path = _mutate(tmp_path, 'urdf = "crs_a465.urdf"', 'urdf = "big.urdf"')
         with pytest.raises(CellError) as err:
             load_cell(path)
         assert str(path) in str(err.value) and "big.urdf" in str(err.value) and needle in str(err.value), str(err.value)
+    (tmp_path / "big.urdf").write_text(urdf.replace(column, '<mesh filename="part.stl" scale="20 20 20"/>', 1))
+    from planner.collision import CollisionWorld
+
+    CollisionWorld.from_cell(load_cell(_mutate(tmp_path, 'urdf = "crs_a465.urdf"', 'urdf = "big.urdf"')))  # what sessions build
 
 
 def test_a_cell_nested_too_deep_or_a_directory_is_refused_with_its_name(tmp_path: Path) -> None:

@@ -222,7 +222,8 @@ def _resaved(rm: Roadmap, path: Path, **meta: object) -> Path:
     ({"milestones": "complex"}, "milestones are not floats (dtype complex128)"),
     ({"edges": "float"}, "edges are not integers (dtype float64)"),
     ({"box_edge": "float"}, "box_edge are not integers"),
-    ({"clearance": "nan"}, "non-finite values"),
+    ({"clearance": "nan"}, "clearance NaN or -inf"),
+    ({"milestones": "nan"}, "non-finite values"),
 ])
 def test_a_roadmap_whose_meta_or_arrays_have_the_wrong_types_is_refused(small_roadmap: tuple[Roadmap, Path], tmp_path: Path,
                                                                         change: dict, needle: str) -> None:

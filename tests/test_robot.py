@@ -108,6 +108,12 @@ PLANAR = """<?xml version="1.0"?>
 """
 
 
+def test_an_angle_of_a_full_turn_rounded_up_is_legal(tmp_path: Path) -> None:
+    path = tmp_path / "turn.urdf"
+    path.write_text(PLANAR.replace('<origin xyz="0.4 0 0"/>', '<origin xyz="0.4 0 0" rpy="0 0 6.28318530718"/>'))
+    assert Robot.from_urdf(path).dof == 3
+
+
 def test_foreign_planar_urdf(tmp_path: Path, rng: np.random.Generator) -> None:
     path = tmp_path / "planar3.urdf"
     path.write_text(PLANAR)
@@ -136,9 +142,10 @@ def test_foreign_planar_urdf(tmp_path: Path, rng: np.random.Generator) -> None:
         (PLANAR.replace('<child link="b"/>', '<child link="zz"/>'), "unknown link 'zz'"),
         (PLANAR.replace('type="continuous"', 'type="prismatic"').replace('<limit effort="1" velocity="3"/>', ""), "prismatic"),
         (PLANAR.replace(' velocity="1"', ""), "joint 'j1' has no velocity limit"),
-        (PLANAR.replace('xyz="0.4 0 0"', 'xyz="1e300 0 0"'), "must be at most 20 in magnitude"),
-        (PLANAR.replace('<box size="0.4 0.05 0.05"/>', '<box size="4e5 0.05 0.05"/>'), "must be at most 10 in magnitude"),
-        (PLANAR.replace('velocity="2"', 'velocity="1e9"'), "must be at most 1000 in magnitude"),
+        (PLANAR.replace('xyz="0.4 0 0"', 'xyz="1e300 0 0"'), "must be at most 20 m in magnitude"),
+        (PLANAR.replace('<box size="0.4 0.05 0.05"/>', '<box size="4e5 0.05 0.05"/>'), "must be at most 10 m in magnitude"),
+        (PLANAR.replace('velocity="2"', 'velocity="1e9"'), "must be at most 1000 rad/s (m/s) in magnitude"),
+        (PLANAR.replace('<axis xyz="0 0 1"/>', '<axis xyz="1e200 1e200 0"/>', 1), "axis"),
         (PLANAR.replace('<sphere radius="0.03"/>', '<sphere radius="-1"/>'), "must be positive"),
         (PLANAR.replace('xyz="0.4 0 0"', 'xyz="0.4 0"'), "3 finite number"),
         (PLANAR.replace('<axis xyz="0 0 1"/>', '<axis xyz="0 0 0"/>', 1), "zero axis"),

@@ -108,6 +108,7 @@ def test_a_worker_refuses_a_call_it_reaches_too_late_and_answers_pipelined_calls
     child.close()
     try:
         later = time.monotonic() + 120.0
+        assert parent.poll(120) and parent.recv() == (-1, "ready", None, 0, 0)  # unasked, once started
         parent.send((1, "ping", (), later))
         assert parent.poll(120) and parent.recv()[:2] == (1, "ok")
         parent.send((2, "create", ({"cell": "paper-experiment"},), time.monotonic() + 60))
@@ -283,16 +284,17 @@ def test_a_slot_whose_workers_die_while_starting_waits_before_the_next(tmp_path:
             os.kill(first.proc.pid, signal.SIGKILL)
             await _until(lambda: ss._workers[0].retired is not None and ss._workers[0].failures == 2, 60.0)
             waiting = ss._workers[0]
-            assert waiting is not first and waiting.not_before > time.monotonic()
+            assert waiting is not first and 0.0 < waiting.not_before - time.monotonic() <= 1.0
+            waiting.not_before = time.monotonic() + 3600.0  # the pause, held still while the sweep runs (no timing assumed)
             await ss.sweep()
             assert ss._workers[0] is waiting, "restarted before its pause"
             rec.unlink()
-            await _until(lambda: time.monotonic() >= waiting.not_before, 5.0)
+            waiting.not_before = 0.0
             await ss.sweep()
             fresh = ss._workers[0]
             assert fresh is not waiting and fresh.failures == 2
+            await _until(lambda: fresh.ready, 60.0)  # it says so unasked once started: a first call that kills it counts as a death, not a failed start
             assert await ss._exchange(fresh, "ping", (), 60.0) == ("ok", None)
-            assert fresh.ready
             os.kill(fresh.proc.pid, signal.SIGKILL)
             await _until(lambda: fresh.retired is not None, 30.0)
             assert fresh.failures == 0 and ss._workers[0] is not fresh  # it had answered: replaced at once

@@ -123,7 +123,7 @@ def test_bad_frames(url: str, cell: Cell, task: ServoTask) -> None:
         code, reason = _closed(url, sid, "[1, 2, 3]")
         assert code == 1007 and "JSON object" in reason
         code, reason = _closed(url, sid, "é" * 200_000)  # 400 kB in 200,000 characters: the limit is in bytes
-        assert code == 1009 and "limit" in reason, (code, reason)
+        assert code == 1009 and "262144" in reason, (code, reason)
         ws_url = url.replace("http://", "ws://") + f"/v1/sessions/{sid}/stream"
         with connect(ws_url, open_timeout=10) as ws:  # 10 MB: refused as it arrives (uvicorn's own limit was 16 MiB, buffered whole)
             with pytest.raises(Exception):  # noqa: B017 - the close, or the reset of a send the service stopped reading

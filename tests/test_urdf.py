@@ -160,6 +160,8 @@ def test_mimic_in_the_chain_follows_its_master(tmp_path: Path) -> None:
         ('<box size="0.1 0.1 0.02"/>', '<mesh filename="missing.stl"/>', "link 'palm' collision 'palm_0': 'missing.stl': file"),
         ('<box size="0.1 0.1 0.02"/>', '<mesh filename="x.stl" scale="1 nan 1"/>', "finite"),
         ('xyz="0.04 0 0"', 'xyz="0.04 0 inf"', "joint 'finger1': <origin> attribute xyz"),
+        ('multiplier="-1"', 'multiplier="1e300"', "<mimic> attribute multiplier='1e300': each value must be at most 100"),
+        ('offset="0.1"', 'offset="1e300"', "<mimic> attribute offset='1e300': each value must be at most 20"),
     ],
 )
 def test_unrepresentable_urdf_is_refused_with_file_element_and_reason(tmp_path: Path, old: str, new: str, needle: str) -> None:
