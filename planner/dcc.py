@@ -226,8 +226,7 @@ class Dcc:
             return self._result(False, [], q0, "endpoint", 0.0, 0.0)
         if not prefix and (eb <= 0).any():
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
-        with np.errstate(over="ignore"):
-            lam = self.motion_channels(dq)
+        lam = self.motion_channels(dq)
         if not np.isfinite(lam).all():  # halving a non-finite bound never ends: nothing to certify with
             return self._result(False, [], q0, "non-finite", 0.0, 0.0)
         if (lam < ea + eb).all():  # certified whole: the queue below would pop this one piece and stop

@@ -181,6 +181,7 @@ def test_dcc_soundness_for_self_collision(simulation_cell, rng: np.random.Genera
     assert free > 60 and tried - free > 30
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered:RuntimeWarning")  # the bound overflows: that is the case
 def test_a_non_finite_motion_bound_is_refused_not_halved_forever(experiment_world: CollisionWorld, experiment_cell) -> None:
     """A displacement whose motion bound overflows (here 1e308 rad per joint; before the
     URDF bounds, link offsets of 1e300 m did it for any step) is never certified: halving
