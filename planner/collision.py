@@ -74,15 +74,6 @@ def check_obstacle(shape: Shape, what: str) -> None:
         raise ObstacleError(f"{what}: a {shape.kind} needs {need} size value(s) in [{MIN_SIZE_M:g}, {MAX_SIZE_M:g}] m, got {list(shape.size)}")
 
 
-
-
-def check_robot_shapes(robot: Robot) -> None:
-    """``ObstacleError`` naming the link of the first collision shape ``robot_shapes_problem`` refuses."""
-    problem = robot_shapes_problem(robot.shapes)
-    if problem:
-        raise ObstacleError(problem)
-
-
 def _obstacle_shapes(cell: Cell) -> list[Shape]:
     return [Shape(o.shape, tuple(o.size), o.pose.matrix(), o.name) for o in cell.obstacles]
 
@@ -129,7 +120,8 @@ class CollisionWorld:
         self.obstacles = list(obstacles)
         for i, ob in enumerate(self.obstacles):
             check_obstacle(ob, f"obstacle {ob.name or i!r}")
-        check_robot_shapes(robot)
+        if problem := robot_shapes_problem(robot.shapes):
+            raise ObstacleError(problem)
         chain = robot.n_bodies == robot.dof and np.array_equal(robot.body_parent, np.arange(-1, robot.n_bodies - 1)) and np.array_equal(robot.body_master, np.arange(robot.dof))
         if self_collision and not chain:
             raise ObstacleError(

@@ -227,10 +227,10 @@ class Dcc:
         if not prefix and (eb <= 0).any():
             return self._result(False, [], q0, "endpoint", 1.0, 0.0)
         lam = self.motion_channels(dq)
-        if not np.isfinite(lam).all():  # halving a non-finite bound never ends: nothing to certify with
-            return self._result(False, [], q0, "non-finite", 0.0, 0.0)
         if (lam < ea + eb).all():  # certified whole: the queue below would pop this one piece and stop
             return self._finish(qa, dq, [(0.0, 1.0, ea, eb, lam)], q0)
+        if not np.isfinite(lam).all():  # halving a non-finite bound never ends: nothing to certify with
+            return self._result(False, [], q0, "non-finite", 0.0, 0.0)
         # entries: (priority, tiebreak, t0, t1, eta0, eta1, lam)
         heap: list = []
         counter = 0

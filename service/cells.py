@@ -119,11 +119,7 @@ class CellRegistry:
         try:
             cell = parse_cell(spec, "cell", robots=self.robots)
         except CellError as exc:
-            msg = str(exc)
-            for name, (path, _) in self.robots.items():
-                msg = msg.replace(str(path), name)
-            msg = msg.replace(str(Path(str(resources.files("planner.robots")))) + "/", "")
-            raise validation(redact_paths(msg)) from None
+            raise validation(redact_paths(str(exc))) from None
         return cell, "inline"
 
     def listing(self) -> dict[str, Any]:

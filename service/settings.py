@@ -36,6 +36,12 @@ class SettingsError(ValueError):
     """An environment variable or option that cannot be used."""
 
 
+_TIME_BOUNDS = (  # (setting, largest value): each must be a finite number in (0, largest]
+    ("watchdog_s", 3600.0), ("lock_timeout_s", 600.0), ("halted_ttl_s", 7 * 86400.0), ("q_tolerance", 1.0),
+    ("sweep_interval_s", 60.0), ("read_timeout_s", 600.0), ("worker_timeout_s", 600.0),
+)
+
+
 @dataclass(frozen=True)
 class Settings:
     token: str | None = None
@@ -66,16 +72,12 @@ class Settings:
             raise SettingsError(f"workers must be in 1..64, got {self.workers}")
         if self.max_sessions < 1:
             raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
-        for name, hi in (("watchdog_s", 3600.0), ("lock_timeout_s", 600.0), ("halted_ttl_s", 7 * 86400.0), ("q_tolerance", 1.0)):
+        for name, hi in _TIME_BOUNDS:
             v = getattr(self, name)
+            if v is None and name == "sweep_interval_s":
+                continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= hi):
                 raise SettingsError(f"{name} must be a finite number in (0, {hi:g}], got {v}")
-        if self.sweep_interval_s is not None and not (math.isfinite(self.sweep_interval_s) and 0 < self.sweep_interval_s <= 60):
-            raise SettingsError(f"sweep_interval_s must be a finite number in (0, 60], got {self.sweep_interval_s}")
-        if not 0 < self.read_timeout_s <= 600:
-            raise SettingsError(f"read_timeout_s must be in (0, 600], got {self.read_timeout_s}")
-        if not 0 < self.worker_timeout_s <= 600:
-            raise SettingsError(f"worker_timeout_s must be in (0, 600], got {self.worker_timeout_s}")
         if self.body_limit < 1024:
             raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
         if self.replica is not None and not valid_replica(self.replica):

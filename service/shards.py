@@ -91,6 +91,8 @@ def respawn_delay(failures: int) -> float:
     s up to ``RESPAWN_MAX_S``: a starting worker spends seconds of CPU importing before it
     can fail again."""
     return 0.0 if failures <= 1 else min(RESPAWN_MAX_S, 2.0 ** (failures - 2))
+
+
 _HEADER = struct.Struct("!i")  # multiprocessing.Connection's framing: a signed 4-byte length, then the pickle
 _LONG = struct.Struct("!Q")  # after a header of -1: the 8-byte length of a message of 2 GiB or more
 
@@ -247,7 +249,7 @@ class _Worker:
     live: int = 0  # upper bound of its live sessions (see the module docstring)
     pending: int = 0  # creates reserved on it, not answered yet
     retired: str | None = None  # why it was replaced, once it was
-    ready: bool = False  # it has answered once (a fresh process imports for seconds first)
+    ready: bool = False  # it has sent its first message, the unasked "ready" (a fresh process imports for seconds first)
     halted: int = 0  # its watchdog halts reported so far
     seen_dead: bool = False  # a sweep found the process gone before its socket said so
     failures: int = 0  # workers of this slot in a row, this one included once retired, that ended before their first answer
@@ -322,6 +324,15 @@ class ShardedSessions:
             return
         worker.link = link
 
+    @staticmethod
+    def _pause(worker: _Worker, failures: int) -> float:
+        """Count ``failures`` early deaths in a row for ``worker``'s slot and hold its next
+        start back by ``respawn_delay`` of them; the pause [s]."""
+        worker.failures = failures
+        pause = respawn_delay(failures)
+        worker.not_before = time.monotonic() + pause
+        return pause
+
     def _relink(self, w: int, worker: _Worker) -> None:
         """Start a worker in slot ``w`` in place of the retired ``worker``, unless the slot's
         pause (``respawn_delay``) has not passed (logged when it cannot be started: the
@@ -331,8 +342,7 @@ class ShardedSessions:
         try:
             replacement = self._spawn(worker.generation + len(self._workers))
         except OSError as exc:
-            worker.failures += 1
-            worker.not_before = time.monotonic() + respawn_delay(worker.failures)
+            self._pause(worker, worker.failures + 1)
             log_event("worker.start_failed", level="error", worker=w, reason=f"{type(exc).__name__}: {exc}")
             return
         replacement.failures = worker.failures
@@ -410,9 +420,7 @@ class ShardedSessions:
         if worker.retired is not None:
             return
         worker.retired = why
-        worker.failures = 0 if worker.ready else worker.failures + 1
-        pause = respawn_delay(worker.failures)
-        worker.not_before = time.monotonic() + pause
+        pause = self._pause(worker, 0 if worker.ready else worker.failures + 1)
         if worker.overdue is not None:
             worker.overdue.cancel()
         lost = sorted(worker.sessions)
