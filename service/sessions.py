@@ -83,7 +83,7 @@ log = logging.getLogger("servoplan.service")
 RecorderFactory = Callable[[Path, ServoTask, str], Any]
 
 #: a step runs on the caller's thread (``try_step``: the event loop, no thread hop) only when
-#: the session's last one took at most this much CPU [ms] (CPU, not wall time: on a busy
+#: the session's last step that ran the MPC (and every step since) took at most this much CPU [ms] (CPU, not wall time: on a busy
 #: machine wall time says how loaded it is); the loop serves no other request meanwhile
 INLINE_MAX_MS = 10.0
 
@@ -141,7 +141,8 @@ class Session:
     record_lock: threading.Lock = field(default_factory=threading.Lock)
     recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
     grown: GrownRegions | None = None  # the shared store of grown regions (grow_regions), None when not opted in
-    # CPU time of the last answered step, or a bound of it (``SessionManager.try_step``); inf: not known to be short.
+    # CPU time of the last answered step that ran the MPC, or a bound of it, raised by any costlier step since
+    # (``SessionManager.try_step``); inf: not known to be short.
     # Reading a CPU clock is a system call, and on a loaded machine the kernel takes it as a chance to schedule
     # another task (measured here: 0.7 ms of wall time per read, two per step): so it is read only for a step run
     # in a thread whose last CPU time is not known; any other step's bound is its wall time (CPU <= wall)
@@ -405,9 +406,9 @@ class SessionManager:
     def try_step(self, sid: str, req: StepRequest) -> dict[str, Any] | None:
         """``step`` when it is short and cannot wait, for a caller that must not block (the
         event loop); None, with nothing changed, when it should run in a thread instead: the
-        session follows a roadmap (a step may plan a corridor), its last step is not known to
-        have taken at most ``INLINE_MAX_MS`` of CPU (it took more, took longer than that in wall
-        time, or it has not stepped yet), its lock is held (a delete, the
+        session follows a roadmap (a step may plan a corridor), its last step that ran the MPC
+        (or a costlier step since) is not known to have taken at most ``INLINE_MAX_MS`` of CPU
+        (it took more, took longer than that in wall time, or there was none yet), its lock is held (a delete, the
         watchdog's sweep), or the watchdog is due to halt it (closing a recording takes long).
         Errors are raised as by ``step``."""
         return self._step(sid, req, wait=False)
@@ -478,9 +479,12 @@ class SessionManager:
             s.lock.release()
         service_ms = (time.perf_counter() - t_in) * 1e3
         if measure_cpu:
-            s.step_cpu_ms = (time.thread_time() - cpu_in) * 1e3
+            cost = (time.thread_time() - cpu_in) * 1e3
         else:  # a thread's CPU time is at most the wall time: short in wall time is short in CPU; else unknown, measured next time
-            s.step_cpu_ms = service_ms if service_ms <= INLINE_MAX_MS else math.inf
+            cost = service_ms if service_ms <= INLINE_MAX_MS else math.inf
+        # a step that ran no MPC solve (a stop before it, a recovery, a halted answer) says nothing of what the next
+        # solve costs: it may raise the estimate, never lower it, so a cheap stop does not put a full solve on the loop
+        s.step_cpu_ms = cost if "solve_free_ms" in result.timings else max(s.step_cpu_ms, cost)
         self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
         return self.step_body(result, index, service_ms, lock_wait)
 

@@ -167,6 +167,35 @@ def test_try_step_runs_short_steps_and_declines_the_rest() -> None:
     manager.close_all()
 
 
+def test_a_cheap_stop_does_not_put_the_next_solve_on_the_loop() -> None:
+    """The loop's estimate of a session's next step is what its last MPC step cost: a stop
+    before the solve (here: no feature tracked) costs a fraction of it and may raise the
+    estimate, never lower it, so the full solve after it is not run on the event loop
+    unless a solve has been seen to be short; a short solve lowers it again."""
+    app = create_app(Settings(watchdog_s=30.0), recorder_factory=None)
+    manager = app.state.sessions
+    from service.schemas import SessionCreate
+
+    a = manager.create(SessionCreate(cell="paper-experiment"))
+    q = CELL.q0.copy()
+
+    def req(t: float, lost: bool = False) -> StepRequest:
+        return StepRequest(q=q.tolist(), features=[None if lost else list(p) for p in _measurement(q)], t=t)
+
+    for k in range(2):
+        assert "solve_free_ms" in manager.step(a.id, req(0.1 * k))["timings_ms"]
+    slow = INLINE_MAX_MS + 5.0
+    a.step_cpu_ms = slow  # as if that solve had taken 15 ms of CPU (a long horizon on a loaded machine)
+    stop = manager.step(a.id, req(0.2, lost=True))  # in a thread, its CPU measured: a fraction of a millisecond
+    assert stop["reason"] == "lost_features" and "solve_free_ms" not in stop["timings_ms"]
+    assert a.step_cpu_ms == slow
+    assert manager.try_step(a.id, req(0.3)) is None and a.steps == 3  # the solve after the stop is declined, not run on the loop
+    moved = manager.step(a.id, req(0.3))  # in a thread: a short solve, measured
+    assert "solve_free_ms" in moved["timings_ms"] and a.step_cpu_ms <= INLINE_MAX_MS
+    assert manager.try_step(a.id, req(0.4)) is not None  # and the loop takes the session's steps again
+    manager.close_all()
+
+
 def test_step_lane_answers_plain_steps_and_hands_on_the_rest() -> None:
     """The lane answers a plain step itself (the app below it never sees it) with the
     session's answer; a step with another Content-Type, or one that is not plainly valid,
