@@ -32,7 +32,6 @@ from typing import Any
 
 import anyio
 import anyio.to_thread
-import pydantic_core
 
 from service.errors import SessionBusy
 from service.schemas import StepRequest
@@ -72,12 +71,12 @@ class Pools:
 
 
 def _step_json(manager: Any, sid: str, req: StepRequest) -> bytes:
-    return pydantic_core.to_json(manager.step(sid, req))
+    return manager.step_answer(sid, req).content  # type: ignore[no-any-return]
 
 
 async def run_step(state: Any, sid: str, req: StepRequest) -> bytes:
     """One step of session ``sid``, admitted (``StepAdmission``), as the JSON bytes of its
-    answer (``SessionManager.step_body``; non-finite floats cannot occur there, they are
+    answer (``SessionManager.step_answer``; non-finite floats cannot occur there, they are
     null). ``state``: the app's state (``sessions``, ``admission``, ``pools``). A
     ``--workers N`` manager (``service.shards``) has ``step_json`` instead: the step is a call
     to a worker process, awaited on the loop. Raises the manager's ``DomainError``s and ``SessionBusy``."""
@@ -86,7 +85,7 @@ async def run_step(state: Any, sid: str, req: StepRequest) -> bytes:
         step_json = getattr(manager, "step_json", None)
         if step_json is not None:
             return await step_json(sid, req)
-        body = manager.try_step(sid, req)
-        if body is not None:
-            return pydantic_core.to_json(body)
+        out = manager.try_step_answer(sid, req)
+        if out is not None:
+            return out.content  # type: ignore[no-any-return]
         return await anyio.to_thread.run_sync(_step_json, manager, sid, req, limiter=state.pools.steps)

@@ -9,12 +9,11 @@ from starlette.types import Message, Receive
 
 
 class StepJSONResponse(JSONResponse):
-    """A step's answer serialised explicitly: ``pydantic_core.to_json`` of the plain dict of
-    floats and lists ``SessionManager.step_body`` builds (no validation: the dict is built to
-    the ``StepResponse`` shape), in the step's thread. Measured on one answer of the bundled
-    experiment cell (6.2 kB, 10 points with predictions), loaded 2-core machine: 60-85 us,
-    against 700-990 us for ``json.dumps`` and 2.5-2.8 ms for FastAPI's own path (validate
-    against ``StepResponse``, ``jsonable_encoder``, ``json.dumps``). The route keeps
+    """A step's answer, already JSON bytes (``service.sessions.answer_json``: orjson of the
+    body ``SessionManager.step_body`` builds, its arrays written by orjson's numpy support, no
+    validation: the body is built to the ``StepResponse`` shape), encoded in the step's thread.
+    FastAPI's own path (validate against ``StepResponse``, ``jsonable_encoder``,
+    ``json.dumps``) took 2.5-2.8 ms per answer here. The route keeps
     ``response_model=StepResponse``, so OpenAPI documents the shape, and
     tests/test_service.py checks real answers against that model."""
 

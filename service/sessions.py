@@ -50,9 +50,10 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
+import orjson
 
 from controller.mpc import CELL_FIELDS, MpcSettings
 from controller.mpc_servo import MpcServo
@@ -102,17 +103,34 @@ def default_recorder_factory() -> RecorderFactory | None:
     return SessionRecorder
 
 
-def _json_floats(a: Any) -> Any:
-    """Array to nested lists of floats, non-finite values as None (JSON null)."""
-    a = np.asarray(a, dtype=float)
-    if np.isfinite(a).all():
-        return a.tolist()
-    return np.where(np.isfinite(a), a, None).tolist()
+_NUMPY = orjson.OPT_SERIALIZE_NUMPY
+
+
+def _json_floats(a: Any) -> np.ndarray:
+    """An array as the answer holds it: C-contiguous float64, which orjson writes
+    (``OPT_SERIALIZE_NUMPY``) as nested lists of floats, a non-finite value as null, the
+    same bytes as the lists of Python floats would give."""
+    return np.ascontiguousarray(a, dtype=np.float64)
+
+
+def answer_json(body: dict[str, Any]) -> bytes:
+    """A ``SessionManager.step_body`` as the JSON bytes of the answer."""
+    return orjson.dumps(body, option=_NUMPY)
 
 
 def _num(x: float) -> float | None:
     x = float(x)
     return x if math.isfinite(x) else None
+
+
+class StepAnswer(NamedTuple):
+    """A step's answer: its JSON bytes, and what the metrics count of it (in a worker process,
+    the HTTP process's: ``service.shards``)."""
+
+    content: bytes
+    status: str
+    reason: str
+    timings_ms: dict[str, float]
 
 
 @dataclass
@@ -243,8 +261,6 @@ class SessionManager:
         one, ``service.recording``) writes them to a temporary file that is then deleted;
         nothing of it is kept or counted. A failure is logged and the service starts cold.
         Returns the milliseconds it took."""
-        import pydantic_core
-
         t0 = time.perf_counter()
         try:
             cell = self.cells.get(WARM_UP_CELL)
@@ -257,7 +273,7 @@ class SessionManager:
             for k in range(WARM_UP_STEPS):
                 features = task.model.features(q)
                 result = servo.step(q, features, k * task.dt)
-                pydantic_core.to_json(self.step_body(result, k, 0.0))
+                answer_json(self.step_body(result, k, 0.0))
                 rows.append((k, k * task.dt, q, features, result))
                 q = q + task.dt * np.asarray(result.qdot, dtype=float)
             if self.recording_enabled and self._default_recorder:  # an injected factory's recorders are its own (the tests count them)
@@ -397,14 +413,24 @@ class SessionManager:
 
     # -------------------------------------------------------------------- step
     def step(self, sid: str, req: StepRequest) -> dict[str, Any]:
-        """Validate, step the session's controller, answer. The step's recording is queued at
-        once (``service.record_worker``: O(1), the writer is not woken)."""
+        """Validate, step the session's controller, answer (the answer body as Python objects;
+        ``step_answer`` gives the bytes). The step's recording is queued at once
+        (``service.record_worker``: O(1), the writer is not woken)."""
+        return orjson.loads(self.step_answer(sid, req).content)  # type: ignore[no-any-return]
+
+    def step_answer(self, sid: str, req: StepRequest) -> StepAnswer:
+        """``step``, as the answer's JSON bytes and what the metrics count."""
         out = self._step(sid, req, wait=True)
         assert out is not None
         return out
 
     def try_step(self, sid: str, req: StepRequest) -> dict[str, Any] | None:
-        """``step`` when it is short and cannot wait, for a caller that must not block (the
+        """``try_step_answer``'s answer as Python objects."""
+        out = self._step(sid, req, wait=False)
+        return None if out is None else orjson.loads(out.content)
+
+    def try_step_answer(self, sid: str, req: StepRequest) -> StepAnswer | None:
+        """``step_answer`` when it is short and cannot wait, for a caller that must not block (the
         event loop); None, with nothing changed, when it should run in a thread instead: the
         session follows a roadmap (a step may plan a corridor), its last step that ran the MPC
         (or a costlier step since) is not known to have taken at most ``INLINE_MAX_MS`` of CPU
@@ -413,7 +439,7 @@ class SessionManager:
         Errors are raised as by ``step``."""
         return self._step(sid, req, wait=False)
 
-    def _step(self, sid: str, req: StepRequest, wait: bool) -> dict[str, Any] | None:
+    def _step(self, sid: str, req: StepRequest, wait: bool) -> StepAnswer | None:
         t_in = time.perf_counter()
         s = self._lookup(sid)
         short = s.roadmap_id is None and s.step_cpu_ms <= INLINE_MAX_MS  # known to take little CPU: fit for the event loop
@@ -486,10 +512,12 @@ class SessionManager:
         # solve costs: it may raise the estimate, never lower it, so a cheap stop does not put a full solve on the loop
         s.step_cpu_ms = cost if "solve_free_ms" in result.timings else max(s.step_cpu_ms, cost)
         self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
-        return self.step_body(result, index, service_ms, lock_wait)
+        body = self.step_body(result, index, service_ms, lock_wait)
+        return StepAnswer(answer_json(body), result.status, result.reason, body["timings_ms"])
 
     @staticmethod
     def step_body(r: StepResult, index: int, service_ms: float, lock_wait_ms: float = 0.0) -> dict[str, Any]:
+        """The answer body (``StepResponse``'s shape), its arrays as ``_json_floats``: for ``answer_json``."""
         region = None
         if r.region is not None:
             region = {"lo": _json_floats(r.region[0]), "hi": _json_floats(r.region[1]), "source": r.region_source}

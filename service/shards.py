@@ -66,7 +66,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import pydantic_core
 
 from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
 from service.heap import freeze_heap
@@ -155,8 +154,7 @@ def _answer(manager: Any, op: str, args: tuple[Any, ...]) -> Any:
     """One call's payload. A step's: its body as JSON bytes, and what the HTTP process's
     metrics count (status, reason, timings)."""
     if op == "step":
-        out = manager.step(args[0], args[1])  # a StepRequest, validated by the HTTP process
-        return pydantic_core.to_json(out), out.get("status", ""), out.get("reason", ""), out.get("timings_ms") or {}
+        return tuple(manager.step_answer(args[0], args[1]))  # a StepRequest, validated by the HTTP process
     if op == "create":
         return manager.created_body(manager.create(SessionCreate.model_validate(args[0])))
     if op == "state":

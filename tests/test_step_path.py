@@ -126,6 +126,55 @@ def test_plain_step_takes_every_frame_the_client_sends() -> None:
         _same(fast, _truth(raw))  # type: ignore[arg-type]
 
 
+def _listed(x: Any) -> Any:
+    """The answer body with every array as nested lists of Python floats, non-finite ones None:
+    what the service sent before its arrays went to orjson as they are."""
+    if isinstance(x, np.ndarray):
+        return np.where(np.isfinite(x), x, None).tolist()
+    if isinstance(x, dict):
+        return {k: _listed(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_listed(v) for v in x]
+    return x
+
+
+_FLOATS = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    st.integers(1, 7), st.integers(1, 12), st.integers(0, 3), st.data(),
+)
+def test_the_answer_bytes_are_the_lists_of_floats_they_stand_for(dof: int, points: int, boxes: int, data: st.DataObject) -> None:
+    """``answer_json`` writes the body's arrays with orjson's numpy support: the bytes are those
+    of the same body with lists of Python floats (``pydantic_core.to_json``, the encoder before),
+    and ``json.loads`` reads back every finite value exactly (its sign too) and null for the rest."""
+    import pydantic_core
+
+    from controller.step import StepResult
+    from service.sessions import SessionManager, answer_json
+
+    def arr(*shape: int) -> np.ndarray:
+        return np.array(data.draw(st.lists(_FLOATS, min_size=int(np.prod(shape)), max_size=int(np.prod(shape)))), dtype=float).reshape(shape)
+
+    h = data.draw(st.integers(1, 4))
+    r = StepResult(
+        qdot=arr(dof), q_ref=arr(dof), status=data.draw(st.sampled_from(["moving", "recovering", "stopped", "converged"])),
+        reason="", error_px=data.draw(_FLOATS), region=(arr(dof), arr(dof)), region_source="dcc",
+        prediction_q=arr(h, dof)[:, ::-1], prediction_uv=arr(h, points, 2), certified_fraction=data.draw(st.floats(0, 1)),
+        timings={"total_ms": 1.0, "solve_free_ms": data.draw(_FLOATS)}, extra={"detail": "d"},
+        boxes=(arr(boxes, dof), arr(boxes, dof)) if boxes else None, valid_until=data.draw(st.floats(0, 1e3)), q_start=arr(dof).T,
+    )
+    body = SessionManager.step_body(r, 3, 0.5)
+    raw = answer_json(body)
+    reference = _listed(body)
+    assert raw == pydantic_core.to_json(reference)
+    back = json.loads(raw)
+    assert back == reference
+    for got, want in zip(back["qdot"], r.qdot):
+        assert (got is None) == (not np.isfinite(want)) and (got is None or np.copysign(1.0, got) == np.copysign(1.0, want))
+
+
 def _without_timings(a: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in a.items() if k != "timings_ms"}
 
