@@ -9,7 +9,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pydantic_core
 
 from bench.section import BenchContext, Figure, pct, process_cpu_s, ratio, section
 from bench.serving import start_local_service
@@ -24,7 +23,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
     from clients.local_service import stop_service
     from controller.mpc_servo import MpcServo
     from controller.task import ServoTask
-    from service.sessions import SessionManager
+    from service.sessions import SessionManager, answer_json
     from sim.episode import run_episode
     from sim.plant import Plant
 
@@ -61,7 +60,7 @@ def bench_rest(ctx: BenchContext, quick: bool) -> list[Figure]:
             if self.key in overhead and inner_ms is not None:
                 overhead[self.key].append(ms - float(inner_ms))
                 if self.key == "stream":
-                    answer = pydantic_core.to_json(SessionManager.step_body(r, len(exchanges), float(r.timings.get("service_ms", 0.0))))
+                    answer = answer_json(SessionManager.step_body(r, len(exchanges), float(r.timings.get("service_ms", 0.0))))
                     exchanges.append(Exchange(_step_body(q, features, t, features_t), answer, float(inner_ms) / 1e3, gap))
             self.returned = time.perf_counter()  # the gap to the next step is the client's own time, not this bookkeeping
             return r
