@@ -705,7 +705,25 @@ class SessionManager:
                 shutil.copyfileobj(src, dst)
         if not consistent:
             log_event("recording.snapshot_torn", level="warning", session=sid)
-        return Path(tmp), True
+        return _verifiable(Path(tmp), sid), True
+
+
+def _verifiable(copy: Path, sid: str) -> Path:
+    """A live recording's copy (no footer yet: the session still writes it) re-encoded by
+    rerun with one (``service.recording.snapshot``), so it verifies as a finished file does;
+    the copy itself when that fails (rerun's viewer reads it too), logged."""
+    fd, out = tempfile.mkstemp(prefix=f"{sid}-", suffix=".rrd")
+    os.close(fd)
+    try:
+        from service.recording import snapshot
+
+        snapshot(copy, Path(out))
+    except Exception as exc:  # noqa: BLE001 - the copy is still a recording
+        Path(out).unlink(missing_ok=True)
+        log_event("recording.snapshot_unverified", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}"[:300])
+        return copy
+    copy.unlink(missing_ok=True)
+    return Path(out)
 
 
 def _corridor_summary(servo: Any) -> dict[str, Any] | None:

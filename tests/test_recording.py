@@ -228,6 +228,32 @@ def test_served_recordings_hold_every_step_after_a_clean_shutdown(tmp_path: Path
             assert recorded_steps(path, entity) == list(range(steps)), (name, entity)
 
 
+def test_a_live_sessions_recording_is_served_finished_and_verifiable(tmp_path: Path) -> None:
+    """``GET /v1/sessions/{id}/recording`` while the session still steps: a snapshot with a
+    footer (``rerun rrd verify`` passes) holding every step answered so far, and the session
+    goes on recording after it."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from serving import running
+
+    from clients.client import ServoClient
+
+    cell = load_cell("paper-experiment")
+    task = ServoTask.from_cell(cell)
+    with running(recordings_dir=tmp_path / "rec", recorder_factory="default", watchdog_s=60) as url, ServoClient(url) as c:
+        sid = c.create_session("paper-experiment")
+        q = cell.q0.copy()
+        for k in range(12):
+            if k == 8:
+                snap = c.recording(sid, tmp_path / "live.rrd")
+                verify(snap)
+                assert recorded_steps(snap) == list(range(8))
+            q = np.asarray(c.step(sid, q, task.model.features(q), 0.05 * k)["q_ref"])
+        c.delete(sid)
+    path = tmp_path / "rec" / f"{sid}.rrd"
+    verify(path)
+    assert recorded_steps(path) == list(range(12))
+
+
 def _rows(task: ServoTask, steps: int) -> list[tuple]:
     rows: list[tuple] = []
 
