@@ -43,9 +43,22 @@ def viewer_command(path: Path | None, web: bool, web_port: int = 9090, grpc_port
     return [*cmd, "-" if path is None else str(path)]
 
 
+#: how every .rrd file begins (rerun's file header); ``rrd verify`` passes a file without one as "0 files"
+RRD_MAGIC = b"RRF"
+
+
 def check_recording(path: Path) -> str | None:
-    """None if rerun can read the file, else its complaint."""
+    """None if the file is a recording rerun can read, else what is wrong with it."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as exc:
+        return f"cannot read it ({exc.strerror or exc})"
+    if len(head) < 4 or not head.startswith(RRD_MAGIC):
+        return "not a rerun recording: the file is empty" if not head else f"not a rerun recording: an .rrd file starts with {RRD_MAGIC!r} and a version byte, this one with {head!r}"
     r = subprocess.run([rerun_executable(), "rrd", "verify", str(path)], capture_output=True, text=True)
+    if r.returncode == 0 and "0 files verified" in r.stdout + r.stderr:  # a header and nothing rerun can read after it
+        return "not a rerun recording: rerun finds nothing in it after the header (cut short?)"
     return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["unreadable"])[-1]
 
 

@@ -440,3 +440,23 @@ def test_a_step_s_image_capture_time_is_recorded(tmp_path: Path) -> None:
             for step, value in zip(batch.column("step").to_pylist(), batch.column(scalars[0]).to_pylist()):
                 got[int(step)] = float(value[0] if isinstance(value, list) else value)
     assert got == sent
+
+
+@pytest.mark.parametrize("content", [b"", b"garbage\n", b"RRF", "header"])
+def test_replay_refuses_a_file_that_is_not_a_recording_with_its_name(tmp_path: Path, content: bytes | str) -> None:
+    """``servoplan replay FILE`` on an empty file, on text, on a cut header: exit 2 and a
+    message naming the file, no viewer started (rerun's ``rrd verify`` passes all but the first: "0 files verified")."""
+    from typer.testing import CliRunner
+
+    from clients.cli import app
+
+    bad = tmp_path / "bad.rrd"
+    if content == "header":  # a real recording's first 100 bytes
+        whole = tmp_path / "whole.rrd"
+        rec = SessionRecorder(whole, ServoTask.from_cell(load_cell("paper-experiment")), "whole")
+        rec.close()
+        content = whole.read_bytes()[:100]
+    bad.write_bytes(content)
+    r = CliRunner().invoke(app, ["replay", str(bad), "--web", "--web-port", "1", "--grpc-port", "1"])
+    assert r.exit_code == 2, r.output
+    assert "bad.rrd" in r.output and ("not a rerun recording" in r.output or "not a readable rerun recording" in r.output), r.output
