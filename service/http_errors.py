@@ -63,6 +63,25 @@ def _loc(loc: Any) -> str:
     return ".".join(parts) or "(body)"
 
 
+def validation_body(errors: list[dict[str, Any]], hint: str = "") -> dict[str, Any]:
+    """The 422 body of pydantic's errors (REST and the stream's error frames): ``message``
+    for a person (each field and what is wrong, in our words; ``hint`` first when given),
+    ``detail`` as pydantic gave it."""
+    detail = [{"loc": _loc(x.get("loc", ())), "msg": str(x.get("msg", "")), "type": x.get("type", "")} for x in errors[:50]]
+    message = _validation_message(errors)
+    return {"error": "validation", "message": f"{hint}; {message}" if hint else message, "detail": detail}
+
+
+def _not_json(request: Request, errors: list[dict[str, Any]]) -> str:
+    """Why a body read as something other than an object failed, when its Content-Type is the reason."""
+    whole = [x for x in errors if tuple(x.get("loc", ())) == ("body",) and x.get("type") in ("model_attributes_type", "dict_type", "missing")]
+    ctype = request.headers.get("content-type", "")
+    if whole and ctype.split(";")[0].strip().lower() != "application/json":
+        got = f"Content-Type {ctype!r}" if ctype else "no Content-Type"
+        return f"the body was not read as JSON ({got}): send it with Content-Type: application/json"
+    return ""
+
+
 def _validation_message(errors: list[dict[str, Any]]) -> str:
     lines = []
     for err in errors[:10]:
@@ -97,8 +116,7 @@ def install(app: FastAPI, on_reject: Any) -> None:
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         on_reject(422)
         errs = list(exc.errors())
-        detail = [{"loc": _loc(x.get("loc", ())), "msg": str(x.get("msg", "")), "type": x.get("type", "")} for x in errs[:50]]
-        return JSONResponse({"error": "validation", "message": _validation_message(errs), "detail": detail}, status_code=422)
+        return JSONResponse(validation_body(errs, _not_json(request, errs)), status_code=422)
 
     @app.exception_handler(Exception)
     async def _internal(request: Request, exc: Exception) -> JSONResponse:

@@ -34,6 +34,18 @@ class MpcOverrides(StrictModel):
     solver: MpcSolver | None = Field(None, description="MPC solver: sqp (the only one served; SLSQP steps cost 0.5-2.5 s)")
     max_iter: MpcMaxIter | None = Field(None, description="solver iterations per solve, 1 to 50")
 
+    @model_validator(mode="before")
+    @classmethod
+    def _cell_only(cls, data: Any) -> Any:
+        fixed = [k for k in ("dt", "converged_px") if isinstance(data, dict) and k in data]
+        if fixed:
+            raise ValueError(
+                f"{' and '.join(fixed)} {'is' if len(fixed) == 1 else 'are'} the cell's ([mpc] in its file: the control period and the "
+                "convergence threshold the cell controller is built around) and cannot be overridden per session; "
+                "a session may set Np, Nc, Q, W, fov_margin_px, solver and max_iter"
+            )
+        return data
+
     def overrides(self) -> dict[str, Any]:
         return {k: v for k, v in self.model_dump().items() if v is not None}
 

@@ -9,7 +9,8 @@ Protocol
 --------
 - Handshake: ``Authorization: Bearer <token>`` when the service has a token (as for every
   ``/v1`` route). A missing or wrong token is accepted and at once closed with code
-  **1008** (policy violation) and the reason; an unknown session with **4404**.
+  **1008** (policy violation) and the reason; a session that is unknown or has already
+  ended with **4404**.
 - Each text frame the client sends is a ``StepRequest`` object; the answer frame is the
   ``StepResponse`` the REST route would give (with ``timings_ms.service_ms``).
 - A frame that REST would answer with a 4xx (a field out of range, a decreasing ``t``, a
@@ -18,7 +19,8 @@ Protocol
 - A frame that is not a JSON object (binary, not UTF-8, not JSON, not an object) closes
   the stream with **1007** (invalid payload) and the reason; one larger than the service's
   body limit with **1009**.
-- The session ended (deleted, forgotten after a halt, or lost with its worker): close **4410**.
+- The session ended while the stream is open (deleted, forgotten after a halt, or lost with
+  its worker): close **4410**.
 - Watchdog: no frame for ``watchdog_s`` closes the stream with **4408**; the session is
   halted by the service's watchdog as for REST (later steps answer ``halted``).
 
@@ -41,7 +43,7 @@ from pydantic import ValidationError
 from service.admission import run_step
 from service.auth import check_token
 from service.errors import DomainError
-from service.http_errors import answer
+from service.http_errors import answer, validation_body
 from service.schemas import StepRequest
 from service.step_wire import plain_step
 
@@ -62,9 +64,8 @@ def _reason(text: str) -> str:
 
 
 def _validation_frame(err: ValidationError) -> dict[str, Any]:
-    detail = [{"loc": ".".join(str(x) for x in e["loc"]) or "(message)", "msg": e["msg"], "type": e["type"]} for e in err.errors()[:20]]
-    message = "; ".join(f"{d['loc']}: {d['msg']}" for d in detail[:5])
-    return {"error": "validation", "status": 422, "message": message, "detail": detail}
+    """The REST route's 422 body for the same message (``service.http_errors.validation_body``), with its status."""
+    return {**validation_body(list(err.errors())), "status": 422}
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")

@@ -287,6 +287,12 @@ def test_bad_session_requests(url: str, client: ServoClient, cell: Cell) -> None
     assert r.status_code == 422 and "mpc.Np" in r.json()["message"]
     r = create({"cell": "paper-experiment", "mpc": {"Np": 3, "Nc": 4}})
     assert r.status_code == 422 and "Nc=4" in r.json()["message"]
+    for fixed in ({"dt": 0.05}, {"converged_px": 3.0}, {"dt": 0.05, "Np": 5}):  # the cell's own: named as such, not "misspelt"
+        r = create({"cell": "paper-experiment", "mpc": fixed})
+        assert r.status_code == 422 and "cannot be overridden per session" in r.json()["message"] and "misspelt" not in r.json()["message"], r.text
+    for ctype in (None, "text/plain", "application/x-www-form-urlencoded"):  # a JSON body sent without saying so
+        r = httpx.post(f"{url}/v1/sessions", content=json.dumps({"cell": "paper-experiment"}), headers={} if ctype is None else {"Content-Type": ctype}, timeout=10)
+        assert r.status_code == 422 and "send it with Content-Type: application/json" in r.json()["message"], (ctype, r.text)
     r = create({"cell": "paper-experiment", "controller": "ibvs"})
     assert r.status_code == 422 and "controller" in r.json()["message"]
     r = create({"cell": "paper-experiment", "execution": {"q_latency_s": 2.0}})

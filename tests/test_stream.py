@@ -9,6 +9,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
+import httpx
 import pytest
 from websockets.sync.client import connect
 
@@ -142,7 +143,10 @@ def test_bad_frames(url: str, cell: Cell, task: ServoTask) -> None:
             assert exc.value.status == 422 and "features" in exc.value.message
             with pytest.raises(ServiceError) as exc:
                 s.send_raw('{"q": [0, 0, 0, 0, 0, 0], "features": [[1, 2]], "t": 0, "extra": 1}')
-            assert exc.value.status == 422 and "extra" in exc.value.message
+            assert exc.value.status == 422 and "extra: unknown field (misspelt?)" in exc.value.message  # REST's words
+            frame = '{"q": [0, 0, 0, 0, 0, 0], "features": [[1, 2]], "t": 0, "extra": 1}'
+            rest = httpx.post(f"{url}/v1/sessions/{sid}/step", content=frame, headers={"Content-Type": "application/json"}, timeout=10).json()
+            assert {k: exc.value.body[k] for k in ("error", "message", "detail")} == rest  # the same body as REST's 422
             assert s.step(q, f, 1.0)["step"] == 0  # the errors left the session as it was
             with pytest.raises(ServiceError) as exc:
                 s.step(q, f, 0.5)  # t decreased
