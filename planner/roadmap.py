@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from planner.cell import MAX_DOF, Cell
+from planner.cell import BUNDLED_CELLS, MAX_DOF, Cell
 from planner.collision import CollisionWorld
 from planner.dcc import DCC_VERSION, Dcc
 from planner.dcc_batch import check_edges, eta_rows
@@ -57,6 +57,12 @@ def certificate_version(cell: Cell, world: CollisionWorld | None = None) -> str:
 
 def _rebuild(path: Path | str, cell: str | None) -> str:
     return f"rebuild it: servoplan roadmap build {cell or '<cell>'} --out {Path(str(path)).name}"
+
+
+def _cell_arg(cell: Cell) -> str:
+    """How ``servoplan roadmap build`` is told of ``cell``: a bundled one by its name, any other by its file."""
+    bundled = cell.name in BUNDLED_CELLS and cell.source is not None and Path(cell.source).resolve().parent == Path(__file__).resolve().parent / "cells"
+    return cell.name if bundled or cell.source is None else str(cell.source)
 
 
 _META_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {  # what the code and GET /v1/roadmaps read from a roadmap's meta
@@ -224,18 +230,20 @@ class Roadmap:
         with the certificate version this code gives the cell (``world``: the cell's, if built)."""
         if self.meta.get("robot_hash") != cell.robot_hash():
             raise RoadmapError(
-                f"{path}: built for another robot or other joint limits (cell {self.meta.get('cell')!r}), not for cell {cell.name!r}"
+                f"{path}: built for another robot or other joint limits (cell {self.meta.get('cell')!r}), not for cell {cell.name!r}; "
+                f"{_rebuild(path, _cell_arg(cell))}"
             )
         if self.meta.get("cell_hash") != cell.content_hash():
             raise RoadmapError(
-                f"{path}: built for another scene (cell {self.meta.get('cell')!r}); the obstacles or safety margin of {cell.name!r} differ"
+                f"{path}: built for another scene (cell {self.meta.get('cell')!r}); the obstacles or safety margin of {cell.name!r} differ; "
+                f"{_rebuild(path, _cell_arg(cell))}"
             )
         want = certificate_version(cell, world)
         if self.meta.get("certificate_version") != want:
             raise RoadmapError(
                 f"{path}: certificate version {str(self.meta.get('certificate_version', 'none'))[:12]} does not match this code's "
                 f"{want[:12]} for cell {cell.name!r} (motion bounds, distance tolerance, margin, collision shapes or "
-                f"self-collision pairs changed); {_rebuild(path, cell.name)}"
+                f"self-collision pairs changed); {_rebuild(path, _cell_arg(cell))}"
             )
 
     def summary(self) -> dict[str, Any]:

@@ -196,14 +196,14 @@ def test_compressed_roadmaps_are_refused_with_advice(small_roadmap: tuple[Roadma
 
 def test_mismatched_cell(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) -> None:
     _, path = small_roadmap
-    with pytest.raises(RoadmapError, match="another robot"):
+    with pytest.raises(RoadmapError, match="another robot.*rebuild it: servoplan roadmap build paper-simulation --out"):
         Roadmap.load(path, load_cell("paper-simulation"))
     from importlib import resources
 
     text = resources.files("planner.cells").joinpath("paper_experiment.toml").read_text()
     moved = tmp_path / "moved.toml"
     moved.write_text(text.replace("xyz = [-0.040, 0.440, 0.120]", "xyz = [-0.040, 0.420, 0.120]"))
-    with pytest.raises(RoadmapError, match="another scene"):
+    with pytest.raises(RoadmapError, match="another scene.*rebuild it: servoplan roadmap build \\S*moved.toml --out"):
         Roadmap.load(path, load_cell(moved))
 
 
