@@ -1,6 +1,7 @@
 # servoplan: the servo service in a slim image.
 #
 #   docker build -t servoplan .
+#   mkdir -p roadmaps recordings && sudo chown 10001 recordings   # the image's user writes the recordings
 #   docker run --rm -p 8000:8000 -e SERVOPLAN_TOKEN=$(openssl rand -hex 32) \
 #       -v "$PWD/roadmaps:/data/roadmaps:ro" -v "$PWD/recordings:/data/recordings" servoplan
 #

@@ -80,8 +80,10 @@ def run_demo(console: Console, out_dir: Path | None = None, max_steps: int = 250
     ok = episode_ok(res)
     v = res["violations"]
     table = Table(title=f"demo: {cell.name} over REST, session {session}", show_header=False)
+    table.add_column(no_wrap=True)
+    table.add_column(overflow="fold")  # a path folds onto the next line whole, never cut to "..."
     table.add_row("result", "[green]converged, no violation[/]" if ok else f"[red]not a clean success ({res['reason']})[/]")
-    table.add_row("steps", f"{res['steps']} ({res['time_s']:.1f} s simulated, {wall:.1f} s wall, {1e3 * wall / max(res['steps'], 1):.1f} ms per REST step)")
+    table.add_row("steps", f"{res['steps']} ({res['time_s']:.1f} s simulated, {wall:.1f} s wall: {1e3 * wall / max(res['steps'], 1):.1f} ms per step, the plant's 1 kHz simulation included)")
     table.add_row("final pixel error", f"{res['final_error_px']:.2f} px (true, noise-free)")
     table.add_row("smallest clearance", f"{1e3 * res['min_clearance_m']:.1f} mm (dense exact distances along the executed motion; margin {1e3 * cell.collision.margin:.0f} mm)")
     table.add_row("violations", f"joint {v['joint']}, velocity {v['velocity']}, field of view {v['fov']}, collision {v['collision']}, "

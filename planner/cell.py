@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import Discriminator, Field, PrivateAttr, Tag, ValidationError, field_validator, model_validator
 
 from planner.extents import MAX_REACH_M, MAX_SIZE_M, MIN_SIZE_M
 from planner.strict import Finite, Pixel, PixelCoord, StrictModel
@@ -315,6 +315,18 @@ def default_accel_limits(dof: int) -> Array:
 TrackingTolerance = Annotated[float, Field(ge=0.0, le=0.5, allow_inf_nan=False)]  # [rad]
 
 
+def per_joint_or_all(value: Any) -> str:
+    """Which form a per-joint-or-one value takes, so a refusal names that form's problem only
+    (pydantic would report both branches of the union: "should be a valid list" for a number)."""
+    return "per_joint" if isinstance(value, (list, tuple)) else "all_joints"
+
+
+TrackingTolerances = Annotated[
+    Annotated[list[TrackingTolerance], Tag("per_joint")] | Annotated[TrackingTolerance, Tag("all_joints")],
+    Discriminator(per_joint_or_all),
+]
+
+
 class QuinticPidGains(StrictModel):
     """The inner loop's PID on each joint (a = r̈ + Kp·e + Ki·∫e + Kd·ė, reference feed-forward)."""
 
@@ -356,7 +368,7 @@ class ExecutionSpec(StrictModel):
     accel_limit_rad_s2: list[Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]] | None = Field(
         None, description="joint acceleration limits [rad/s²], one per joint (default: the A465's)"
     )
-    tracking_tolerance_rad: list[TrackingTolerance] | TrackingTolerance = Field(
+    tracking_tolerance_rad: TrackingTolerances = Field(
         0.001, description="largest deviation of the executed q from the nominal motion, per joint or one for all [rad]"
     )
     q_noise_rad: float = Field(1e-4, ge=0.0, le=0.05, allow_inf_nan=False, description="bound on the encoder error of the measured q [rad]")

@@ -10,10 +10,10 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Discriminator, Field, Tag, model_validator
 
 from controller.mpc import CELL_FIELDS
-from planner.cell import MAX_DOF, MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW
+from planner.cell import MAX_DOF, MpcFovMargin, MpcMaxIter, MpcNc, MpcNp, MpcQ, MpcSolver, MpcSpec, MpcW, per_joint_or_all
 from planner.strict import Finite, MeasuredPixel, StrictModel
 
 MAX_POINTS = 64
@@ -69,7 +69,10 @@ class ExecutionOverrides(StrictModel):
     rate_hz: Finite | None = Field(None, description="inner loop rate [Hz]")
     gains: GainsOverride | None = None
     accel_limit_rad_s2: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | None = Field(None, description="per joint [rad/s²]")
-    tracking_tolerance_rad: Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF)] | Finite | None = Field(
+    tracking_tolerance_rad: Annotated[
+        Annotated[list[Finite], Field(min_length=1, max_length=MAX_DOF), Tag("per_joint")] | Annotated[Finite, Tag("all_joints")],
+        Discriminator(per_joint_or_all),
+    ] | None = Field(
         None, description="per joint or one for all [rad]: the inner loop's guaranteed deviation from the nominal motion"
     )
     q_noise_rad: Finite | None = Field(None, description="bound on the encoder error [rad]")

@@ -304,6 +304,7 @@ def test_bad_session_requests(url: str, client: ServoClient, cell: Cell) -> None
     for tol in (-0.001, -1e9, 0.6, 1e300):  # one number for all joints had no range: a negative one shrank every certificate
         r = create({"cell": "paper-experiment", "execution": {"tracking_tolerance_rad": tol}})
         assert r.status_code == 422 and "execution.tracking_tolerance_rad" in r.json()["message"], (tol, r.text)
+        assert "valid list" not in r.json()["message"] and "constrained" not in r.json()["message"], r.text  # the number's problem only
     for tiny in (1e-6, 1e-9):  # a stop planned over millions of periods took seconds and half a GB per step
         r = create({"cell": "paper-experiment", "execution": {"accel_limit_rad_s2": [tiny] * 6}})
         assert r.status_code == 422 and "execution.accel_limit_rad_s2: joint 1 would take" in r.json()["message"] and "at most 10 s" in r.json()["message"], r.text
