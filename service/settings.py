@@ -42,6 +42,13 @@ _TIME_BOUNDS = (  # (setting, largest value): each must be a finite number in (0
 )
 
 
+_ENV_NAMES = {  # setting -> the environment variable Settings.from_env reads it from
+    "port": "SERVOPLAN_PORT", "max_sessions": "SERVOPLAN_MAX_SESSIONS", "watchdog_s": "SERVOPLAN_WATCHDOG_S",
+    "body_limit": "SERVOPLAN_BODY_LIMIT", "workers": "SERVOPLAN_WORKERS", "read_timeout_s": "SERVOPLAN_READ_TIMEOUT_S",
+    "worker_timeout_s": "SERVOPLAN_WORKER_TIMEOUT_S", "replica": "SERVOPLAN_REPLICA",
+}
+
+
 @dataclass(frozen=True)
 class Settings:
     token: str | None = None
@@ -120,12 +127,20 @@ class Settings:
         vals["read_timeout_s"] = num("SERVOPLAN_READ_TIMEOUT_S", float)
         vals["worker_timeout_s"] = num("SERVOPLAN_WORKER_TIMEOUT_S", float)
         vals["replica"] = env.get("SERVOPLAN_REPLICA") or None
+        from_env = {k for k, v in vals.items() if v is not None}
         vals.update({k: v for k, v in overrides.items() if v is not None})
+        from_env -= {k for k, v in overrides.items() if v is not None}
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known
         if unknown:
             raise SettingsError(f"unknown settings: {', '.join(sorted(unknown))}")
-        return cls(**{k: v for k, v in vals.items() if v is not None})
+        try:
+            return cls(**{k: v for k, v in vals.items() if v is not None})
+        except SettingsError as exc:  # a value the environment gave: say which variable
+            name = str(exc).split(" ", 1)[0]
+            if name in from_env and name in _ENV_NAMES:
+                raise SettingsError(f"{_ENV_NAMES[name]}: {exc}") from None
+            raise
 
     def with_(self, **changes: Any) -> Settings:
         return replace(self, **changes)

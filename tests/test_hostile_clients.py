@@ -163,7 +163,8 @@ def test_serve_refuses_an_infinite_watchdog_with_a_message() -> None:
     assert "Traceback" not in out.stderr
     env = {**os.environ, "SERVOPLAN_WATCHDOG_S": "inf"}
     out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--port", "1"], capture_output=True, text=True, timeout=120, env=env)
-    assert out.returncode != 0 and "watchdog_s must be a finite number" in out.stderr + out.stdout and "Traceback" not in out.stderr, out.stderr
+    assert out.returncode != 0 and "SERVOPLAN_WATCHDOG_S: watchdog_s must be a finite number" in out.stderr + out.stdout, out.stderr  # names the variable
+    assert "Traceback" not in out.stderr
 
 
 def test_serve_refuses_a_recordings_path_it_cannot_write(tmp_path: Path) -> None:
