@@ -54,6 +54,7 @@ import asyncio
 import collections
 import contextlib
 import itertools
+import logging
 import multiprocessing as mp
 import os
 import pickle
@@ -69,7 +70,7 @@ from typing import Any
 
 from service.errors import DomainError, InternalError, from_wire, not_found, to_wire, too_many_sessions, unavailable, worker_lost
 from service.heap import freeze_heap
-from service.logs import log_event
+from service.logs import EVENTS, configure, log_event
 from service.metrics import Metrics
 from service.recording_files import past_recording, repair_unfinished
 from service.schemas import SessionCreate, StepRequest
@@ -102,12 +103,15 @@ class _Created:
     body: dict[str, Any]
 
 
-def _worker_main(conn: Any, settings: Settings) -> None:
+def _worker_main(conn: Any, settings: Settings, log_level: int = logging.INFO) -> None:
     """One worker: a SessionManager answering calls from its socket in order, sweeping its
     watchdog between them. A call is (id, op, args, take_by); its answer is (id, status,
     payload, live sessions, sessions halted so far). Once started it sends, unasked,
     (``READY_ID``, "ready", None, 0, 0). A call read after ``take_by`` (``time.monotonic``,
-    one clock for every process of the machine) is answered ``expired`` without running it."""
+    one clock for every process of the machine) is answered ``expired`` without running it.
+    Its events are logged as the HTTP process's are (JSON lines on stderr, at ``log_level``),
+    but for what its cells and roadmaps directories hold: the HTTP process reads the same and
+    logs each file it skips once."""
     import signal
 
     from service.roadmaps import RoadmapRegistry
@@ -115,7 +119,12 @@ def _worker_main(conn: Any, settings: Settings) -> None:
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the HTTP process shuts the workers down
     metrics = Metrics()
-    manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
+    EVENTS.disabled = True
+    try:
+        manager = SessionManager(settings, RoadmapRegistry(settings.roadmaps_dir), metrics)
+    finally:
+        EVENTS.disabled = False
+    configure(logging.getLevelName(log_level))
     _warm_up(manager)
     freeze_heap()
     last_sweep = time.monotonic()
@@ -175,7 +184,7 @@ def _warm_up(manager: Any) -> None:
     ``CellRegistry``)."""
     import planner.ik  # noqa: F401
 
-    manager.warm_up()
+    log_event("worker.warmed_up", pid=os.getpid(), warm_up_ms=round(manager.warm_up(), 1))
 
 
 class _WorkerGone(Exception):
@@ -292,7 +301,7 @@ class ShardedSessions:
     # ---------------------------------------------------------------- processes
     def _spawn(self, generation: int) -> _Worker:
         parent, child = self._ctx.Pipe(duplex=True)  # a socket pair (POSIX)
-        proc = self._ctx.Process(target=_worker_main, args=(child, self.settings), daemon=True, name="servoplan-worker")
+        proc = self._ctx.Process(target=_worker_main, args=(child, self.settings, EVENTS.getEffectiveLevel()), daemon=True, name="servoplan-worker")
         try:
             proc.start()
         finally:

@@ -24,6 +24,7 @@ from planner.cell import load_cell
 def sharded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     tmp = tmp_path_factory.mktemp("shards")
     (tmp / "roadmaps").mkdir()
+    (tmp / "roadmaps" / "broken.npz").write_bytes(b"not a roadmap")  # skipped, and said so once
     port = free_port()
     exe = Path(os.environ.get("VIRTUAL_ENV", "")) / "bin" / "servoplan"
     if not exe.exists():
@@ -40,6 +41,18 @@ def sharded(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
     finally:  # also when it never came up: a service left running outlives the test session
         stop_service(proc)
     assert proc.returncode == 0, (tmp / "log").read_text()[-3000:]
+
+
+def test_the_workers_log_their_warm_up_and_a_skipped_file_is_logged_once(sharded) -> None:  # noqa: ANN001
+    """Each worker logs its events as the HTTP process does (its warm-up's milliseconds, which
+    ``service.started`` cannot give with ``--workers``); a roadmap file every process reads
+    and skips is logged by the HTTP process alone."""
+    import json
+
+    _, tmp = sharded
+    events = [json.loads(line)["event"] for line in (tmp / "log").read_text().splitlines() if line.startswith("{")]
+    assert events.count("worker.warmed_up") == 2, events
+    assert events.count("roadmap.skipped") == 1, events
 
 
 def test_two_episodes_in_parallel_converge(sharded) -> None:  # noqa: ANN001
