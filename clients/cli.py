@@ -272,10 +272,14 @@ def serve(
         check_bind(settings.host, settings.token)
     except SettingsError as exc:
         _fail(str(exc))
+    def named(option: str, given: object, env: str) -> str:
+        """The option, or the environment variable the value came from."""
+        return option if given is not None else f"${env}"
+
     if settings.roadmaps_dir is not None and not settings.roadmaps_dir.is_dir():
-        _fail(f"--roadmaps: {settings.roadmaps_dir} is not a directory")
+        _fail(f"{named('--roadmaps', roadmaps, 'SERVOPLAN_ROADMAPS')}: {settings.roadmaps_dir} is not a directory")
     if settings.cells_dir is not None and not settings.cells_dir.is_dir():
-        _fail(f"--cells: {settings.cells_dir} is not a directory")
+        _fail(f"{named('--cells', cells, 'SERVOPLAN_CELLS')}: {settings.cells_dir} is not a directory")
     if settings.recordings_dir is not None:
         try:
             settings.recordings_dir.mkdir(parents=True, exist_ok=True)
@@ -283,7 +287,8 @@ def serve(
             probe.touch()
             probe.unlink()
         except OSError as exc:
-            _fail(f"--recordings: {settings.recordings_dir} cannot hold recordings ({exc.strerror or type(exc).__name__}); give a writable directory")
+            _fail(f"{named('--recordings', recordings, 'SERVOPLAN_RECORDINGS')}: {settings.recordings_dir} cannot hold recordings "
+                  f"({exc.strerror or type(exc).__name__}); give a writable directory")
     if package_path:
         from planner.urdf import prepend_package_path
 

@@ -178,6 +178,13 @@ def test_serve_refuses_a_recordings_path_it_cannot_write(tmp_path: Path) -> None
         out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--recordings", str(bad), "--port", "1"], capture_output=True, text=True,
                              timeout=120, env={**os.environ, "SERVOPLAN_RECORDINGS": ""})
         assert out.returncode == 2 and f"--recordings: {bad} cannot hold recordings" in out.stderr and "Traceback" not in out.stderr, out.stderr
+    # given by the environment (as in the container image): the variable is named, not an option the user never gave
+    env = {**os.environ, "SERVOPLAN_RECORDINGS": str(tmp_path / "a-file"), "SERVOPLAN_ROADMAPS": ""}
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--port", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 2 and "$SERVOPLAN_RECORDINGS: " in out.stderr and "--recordings" not in out.stderr, out.stderr
+    env = {**os.environ, "SERVOPLAN_ROADMAPS": str(tmp_path / "no-such-dir"), "SERVOPLAN_RECORDINGS": ""}
+    out = subprocess.run([sys.executable, "-m", "clients.cli", "serve", "--port", "1"], capture_output=True, text=True, timeout=120, env=env)
+    assert out.returncode == 2 and "$SERVOPLAN_ROADMAPS: " in out.stderr and "is not a directory" in out.stderr, out.stderr
 
 
 def test_an_unexpected_exception_is_a_json_500_naming_no_server_detail() -> None:
