@@ -73,7 +73,7 @@ def robot_acm(
     target.write_text(result.to_toml(path.name), encoding="utf-8")
     table = Table(title=f"{path.name}: {samples} samples")
     for col in ("links", "reason", "in contact", f"within {clearance * 1e3:g} mm", "min distance [mm]"):
-        table.add_column(col)
+        table.add_column(col, overflow="fold")  # a narrow terminal folds a value onto the next line, never cuts it to "…"
     for p in sorted(result.pairs, key=lambda p: (p.reason, p.links)):
         table.add_row(" / ".join(p.links), p.reason, f"{p.collided:.1%}", f"{p.within:.1%}", f"{p.min_distance * 1e3:.1f}")
     console.print(table)
@@ -405,7 +405,7 @@ def _grow_campaign(c: Any, episodes: int, seed: int, names: list[str], milestone
                                   rows_out=None if json_out is None else json_out.with_suffix(".rows.jsonl"))
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, without / with grown regions (store of {capacity} boxes)")
     for col in ("controller", "success", "median steps", "median steps to converge", "median wall / episode", "controller ms / step", "shorter/longer/same", "store"):
-        table.add_column(col)
+        table.add_column(col, overflow="fold")  # a narrow terminal folds a value onto the next line, never cuts it to "…"
     for name, e in res["controllers"].items():
         a, b = e["without"], e["with"]
 
@@ -484,7 +484,7 @@ def campaign(
             figure = draw_paths(c, runs, paths_figure, k, seed)
     table = Table(title=f"campaign {c.name}: {episodes} episodes, seed {seed}, {plant} plant, MPC tuning {tuning}, at most {summary['max_steps']} steps ({summary['max_time_s']:g} s)")
     for col in ("controller", "success", "violations (joint/vel/fov/coll/cert)", "min clearance", "max |q̇|/limit", "median steps", "median time", "converged", "median steps (converged)", "median final error"):
-        table.add_column(col)
+        table.add_column(col, overflow="fold")  # a narrow terminal folds a value onto the next line, never cuts it to "…"
     for name, s in summary["controllers"].items():
         v = s["violations"]
         clear = "n/a" if s["min_clearance_m"] is None else f"{s['min_clearance_m'] * 1000:.1f} mm"
