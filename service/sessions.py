@@ -197,6 +197,8 @@ class SessionManager:
         self.roadmaps = roadmaps
         self.metrics = metrics
         self.halted_total = 0  # sessions the watchdog halted so far (what a --workers process reports)
+        self.recording_dropped_total = 0  # answered steps its recorders dropped (queue full), all sessions (likewise)
+        self._dropped_lock = threading.Lock()  # steps of several sessions drop from their own threads
         self._lock = threading.Lock()
         self._sessions: dict[str, Session] = {}
         self._ended: collections.OrderedDict[str, Path | None] = collections.OrderedDict()
@@ -218,6 +220,12 @@ class SessionManager:
 
     def __len__(self) -> int:
         return self.live_count()
+
+    def _dropped(self) -> None:
+        """A step a recorder dropped (its queue was full): counted here and in the metric."""
+        with self._dropped_lock:
+            self.recording_dropped_total += 1
+        self.metrics.recording_dropped.inc()
 
     def _update_gauge(self) -> None:
         self.metrics.live_sessions.set(self.live_count())
@@ -340,7 +348,7 @@ class SessionManager:
             except Exception as exc:  # noqa: BLE001 - recording must never stop servoing
                 log_event("recording.failed", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}")
             else:
-                session.recorder = RecorderWorker(raw, sid, path, on_drop=self.metrics.recording_dropped.inc)
+                session.recorder = RecorderWorker(raw, sid, path, on_drop=self._dropped)
                 session.recorder.log_event(f"session created: cell {cell.name}, roadmap {session.roadmap_id}, goal {'found' if goal_q is not None else 'none'}")
         with self._lock:
             live = sum(1 for s in self._sessions.values() if s.state == "active")

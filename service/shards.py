@@ -45,7 +45,7 @@ Isolation, the guarantees:
   watchdog lowers its count), and a create reserves its place on the loop, where every count
   changes, so ``max_sessions`` holds across workers, with the same 429 as one process;
 - *metrics*: the HTTP process counts steps, latencies and stops from the answers, and the
-  workers' watchdog halts from the halt totals every answer carries.
+  workers' watchdog halts and dropped recording steps from the totals every answer carries.
 """
 
 from __future__ import annotations
@@ -106,8 +106,8 @@ class _Created:
 def _worker_main(conn: Any, settings: Settings, log_level: int = logging.INFO) -> None:
     """One worker: a SessionManager answering calls from its socket in order, sweeping its
     watchdog between them. A call is (id, op, args, take_by); its answer is (id, status,
-    payload, live sessions, sessions halted so far). Once started it sends, unasked,
-    (``READY_ID``, "ready", None, 0, 0). A call read after ``take_by`` (``time.monotonic``,
+    payload, live sessions, sessions halted so far, steps its recorders dropped so far). Once
+    started it sends, unasked, (``READY_ID``, "ready", None, 0, 0, 0). A call read after ``take_by`` (``time.monotonic``,
     one clock for every process of the machine) is answered ``expired`` without running it.
     Its events are logged as the HTTP process's are (JSON lines on stderr, at ``log_level``),
     but for what its cells and roadmaps directories hold: the HTTP process reads the same and
@@ -130,7 +130,7 @@ def _worker_main(conn: Any, settings: Settings, log_level: int = logging.INFO) -
     last_sweep = time.monotonic()
 
     def answer(cid: int, status: str, payload: Any) -> None:
-        conn.send((cid, status, payload, manager.live_count(), manager.halted_total))
+        conn.send((cid, status, payload, manager.live_count(), manager.halted_total, manager.recording_dropped_total))
 
     answer(READY_ID, "ready", None)
 
@@ -258,6 +258,7 @@ class _Worker:
     retired: str | None = None  # why it was replaced, once it was
     ready: bool = False  # it has sent its first message, the unasked "ready" (a fresh process imports for seconds first)
     halted: int = 0  # its watchdog halts reported so far
+    dropped: int = 0  # steps its recorders dropped (queue full), reported so far
     seen_dead: bool = False  # a sweep found the process gone before its socket said so
     failures: int = 0  # workers of this slot in a row, this one included once retired, that ended before their first answer
     not_before: float = 0.0  # time.monotonic() before which the slot gets no new worker (``respawn_delay``)
@@ -378,13 +379,16 @@ class ShardedSessions:
                 raise RuntimeError(f"worker process {w} did not start twice; last: {why}")
 
     def _answered(self, worker: _Worker, message: tuple[Any, ...]) -> None:
-        cid, status, payload, live, halted = message
+        cid, status, payload, live, halted, dropped = message
         call = worker.calls.pop(cid, None)
         worker.ready = True
         worker.live = int(live)
         if halted > worker.halted:
             self.metrics.sessions_halted.inc(halted - worker.halted)
             worker.halted = int(halted)
+        if dropped > worker.dropped:
+            self.metrics.recording_dropped.inc(dropped - worker.dropped)
+            worker.dropped = int(dropped)
         self._watch(worker)
         if call is not None and not call.future.done():
             call.future.set_result((status, payload))

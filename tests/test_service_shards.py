@@ -121,13 +121,13 @@ def test_a_worker_refuses_a_call_it_reaches_too_late_and_answers_pipelined_calls
     child.close()
     try:
         later = time.monotonic() + 120.0
-        assert parent.poll(120) and parent.recv() == (-1, "ready", None, 0, 0)  # unasked, once started
+        assert parent.poll(120) and parent.recv() == (-1, "ready", None, 0, 0, 0)  # unasked, once started
         parent.send((1, "ping", (), later))
         assert parent.poll(120) and parent.recv()[:2] == (1, "ok")
         parent.send((2, "create", ({"cell": "paper-experiment"},), time.monotonic() + 60))
         assert parent.poll(60)
-        cid, status, created, live, halted = parent.recv()
-        assert (cid, status, live, halted) == (2, "ok", 1, 0), created
+        cid, status, created, live, halted, dropped = parent.recv()
+        assert (cid, status, live, halted, dropped) == (2, "ok", 1, 0, 0), created
         sid = created["id"]
 
         def req(t: float) -> StepRequest:
@@ -155,6 +155,31 @@ def test_a_worker_refuses_a_call_it_reaches_too_late_and_answers_pipelined_calls
         if proc.is_alive():
             proc.kill()
             proc.join(5)
+
+
+def test_the_workers_dropped_recording_steps_reach_the_served_metric() -> None:
+    """Every answer carries its worker's totals; the HTTP process's metrics count what each
+    worker's totals grew by (its halts, and the steps its recorders dropped: the worker's own
+    registry is never served), once per step a total moved, never again for the same total."""
+    from service.metrics import Metrics
+    from service.settings import Settings
+    from service.shards import ShardedSessions, _Worker
+
+    metrics = Metrics()
+    shards = ShardedSessions(Settings(), metrics, workers=2)
+    a, b = _Worker(proc=None, sock=None, generation=0), _Worker(proc=None, sock=None, generation=0)
+
+    def served(name: str) -> float:
+        return metrics.registry.get_sample_value(name) or 0.0
+
+    shards._answered(a, (-1, "ready", None, 0, 0, 0))
+    shards._answered(a, (7, "ok", None, 1, 0, 3))
+    shards._answered(b, (8, "ok", None, 1, 1, 2))
+    shards._answered(a, (9, "ok", None, 1, 0, 3))  # the same total again: nothing new
+    assert served("servoplan_recording_dropped_steps_total") == 5.0
+    assert served("servoplan_sessions_halted_total") == 1.0
+    shards._answered(a, (10, "ok", None, 1, 0, 4))
+    assert served("servoplan_recording_dropped_steps_total") == 6.0
 
 
 def test_the_link_reads_connection_frames_however_they_are_split() -> None:
