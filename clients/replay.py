@@ -59,7 +59,11 @@ def check_recording(path: Path) -> str | None:
     r = subprocess.run([rerun_executable(), "rrd", "verify", str(path)], capture_output=True, text=True)
     if r.returncode == 0 and "0 files verified" in r.stdout + r.stderr:  # a header and nothing rerun can read after it
         return "not a rerun recording: rerun finds nothing in it after the header (cut short?)"
-    return None if r.returncode == 0 else (r.stderr.strip().splitlines() or ["unreadable"])[-1]
+    if r.returncode == 0:
+        return None
+    lines = [line.strip() for line in r.stderr.splitlines() if line.strip()]
+    named = [line for line in lines if not line.startswith("Error: Verification failed")]  # rerun's summary line names nothing
+    return (named or lines or ["unreadable"])[-1]
 
 
 def start_viewer(path: Path | None, web: bool, web_port: int = 9090, grpc_port: int = 9876) -> subprocess.Popen:

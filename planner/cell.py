@@ -521,7 +521,7 @@ class Cell(StrictModel):
 def _format_validation(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"]) or "(top level)"
+        loc = ".".join(str(x) for x in e["loc"] if x not in ("per_joint", "all_joints")) or "(top level)"  # union branch names are not fields
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
             msg = "unknown field (misspelt?)"

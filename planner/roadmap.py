@@ -60,9 +60,14 @@ def _rebuild(path: Path | str, cell: str | None) -> str:
 
 
 def _cell_arg(cell: Cell) -> str:
-    """How ``servoplan roadmap build`` is told of ``cell``: a bundled one by its name, any other by its file."""
-    bundled = cell.name in BUNDLED_CELLS and cell.source is not None and Path(cell.source).resolve().parent == Path(__file__).resolve().parent / "cells"
-    return cell.name if bundled or cell.source is None else str(cell.source)
+    """How ``servoplan roadmap build`` is told of ``cell``: a bundled one by its name, one read
+    from a file by the file's name (never its directory: the message may reach a client of the
+    service), an inline one as ``<cell file>``."""
+    source = Path(cell.source) if cell.source else None
+    if source is not None and source.is_file():
+        bundled = cell.name in BUNDLED_CELLS and source.resolve().parent == Path(__file__).resolve().parent / "cells"
+        return cell.name if bundled else source.name
+    return "<cell file>"
 
 
 _META_TYPES: dict[str, tuple[type | tuple[type, ...], str]] = {  # what the code and GET /v1/roadmaps read from a roadmap's meta

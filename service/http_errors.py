@@ -56,8 +56,11 @@ def answer(exc: e.DomainError) -> tuple[int, dict[str, Any], dict[str, str]]:
     return status, body, headers
 
 
+_UNION_TAGS = frozenset({"per_joint", "all_joints"})  # a discriminated union's branch names (planner.cell.per_joint_or_all): not fields
+
+
 def _loc(loc: Any) -> str:
-    parts = [str(x) for x in loc]
+    parts = [str(x) for x in loc if x not in _UNION_TAGS]
     if parts and parts[0] in ("body", "path", "query", "header"):
         parts = parts[1:]
     return ".".join(parts) or "(body)"
@@ -73,10 +76,14 @@ def validation_body(errors: list[dict[str, Any]], hint: str = "") -> dict[str, A
 
 
 def _not_json(request: Request, errors: list[dict[str, Any]]) -> str:
-    """Why a body read as something other than an object failed, when its Content-Type is the reason."""
-    whole = [x for x in errors if tuple(x.get("loc", ())) == ("body",) and x.get("type") in ("model_attributes_type", "dict_type", "missing")]
+    """Why the body as a whole failed, when that is its emptiness or its Content-Type (FastAPI
+    reads a body as JSON when its type is application/json or application/*+json)."""
+    whole = {x.get("type") for x in errors if tuple(x.get("loc", ())) == ("body",)}
+    if "missing" in whole:
+        return "the request body is empty: send a JSON object with Content-Type: application/json"
     ctype = request.headers.get("content-type", "")
-    if whole and ctype.split(";")[0].strip().lower() != "application/json":
+    main, _, sub = ctype.split(";")[0].strip().lower().partition("/")
+    if whole & {"model_attributes_type", "dict_type"} and not (main == "application" and (sub == "json" or sub.endswith("+json"))):
         got = f"Content-Type {ctype!r}" if ctype else "no Content-Type"
         return f"the body was not read as JSON ({got}): send it with Content-Type: application/json"
     return ""

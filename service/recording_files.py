@@ -14,6 +14,7 @@ runs at start-up, before any session exists, and re-encodes each such file with 
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -70,3 +71,21 @@ def repair_unfinished(recordings_dir: Path | None, sessions: Iterable[str] | Non
         repaired.append(sid)
         log_event("recording.repaired", session=sid, reason="no footer (the service stopped without closing it): re-encoded")
     return repaired
+
+
+def verifiable_snapshot(copy: Path, sid: str) -> Path:
+    """A live recording's copy (no footer yet: the session still writes it) re-encoded by
+    rerun with one (``service.recording.snapshot``), so it verifies as a finished file does;
+    the copy itself when that fails (rerun's viewer reads it too), logged."""
+    fd, out = tempfile.mkstemp(prefix=f"{sid}-", suffix=".rrd")
+    os.close(fd)
+    try:
+        from service.recording import snapshot
+
+        snapshot(copy, Path(out))
+    except Exception as exc:  # noqa: BLE001 - the copy is still a recording
+        Path(out).unlink(missing_ok=True)
+        log_event("recording.snapshot_unverified", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}"[:300])
+        return copy
+    copy.unlink(missing_ok=True)
+    return Path(out)

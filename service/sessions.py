@@ -84,7 +84,7 @@ log = logging.getLogger("servoplan.service")
 RecorderFactory = Callable[[Path, ServoTask, str], Any]
 
 #: a step runs on the caller's thread (``try_step``: the event loop, no thread hop) only when
-#: the session's last step that ran the MPC (and every step since) took at most this much CPU [ms] (CPU, not wall time: on a busy
+#: the session's last step that ran the MPC (and its last step, if that ran none) took at most this much CPU [ms] (CPU, not wall time: on a busy
 #: machine wall time says how loaded it is); the loop serves no other request meanwhile
 INLINE_MAX_MS = 10.0
 
@@ -159,12 +159,13 @@ class Session:
     record_lock: threading.Lock = field(default_factory=threading.Lock)
     recording_dropped: int = 0  # steps of closed recorders that were not recorded (queue full)
     grown: GrownRegions | None = None  # the shared store of grown regions (grow_regions), None when not opted in
-    # CPU time of the last answered step that ran the MPC, or a bound of it, raised by any costlier step since
-    # (``SessionManager.try_step``); inf: not known to be short.
+    # CPU time of the last answered step that ran the MPC, or a bound of it, raised by a costlier step without a
+    # solve since, the last step only (``SessionManager.try_step``); inf: not known to be short.
     # Reading a CPU clock is a system call, and on a loaded machine the kernel takes it as a chance to schedule
     # another task (measured here: 0.7 ms of wall time per read, two per step): so it is read only for a step run
     # in a thread whose last CPU time is not known; any other step's bound is its wall time (CPU <= wall)
     step_cpu_ms: float = math.inf
+    solve_cpu_ms: float = math.inf  # the same, of the last step that ran the MPC (inf: none yet)
 
     @property
     def dof(self) -> int:
@@ -517,8 +518,12 @@ class SessionManager:
         else:  # a thread's CPU time is at most the wall time: short in wall time is short in CPU; else unknown, measured next time
             cost = service_ms if service_ms <= INLINE_MAX_MS else math.inf
         # a step that ran no MPC solve (a stop before it, a recovery, a halted answer) says nothing of what the next
-        # solve costs: it may raise the estimate, never lower it, so a cheap stop does not put a full solve on the loop
-        s.step_cpu_ms = cost if "solve_free_ms" in result.timings else max(s.step_cpu_ms, cost)
+        # solve costs: the estimate is the last solve's, or this step's when it cost more; a cheap stop does not put
+        # a full solve on the loop, and one costly stop does not keep the session off the loop after it
+        if "solve_free_ms" in result.timings:
+            s.solve_cpu_ms = s.step_cpu_ms = cost
+        else:
+            s.step_cpu_ms = max(s.solve_cpu_ms, cost)
         self.metrics.observe_step(result.status, result.reason, service_ms / 1e3, result.timings)
         body = self.step_body(result, index, service_ms, lock_wait)
         return StepAnswer(answer_json(body), result.status, result.reason, body["timings_ms"])
@@ -607,7 +612,7 @@ class SessionManager:
             "lower": robot.lower.tolist(),
             "upper": robot.upper.tolist(),
             "velocity_limit": robot.velocity_limit.tolist(),
-            "desired_features": _json_floats(task.desired),
+            "desired_features": np.where(np.isfinite(task.desired), task.desired, None).tolist(),
             "goal_q": None if s.goal_q is None else s.goal_q.tolist(),
             "q0": s.q0.tolist(),
             "steps": s.steps,
@@ -679,7 +684,9 @@ class SessionManager:
 
     # -------------------------------------------------------------- recording
     def recording_file(self, sid: str) -> tuple[Path, bool]:
-        """(file to send, whether it is a temporary snapshot to delete afterwards)."""
+        """(file to send, whether it is a temporary snapshot to delete afterwards: a live session's
+        consistent copy, without a footer yet; ``service.recording_files.verifiable_snapshot`` gives it one, in the caller's
+        thread, never in a worker process that other sessions wait on)."""
         if not self.recording_enabled:
             why = "no recordings directory is configured (servoplan serve --recordings DIR)" if self.recordings_dir is None else "the recording module (service.recording) is not available"
             raise not_found(f"recording is disabled on this service: {why}")
@@ -713,25 +720,7 @@ class SessionManager:
                 shutil.copyfileobj(src, dst)
         if not consistent:
             log_event("recording.snapshot_torn", level="warning", session=sid)
-        return _verifiable(Path(tmp), sid), True
-
-
-def _verifiable(copy: Path, sid: str) -> Path:
-    """A live recording's copy (no footer yet: the session still writes it) re-encoded by
-    rerun with one (``service.recording.snapshot``), so it verifies as a finished file does;
-    the copy itself when that fails (rerun's viewer reads it too), logged."""
-    fd, out = tempfile.mkstemp(prefix=f"{sid}-", suffix=".rrd")
-    os.close(fd)
-    try:
-        from service.recording import snapshot
-
-        snapshot(copy, Path(out))
-    except Exception as exc:  # noqa: BLE001 - the copy is still a recording
-        Path(out).unlink(missing_ok=True)
-        log_event("recording.snapshot_unverified", level="warning", session=sid, reason=f"{type(exc).__name__}: {exc}"[:300])
-        return copy
-    copy.unlink(missing_ok=True)
-    return Path(out)
+        return Path(tmp), True
 
 
 def _corridor_summary(servo: Any) -> dict[str, Any] | None:

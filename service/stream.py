@@ -65,7 +65,7 @@ def _reason(text: str) -> str:
 
 def _validation_frame(err: ValidationError) -> dict[str, Any]:
     """The REST route's 422 body for the same message (``service.http_errors.validation_body``), with its status."""
-    return {**validation_body(list(err.errors())), "status": 422}
+    return {**validation_body([{**e, "loc": ("body", *e["loc"])} for e in err.errors()]), "status": 422}  # located as in a REST body
 
 
 @router.websocket("/v1/sessions/{session_id}/stream")

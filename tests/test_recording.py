@@ -460,3 +460,22 @@ def test_replay_refuses_a_file_that_is_not_a_recording_with_its_name(tmp_path: P
     r = CliRunner().invoke(app, ["replay", str(bad), "--web", "--web-port", "1", "--grpc-port", "1"])
     assert r.exit_code == 2, r.output
     assert "bad.rrd" in r.output and ("not a rerun recording" in r.output or "not a readable rerun recording" in r.output), r.output
+
+
+def test_check_recording_names_a_missing_footer_so_replay_opens_a_live_copy(tmp_path: Path) -> None:
+    """A recording still being written has no footer: rerun's verify fails on it with a summary
+    line that names nothing; ``check_recording`` returns the line that says "footer", which
+    ``servoplan replay`` lets through (the viewer reads such a file)."""
+    from clients.replay import check_recording
+
+    path = tmp_path / "live.rrd"
+    rec = SessionRecorder(path, ServoTask.from_cell(load_cell("paper-experiment")), "live")
+    try:
+        rec.flush()
+        copy = tmp_path / "copy.rrd"
+        copy.write_bytes(path.read_bytes())
+    finally:
+        rec.close()
+    problem = check_recording(copy)
+    assert problem is not None and "footer" in problem.lower(), problem
+    assert check_recording(path) is None  # closed: verified

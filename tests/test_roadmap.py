@@ -203,8 +203,15 @@ def test_mismatched_cell(small_roadmap: tuple[Roadmap, Path], tmp_path: Path) ->
     text = resources.files("planner.cells").joinpath("paper_experiment.toml").read_text()
     moved = tmp_path / "moved.toml"
     moved.write_text(text.replace("xyz = [-0.040, 0.440, 0.120]", "xyz = [-0.040, 0.420, 0.120]"))
-    with pytest.raises(RoadmapError, match="another scene.*rebuild it: servoplan roadmap build \\S*moved.toml --out"):
+    with pytest.raises(RoadmapError, match="another scene.*rebuild it: servoplan roadmap build moved.toml --out"):  # the file's name, not its directory
         Roadmap.load(path, load_cell(moved))
+    import tomllib
+
+    from planner.cell import parse_cell
+
+    inline = parse_cell(tomllib.loads(moved.read_text()), source="cell")  # as the service receives one: no file
+    with pytest.raises(RoadmapError, match="rebuild it: servoplan roadmap build <cell file> --out"):
+        Roadmap.load(path, inline)
 
 
 def _resaved(rm: Roadmap, path: Path, **meta: object) -> Path:

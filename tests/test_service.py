@@ -293,6 +293,10 @@ def test_bad_session_requests(url: str, client: ServoClient, cell: Cell) -> None
     for ctype in (None, "text/plain", "application/x-www-form-urlencoded"):  # a JSON body sent without saying so
         r = httpx.post(f"{url}/v1/sessions", content=json.dumps({"cell": "paper-experiment"}), headers={} if ctype is None else {"Content-Type": ctype}, timeout=10)
         assert r.status_code == 422 and "send it with Content-Type: application/json" in r.json()["message"], (ctype, r.text)
+    r = httpx.post(f"{url}/v1/sessions", content=b"[1]", headers={"Content-Type": "application/merge-patch+json"}, timeout=10)
+    assert r.status_code == 422 and "not read as JSON" not in r.json()["message"], r.text  # it was read as JSON (a +json type)
+    r = httpx.post(f"{url}/v1/sessions", content=b"", timeout=10)
+    assert r.status_code == 422 and "the request body is empty" in r.json()["message"], r.text
     r = create({"cell": "paper-experiment", "controller": "ibvs"})
     assert r.status_code == 422 and "controller" in r.json()["message"]
     r = create({"cell": "paper-experiment", "execution": {"q_latency_s": 2.0}})

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import time
 from typing import Any
 
@@ -234,14 +235,18 @@ def test_a_cheap_stop_does_not_put_the_next_solve_on_the_loop() -> None:
     for k in range(2):
         assert "solve_free_ms" in manager.step(a.id, req(0.1 * k))["timings_ms"]
     slow = INLINE_MAX_MS + 5.0
-    a.step_cpu_ms = slow  # as if that solve had taken 15 ms of CPU (a long horizon on a loaded machine)
+    a.solve_cpu_ms = a.step_cpu_ms = slow  # as if that solve had taken 15 ms of CPU (a long horizon on a loaded machine)
     stop = manager.step(a.id, req(0.2, lost=True))  # in a thread, its CPU measured: a fraction of a millisecond
     assert stop["reason"] == "lost_features" and "solve_free_ms" not in stop["timings_ms"]
     assert a.step_cpu_ms == slow
     assert manager.try_step(a.id, req(0.3)) is None and a.steps == 3  # the solve after the stop is declined, not run on the loop
-    moved = manager.step(a.id, req(0.3))  # in a thread: a short solve, measured
-    assert "solve_free_ms" in moved["timings_ms"] and a.step_cpu_ms <= INLINE_MAX_MS
-    assert manager.try_step(a.id, req(0.4)) is not None  # and the loop takes the session's steps again
+    moved = manager.step(a.id, req(0.3))  # in a thread: a solve, its CPU measured
+    assert "solve_free_ms" in moved["timings_ms"] and a.step_cpu_ms == a.solve_cpu_ms != slow  # the solve sets the estimate
+    a.solve_cpu_ms = a.step_cpu_ms = 0.5  # as if that solve had taken 0.5 ms of CPU
+    a.step_cpu_ms = math.inf  # and then a stop took longer than INLINE_MAX_MS of wall time on the loop
+    stop = manager.step(a.id, req(0.4, lost=True))  # in a thread, measured: cheap
+    assert "solve_free_ms" not in stop["timings_ms"] and a.step_cpu_ms == 0.5  # back to the last solve's cost, not inf for ever
+    assert manager.try_step(a.id, req(0.5)) is not None  # and the loop takes the session's steps again
     manager.close_all()
 
 

@@ -147,6 +147,11 @@ def test_bad_frames(url: str, cell: Cell, task: ServoTask) -> None:
             frame = '{"q": [0, 0, 0, 0, 0, 0], "features": [[1, 2]], "t": 0, "extra": 1}'
             rest = httpx.post(f"{url}/v1/sessions/{sid}/step", content=frame, headers={"Content-Type": "application/json"}, timeout=10).json()
             assert {k: exc.value.body[k] for k in ("error", "message", "detail")} == rest  # the same body as REST's 422
+            frame = '{"q": [0, 0, 0, 0, 0, 0], "features": [[1, 2]], "t": 0, "path": 1, "header": 2}'  # field names REST strips as prefixes
+            with pytest.raises(ServiceError) as exc:
+                s.send_raw(frame)
+            rest = httpx.post(f"{url}/v1/sessions/{sid}/step", content=frame, headers={"Content-Type": "application/json"}, timeout=10).json()
+            assert "path: unknown field" in exc.value.message and {k: exc.value.body[k] for k in ("error", "message", "detail")} == rest
             assert s.step(q, f, 1.0)["step"] == 0  # the errors left the session as it was
             with pytest.raises(ServiceError) as exc:
                 s.step(q, f, 0.5)  # t decreased

@@ -17,6 +17,7 @@ from starlette.background import BackgroundTask
 
 from service.admission import Pools, run_step
 from service.asgi import StepJSONResponse
+from service.recording_files import verifiable_snapshot
 from service.routes import deps
 from service.schemas import ErrorBody, SessionCreate, SessionCreated, SessionState, StepRequest, StepResponse
 
@@ -72,5 +73,7 @@ def recording(session_id: str, sessions: Sessions) -> FileResponse:
     """The session's rerun recording (.rrd): the finished file, a consistent snapshot of a live one, or the file of a
     session from before a restart (by its id)."""
     path, temporary = sessions.recording_file(session_id)
+    if temporary:  # a live session's copy: re-encoded with a footer here, in this route's thread
+        path = verifiable_snapshot(path, session_id)
     cleanup = BackgroundTask(path.unlink, missing_ok=True) if temporary else None
     return FileResponse(path, media_type="application/octet-stream", filename=f"{session_id}.rrd", background=cleanup)
