@@ -321,6 +321,15 @@ def per_joint_or_all(value: Any) -> str:
     return "per_joint" if isinstance(value, (list, tuple)) else "all_joints"
 
 
+#: the branch names of ``per_joint_or_all``'s unions: they appear in pydantic's error locations but are not fields
+UNION_TAGS = frozenset({"per_joint", "all_joints"})
+
+
+def field_path(loc: Sequence[Any]) -> str:
+    """A pydantic error location as the dotted field path a person reads (union branch names left out)."""
+    return ".".join(str(x) for x in loc if x not in UNION_TAGS)
+
+
 TrackingTolerances = Annotated[
     Annotated[list[TrackingTolerance], Tag("per_joint")] | Annotated[TrackingTolerance, Tag("all_joints")],
     Discriminator(per_joint_or_all),
@@ -521,7 +530,7 @@ class Cell(StrictModel):
 def _format_validation(err: ValidationError) -> str:
     lines = []
     for e in err.errors():
-        loc = ".".join(str(x) for x in e["loc"] if x not in ("per_joint", "all_joints")) or "(top level)"  # union branch names are not fields
+        loc = field_path(e["loc"]) or "(top level)"
         msg = e["msg"].removeprefix("Value error, ")
         if e["type"] == "extra_forbidden":
             msg = "unknown field (misspelt?)"

@@ -15,6 +15,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from planner.cell import UNION_TAGS
 from service import errors as e
 
 #: kind -> (HTTP status, the body's "error" code); a subclass not listed takes its base's
@@ -56,11 +57,8 @@ def answer(exc: e.DomainError) -> tuple[int, dict[str, Any], dict[str, str]]:
     return status, body, headers
 
 
-_UNION_TAGS = frozenset({"per_joint", "all_joints"})  # a discriminated union's branch names (planner.cell.per_joint_or_all): not fields
-
-
 def _loc(loc: Any) -> str:
-    parts = [str(x) for x in loc if x not in _UNION_TAGS]
+    parts = [str(x) for x in loc if x not in UNION_TAGS]
     if parts and parts[0] in ("body", "path", "query", "header"):
         parts = parts[1:]
     return ".".join(parts) or "(body)"

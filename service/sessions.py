@@ -106,7 +106,7 @@ def default_recorder_factory() -> RecorderFactory | None:
 _NUMPY = orjson.OPT_SERIALIZE_NUMPY
 
 
-def _json_floats(a: Any) -> np.ndarray:
+def _answer_array(a: Any) -> np.ndarray:
     """An array as the answer holds it: C-contiguous float64, which orjson writes
     (``OPT_SERIALIZE_NUMPY``) as nested lists of floats, a non-finite value as null, the
     same bytes as the lists of Python floats would give."""
@@ -387,7 +387,7 @@ class SessionManager:
         """The cell with its ``[execution]`` overridden, validated like a cell file's."""
         from pydantic import ValidationError
 
-        from planner.cell import ExecutionSpec, execution_problem
+        from planner.cell import ExecutionSpec, execution_problem, field_path
 
         merged = cell.execution.model_dump()
         for k, v in overrides.items():
@@ -395,7 +395,7 @@ class SessionManager:
         try:
             ex = ExecutionSpec.model_validate(merged)
         except ValidationError as err:
-            parts = [f"execution.{'.'.join(str(x) for x in e['loc'])}: {e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
+            parts = [f"execution.{field_path(e['loc'])}: {e['msg'].removeprefix('Value error, ')}" for e in err.errors()]
             raise validation("; ".join(parts)) from None
         problem = execution_problem(ex, cell.mpc.dt, cell.velocity_limit())
         if problem:
@@ -442,8 +442,9 @@ class SessionManager:
         """``step_answer`` when it is short and cannot wait, for a caller that must not block (the
         event loop); None, with nothing changed, when it should run in a thread instead: the
         session follows a roadmap (a step may plan a corridor), its last step that ran the MPC
-        (or a costlier step since) is not known to have taken at most ``INLINE_MAX_MS`` of CPU
-        (it took more, took longer than that in wall time, or there was none yet), its lock is held (a delete, the
+        (or its last step, if that ran none and cost more) is not known to have taken at most
+        ``INLINE_MAX_MS`` of CPU (it took more, took longer than that in wall time, or there was
+        none yet), its lock is held (a delete, the
         watchdog's sweep), or the watchdog is due to halt it (closing a recording takes long).
         Errors are raised as by ``step``."""
         return self._step(sid, req, wait=False)
@@ -530,13 +531,13 @@ class SessionManager:
 
     @staticmethod
     def step_body(r: StepResult, index: int, service_ms: float, lock_wait_ms: float = 0.0) -> dict[str, Any]:
-        """The answer body (``StepResponse``'s shape), its arrays as ``_json_floats``: for ``answer_json``."""
+        """The answer body (``StepResponse``'s shape), its arrays as ``_answer_array``: for ``answer_json``."""
         region = None
         if r.region is not None:
-            region = {"lo": _json_floats(r.region[0]), "hi": _json_floats(r.region[1]), "source": r.region_source}
+            region = {"lo": _answer_array(r.region[0]), "hi": _answer_array(r.region[1]), "source": r.region_source}
         prediction = None
         if r.prediction_q is not None and r.prediction_uv is not None:
-            prediction = {"q": _json_floats(r.prediction_q), "features": _json_floats(r.prediction_uv)}
+            prediction = {"q": _answer_array(r.prediction_q), "features": _answer_array(r.prediction_uv)}
         timings = {k: float(v) for k, v in r.timings.items() if math.isfinite(v)}
         timings["service_ms"] = service_ms
         timings["lock_wait_ms"] = lock_wait_ms
@@ -545,16 +546,16 @@ class SessionManager:
             "status": r.status,
             "reason": r.reason,
             "detail": str(r.extra.get("detail", "")),
-            "qdot": _json_floats(r.qdot),
-            "q_ref": _json_floats(r.q_ref),
+            "qdot": _answer_array(r.qdot),
+            "q_ref": _answer_array(r.q_ref),
             "error_px": _num(r.error_px),
             "region": region,
             "prediction": prediction,
             "certified_fraction": float(r.certified_fraction) if r.status in MOVING else 0.0,
             "timings_ms": timings,
-            "boxes": None if r.boxes is None else [{"lo": _json_floats(lo), "hi": _json_floats(hi)} for lo, hi in zip(*r.boxes)],
+            "boxes": None if r.boxes is None else [{"lo": _answer_array(lo), "hi": _answer_array(hi)} for lo, hi in zip(*r.boxes)],
             "valid_until": None if r.valid_until is None else float(r.valid_until),
-            "q_start": None if r.q_start is None else _json_floats(r.q_start),
+            "q_start": None if r.q_start is None else _answer_array(r.q_start),
             "corridor": None if "corridor_box" not in r.extra else {
                 "box": int(r.extra["corridor_box"]), "goal": str(r.extra.get("goal", "")),
                 "progress_rad": float(r.extra["corridor_progress_rad"]), "length_rad": float(r.extra["corridor_length_rad"]),

@@ -24,7 +24,7 @@ import math
 import os
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from service.ids import valid_replica
 
@@ -33,7 +33,11 @@ MIN_TOKEN_LENGTH = 16  # characters a token must have when the service binds bey
 
 
 class SettingsError(ValueError):
-    """An environment variable or option that cannot be used."""
+    """An environment variable or option that cannot be used; ``setting``: the field it is, when one."""
+
+    def __init__(self, message: str, setting: str | None = None) -> None:
+        super().__init__(message)
+        self.setting = setting
 
 
 _TIME_BOUNDS = (  # (setting, largest value): each must be a finite number in (0, largest]
@@ -42,10 +46,17 @@ _TIME_BOUNDS = (  # (setting, largest value): each must be a finite number in (0
 )
 
 
-_ENV_NAMES = {  # setting -> the environment variable Settings.from_env reads it from
-    "port": "SERVOPLAN_PORT", "max_sessions": "SERVOPLAN_MAX_SESSIONS", "watchdog_s": "SERVOPLAN_WATCHDOG_S",
-    "body_limit": "SERVOPLAN_BODY_LIMIT", "workers": "SERVOPLAN_WORKERS", "read_timeout_s": "SERVOPLAN_READ_TIMEOUT_S",
-    "worker_timeout_s": "SERVOPLAN_WORKER_TIMEOUT_S", "replica": "SERVOPLAN_REPLICA",
+def _text(raw: str) -> str:
+    return raw
+
+
+#: setting -> (the environment variable ``Settings.from_env`` reads it from, how its text is read)
+_ENV: dict[str, tuple[str, Callable[[str], Any]]] = {
+    "host": ("SERVOPLAN_HOST", _text), "port": ("SERVOPLAN_PORT", int),
+    "roadmaps_dir": ("SERVOPLAN_ROADMAPS", Path), "cells_dir": ("SERVOPLAN_CELLS", Path), "recordings_dir": ("SERVOPLAN_RECORDINGS", Path),
+    "max_sessions": ("SERVOPLAN_MAX_SESSIONS", int), "watchdog_s": ("SERVOPLAN_WATCHDOG_S", float), "body_limit": ("SERVOPLAN_BODY_LIMIT", int),
+    "workers": ("SERVOPLAN_WORKERS", int), "read_timeout_s": ("SERVOPLAN_READ_TIMEOUT_S", float),
+    "worker_timeout_s": ("SERVOPLAN_WORKER_TIMEOUT_S", float), "replica": ("SERVOPLAN_REPLICA", _text),
 }
 
 
@@ -74,21 +85,21 @@ class Settings:
         if self.token is not None and not self.token.strip():
             object.__setattr__(self, "token", None)
         if not 0 < self.port < 65536:
-            raise SettingsError(f"port must be in 1..65535, got {self.port}")
+            raise SettingsError(f"port must be in 1..65535, got {self.port}", "port")
         if not 1 <= self.workers <= 64:
-            raise SettingsError(f"workers must be in 1..64, got {self.workers}")
+            raise SettingsError(f"workers must be in 1..64, got {self.workers}", "workers")
         if self.max_sessions < 1:
-            raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}")
+            raise SettingsError(f"max_sessions must be >= 1, got {self.max_sessions}", "max_sessions")
         for name, hi in _TIME_BOUNDS:
             v = getattr(self, name)
             if v is None and name == "sweep_interval_s":
                 continue
             if not (isinstance(v, (int, float)) and math.isfinite(v) and 0 < v <= hi):
-                raise SettingsError(f"{name} must be a finite number in (0, {hi:g}], got {v}")
+                raise SettingsError(f"{name} must be a finite number in (0, {hi:g}], got {v}", name)
         if self.body_limit < 1024:
-            raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}")
+            raise SettingsError(f"body_limit must be at least 1024 bytes, got {self.body_limit}", "body_limit")
         if self.replica is not None and not valid_replica(self.replica):
-            raise SettingsError(f"replica must be lower-case letters and digits, starting with a letter, at most 16 characters (no '-'), got {self.replica!r}")
+            raise SettingsError(f"replica must be lower-case letters and digits, starting with a letter, at most 16 characters (no '-'), got {self.replica!r}", "replica")
         for name in ("roadmaps_dir", "recordings_dir", "cells_dir"):
             v = getattr(self, name)
             if v is not None and not isinstance(v, Path):
@@ -103,33 +114,17 @@ class Settings:
         """Settings from the environment (``env`` defaults to ``os.environ``); ``overrides``
         that are not None win."""
         env = os.environ if env is None else env
-        vals: dict[str, Any] = {}
-
-        def num(name: str, conv: type) -> Any:
+        vals: dict[str, Any] = {"token": env.get(token_env) or None}
+        for setting, (name, read) in _ENV.items():
             raw = env.get(name)
-            if raw is None or raw == "":
-                return None
-            try:
-                return conv(raw)
-            except ValueError:
-                raise SettingsError(f"{name}={raw!r} is not a valid {conv.__name__}") from None
-
-        vals["token"] = env.get(token_env) or None
-        vals["host"] = env.get("SERVOPLAN_HOST") or None
-        vals["port"] = num("SERVOPLAN_PORT", int)
-        vals["roadmaps_dir"] = Path(env["SERVOPLAN_ROADMAPS"]) if env.get("SERVOPLAN_ROADMAPS") else None
-        vals["cells_dir"] = Path(env["SERVOPLAN_CELLS"]) if env.get("SERVOPLAN_CELLS") else None
-        vals["recordings_dir"] = Path(env["SERVOPLAN_RECORDINGS"]) if env.get("SERVOPLAN_RECORDINGS") else None
-        vals["max_sessions"] = num("SERVOPLAN_MAX_SESSIONS", int)
-        vals["watchdog_s"] = num("SERVOPLAN_WATCHDOG_S", float)
-        vals["body_limit"] = num("SERVOPLAN_BODY_LIMIT", int)
-        vals["workers"] = num("SERVOPLAN_WORKERS", int)
-        vals["read_timeout_s"] = num("SERVOPLAN_READ_TIMEOUT_S", float)
-        vals["worker_timeout_s"] = num("SERVOPLAN_WORKER_TIMEOUT_S", float)
-        vals["replica"] = env.get("SERVOPLAN_REPLICA") or None
-        from_env = {k for k, v in vals.items() if v is not None}
-        vals.update({k: v for k, v in overrides.items() if v is not None})
-        from_env -= {k for k, v in overrides.items() if v is not None}
+            if raw:
+                try:
+                    vals[setting] = read(raw)
+                except ValueError:
+                    raise SettingsError(f"{name}={raw!r} is not a valid {read.__name__}", setting) from None
+        given = {k: v for k, v in overrides.items() if v is not None}
+        from_env = set(vals) - set(given)
+        vals.update(given)
         known = {f.name for f in fields(cls)}
         unknown = set(vals) - known
         if unknown:
@@ -137,9 +132,8 @@ class Settings:
         try:
             return cls(**{k: v for k, v in vals.items() if v is not None})
         except SettingsError as exc:  # a value the environment gave: say which variable
-            name = str(exc).split(" ", 1)[0]
-            if name in from_env and name in _ENV_NAMES:
-                raise SettingsError(f"{_ENV_NAMES[name]}: {exc}") from None
+            if exc.setting in from_env and exc.setting in _ENV:
+                raise SettingsError(f"{_ENV[exc.setting][0]}: {exc}", exc.setting) from None
             raise
 
     def with_(self, **changes: Any) -> Settings:
